@@ -22,11 +22,15 @@ def synth(
     overwrite: bool = typer.Option(False, help="Replace an existing output directory."),
 ) -> None:
     """Write a synthetic dataset in the real nuScenes / SemanticKITTI / ScribbleKITTI layout."""
+    from segprep.store.sharded import write_error
     from segprep.synth import synthesize
 
     t0 = time.perf_counter()
-    synthesize(format.value, out, scans=scans, sequences=sequences, seed=seed, image_scale=image_scale,
-               overwrite=overwrite)
+    try:
+        synthesize(format.value, out, scans=scans, sequences=sequences, seed=seed, image_scale=image_scale,
+                   overwrite=overwrite)
+    except OSError as e:  # synthesize leaves nothing behind; say which dataset could not be written
+        raise write_error(out, e, "cannot write the synthetic dataset") from None
     typer.echo(f"wrote synthetic {format.value} ({sequences} sequence(s) x {scans} scans) to {out} "
                f"in {time.perf_counter() - t0:.1f} s; ground truth in {out / 'segprep_gt'}")
 

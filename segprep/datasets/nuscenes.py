@@ -283,6 +283,8 @@ class NuScenesReader:
             raise InputError(path, "LiDAR file is missing") from None
         if size % POINT_BYTES:
             raise InputError(path, f"size {size} bytes is not a multiple of {POINT_BYTES} (float32 x 5 per point)")
+        if size == 0:
+            raise InputError(path, "LiDAR file is empty (0 points)")
         return size // POINT_BYTES
 
     def verify(self, info: ScanInfo) -> int:

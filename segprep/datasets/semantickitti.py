@@ -227,6 +227,8 @@ class SemanticKittiReader:
             raise InputError(path, "point cloud missing") from None
         if size % _POINT_BYTES:
             raise InputError(path, f"size {size} bytes is not a multiple of {_POINT_BYTES} (float32 x, y, z, remission)")
+        if size == 0:
+            raise InputError(path, "point cloud is empty (0 points)")
         return size // _POINT_BYTES
 
     def verify(self, info: ScanInfo) -> int:

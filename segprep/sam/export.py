@@ -374,8 +374,13 @@ def export_sam(out: str | Path, variant: str, model_type: str | None = None, che
         raise InputError(None, "give exactly one of --checkpoint FILE and --tiny")
     if out.exists() and not overwrite and (not out.is_dir() or any(out.iterdir())):
         raise InputError(out, "exists and is not empty (use --overwrite)")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    from segprep.store.sharded import os_error_in, write_error
+
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    except OSError as e:
+        raise write_error(out, e, "cannot create the model directory") from None
     umask = os.umask(0)
     os.umask(umask)
     tmp.chmod(0o777 & ~umask)  # mkdtemp makes it private
@@ -383,7 +388,8 @@ def export_sam(out: str | Path, variant: str, model_type: str | None = None, che
         if tiny:
             model, arch = build_tiny_model(variant, seed)
             model_type = "tiny"
-            torch.save(model.state_dict(), tmp / "tiny_state_dict.pt")
+            with open(tmp / "tiny_state_dict.pt", "wb") as f:  # a file object: a failed write is an OSError
+                torch.save(model.state_dict(), f)
             (tmp / "tiny_config.json").write_text(json.dumps({"variant": variant, "seed": seed, "architecture": arch},
                                                              indent=1) + "\n")
             source = {"kind": "tiny", "seed": seed, "file": "tiny_state_dict.pt",
@@ -406,6 +412,11 @@ def export_sam(out: str | Path, variant: str, model_type: str | None = None, che
         if out.exists():
             shutil.rmtree(out) if out.is_dir() else out.unlink()
         os.replace(tmp, out)
+    except Exception as e:
+        ose = os_error_in(e)  # disk full / no permission while writing: one line naming the model directory
+        if ose is None or isinstance(e, InputError):
+            raise
+        raise write_error(out, ose, "cannot write the model directory") from None
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)

@@ -76,6 +76,38 @@ MODES = ("create", "resume", "overwrite")
 
 
 # --------------------------------------------------------------------------------------------
+# Failed writes
+# --------------------------------------------------------------------------------------------
+
+NOT_WRITABLE = (errno.EACCES, errno.EPERM, errno.EROFS)
+
+
+def write_error(path: str | Path, e: OSError, what: str = "cannot write") -> Exception:
+    """The exception to raise for a failed write of `path`, as the CLI reports it (one line naming `path`).
+
+    A location this user cannot write (permission denied, read-only file system) is bad input, like any
+    other unusable argument: InputError (exit code 2). Anything else -- disk full, file size limit, I/O
+    error -- is the environment failing: an OSError that names `path` (exit code 1).
+    """
+    problem = f"{what} ({e.strerror or e})"
+    if e.errno in NOT_WRITABLE:
+        return InputError(path, problem)
+    return OSError(e.errno, problem, str(path))
+
+
+def os_error_in(e: BaseException) -> OSError | None:
+    """The OSError behind `e` (itself, or its cause / context: torch.save reports a failed write as a
+    RuntimeError raised while handling the file's OSError), or None."""
+    seen = set()
+    while e is not None and id(e) not in seen:
+        if isinstance(e, OSError):
+            return e
+        seen.add(id(e))
+        e = e.__cause__ or e.__context__
+    return None
+
+
+# --------------------------------------------------------------------------------------------
 # Atomic file writes
 # --------------------------------------------------------------------------------------------
 
@@ -84,8 +116,17 @@ def atomic_write(path: Path, data, durable: bool = True, exclusive: bool = False
 
     With `durable`, the file is fsynced before the rename and its directory after, so the
     rename order survives a power loss too. With `exclusive`, an existing file is kept
-    (FileExistsError).
+    (FileExistsError). A failed write raises `write_error(path, ...)` and leaves no temporary file.
     """
+    try:
+        _atomic_write(path, data, durable, exclusive)
+    except FileExistsError:
+        raise
+    except OSError as e:
+        raise write_error(path, e) from None
+
+
+def _atomic_write(path: Path, data, durable: bool, exclusive: bool) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}{TMP_MARK}{os.getpid()}-{uuid.uuid4().hex[:8]}")
     fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
@@ -167,7 +208,7 @@ def _lock_dir(store: Path) -> Path:
     try:
         path.mkdir(parents=True, exist_ok=True)
     except OSError as e:
-        raise InputError(store, f"cannot create the lock directory {path} ({e.strerror})") from None
+        raise write_error(store, e, f"cannot create the lock directory {path}") from None
     return path
 
 
@@ -180,7 +221,10 @@ class FileLock:
 
     def acquire(self, exclusive: bool = True, blocking: bool = True) -> bool:
         if self.fd is None:
-            self.fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o666)
+            try:
+                self.fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o666)
+            except OSError as e:
+                raise write_error(self.path, e, "cannot open the lock file") from None
         flags = (fcntl.LOCK_EX if exclusive else fcntl.LOCK_SH) | (0 if blocking else fcntl.LOCK_NB)
         try:
             fcntl.flock(self.fd, flags)
@@ -403,7 +447,7 @@ class ShardedGroup:
                 raise InputError(store / name, "was created by another process at the same time although this one "
                                                "held the create lock: flock does not work between the writers' "
                                                "machines on this file system; run again with --resume") from None
-            raise InputError(store / name, f"cannot create the group ({e.strerror})") from None
+            raise write_error(store / name, e, "cannot create the group") from None
         except BaseException:
             shutil.rmtree(staging, ignore_errors=True)
             raise

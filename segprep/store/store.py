@@ -18,6 +18,7 @@ import zarr
 from segprep import __version__
 from segprep.errors import InputError
 from segprep.store.schema import SCHEMA_VERSION, describe_group, has_schema, schema_errors
+from segprep.store.sharded import write_error
 
 ROW_CHUNK = 4096  # rows per chunk of the per-view / per-scan tables
 
@@ -103,7 +104,7 @@ def atomic_store(path: str | Path, overwrite: bool):
         shutil.rmtree(tmp, ignore_errors=True)
         group = zarr.open_group(str(tmp), mode="w", zarr_format=3)
     except OSError as e:
-        raise InputError(path, f"cannot write the store ({e.strerror})") from None
+        raise write_error(path, e, "cannot write the store") from None
     try:
         yield group
         old = path.with_name(f".{path.name}.old-{os.getpid()}")
@@ -113,7 +114,7 @@ def atomic_store(path: str | Path, overwrite: bool):
         shutil.rmtree(old, ignore_errors=True)
     except OSError as e:
         shutil.rmtree(tmp, ignore_errors=True)
-        raise InputError(path, f"cannot write the store ({e.strerror})") from None
+        raise write_error(path, e, "cannot write the store") from None
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import zarr
+
+from segprep.errors import InputError
 
 
 def group_summary(group: zarr.Group) -> dict:
@@ -26,7 +30,14 @@ def group_summary(group: zarr.Group) -> dict:
 
 def store_summary(root: zarr.Group) -> dict:
     """Root attributes and a `group_summary` per child group, groups in name order."""
-    groups = {name: group_summary(g) for name, g in sorted(root.groups())}
+    groups = {}
+    for name, g in sorted(root.groups()):
+        try:
+            groups[name] = group_summary(g)
+        except Exception as e:  # noqa: BLE001 - a corrupt chunk or metadata file: zarr / numcodecs raise assorted types
+            where = Path(str(getattr(root.store, "root", "."))) / name
+            raise InputError(where, f"cannot read the group: corrupt or truncated data ({type(e).__name__}: {e})") \
+                from None
     scans = root["scans"] if "scans" in groups else None
     extra = {}
     if scans is not None:

@@ -37,6 +37,7 @@ first, rays and projections concatenated with the batch index of their scan.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -118,6 +119,12 @@ def build_index(cfg: TrainConfig) -> DataIndex:
         raise InputError(cfg.root, f"{len(missing)} train scans of the store are not in this dataset root "
                                    f"(first: {missing[0]}): the store was made from another dataset")
     train_rows = [r for r, s in enumerate(splits) if s == "train"]
+    stored_points = np.asarray(scans["num_points"][...], dtype=np.int64)
+    for r in train_rows:  # file sizes only (cheap; no image is read at train time): refuse bad scans before training
+        n = reader.verify(dataclasses.replace(by_id[ids[r]], views=()))
+        if n != stored_points[r]:
+            raise InputError(Path(cfg.root) / by_id[ids[r]].lidar, f"scan has {n} points, the store's scans table "
+                                                                   f"says {stored_points[r]} (files changed since calib?)")
     if cfg.labeled_fraction is not None or cfg.labeled_list is not None:
         infos = [by_id[ids[r]] for r in train_rows]
         chosen = labeled_ids(infos, cfg.labeled_fraction, cfg.split_seed,

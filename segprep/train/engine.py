@@ -61,6 +61,7 @@ import torch.distributed as dist
 
 from segprep.errors import InputError
 from segprep.labels import CLASSES, IGNORE, num_classes
+from segprep.store.sharded import os_error_in, write_error
 from segprep.train.config import CONFIG_NAME, TrainConfig
 from segprep.train.data import MixedBatchSampler, ScanDataset, build_index, make_loader
 from segprep.train.losses import combined_loss, semantic_loss
@@ -123,11 +124,18 @@ def _autocast_dtype(cfg: TrainConfig, device: torch.device) -> torch.dtype | Non
 
 def _atomic_torch_save(obj, path: Path) -> None:
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "wb") as f:
-        torch.save(obj, f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as f:
+            torch.save(obj, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException as e:
+        tmp.unlink(missing_ok=True)
+        ose = os_error_in(e)  # torch.save reports a failed write (disk full) as a RuntimeError
+        if ose is not None and isinstance(e, Exception):
+            raise write_error(path, ose) from None
+        raise
 
 
 @dataclass
@@ -188,7 +196,7 @@ class Trainer:
             torch.use_deterministic_algorithms(True, warn_only=True)
             torch.backends.cudnn.deterministic = True
             torch.backends.cudnn.benchmark = False
-        self._check_run_dir(resume)
+        resume = self._check_run_dir(resume)  # False: a run stopped before its first checkpoint starts over
         self.index = build_index(cfg)  # all input checks before anything is written
         self._prepare_run_dir()
         self.num_classes = num_classes(cfg.dataset)
@@ -241,14 +249,21 @@ class Trainer:
         if self.dist.world_size > 1:
             dist.barrier()
 
-    def _check_run_dir(self, resume: bool) -> None:
+    def _check_run_dir(self, resume: bool) -> bool:
+        """Refuse a run directory this run cannot use; returns whether there is a checkpoint to resume from."""
         ckpt = self.run_dir / CHECKPOINT_NAME
+        self._restart = False
         if resume:
-            if not ckpt.is_file():
-                raise InputError(self.run_dir, "nothing to resume: no checkpoint.pt in this run directory")
-        elif self.run_dir.exists() and any((self.run_dir / n).exists() for n in (CHECKPOINT_NAME, CONFIG_NAME,
+            if ckpt.is_file():
+                return True
+            if (self.run_dir / CONFIG_NAME).is_file() and not (self.run_dir / MODEL_NAME).exists():
+                self._restart = True  # stopped (killed, disk full) before its first checkpoint: nothing was kept
+                return False
+            raise InputError(self.run_dir, "nothing to resume: no checkpoint.pt in this run directory")
+        if self.run_dir.exists() and any((self.run_dir / n).exists() for n in (CHECKPOINT_NAME, CONFIG_NAME,
                                                                                  MODEL_NAME, METRICS_NAME)):
             raise InputError(self.run_dir, "already holds a run (use --resume to continue it, or another --out)")
+        return False
 
     def _prepare_run_dir(self) -> None:
         self._barrier()  # every process has checked before rank 0 writes
@@ -256,8 +271,13 @@ class Trainer:
             try:
                 self.run_dir.mkdir(parents=True, exist_ok=True)
             except OSError as e:
-                raise InputError(self.run_dir, f"cannot create the run directory ({e.strerror})") from None
-            self.cfg.save(self.run_dir / CONFIG_NAME)
+                raise write_error(self.run_dir, e, "cannot create the run directory") from None
+            try:
+                self.cfg.save(self.run_dir / CONFIG_NAME)
+                if self._restart:  # steps logged before the failure were never checkpointed: they are redone
+                    (self.run_dir / METRICS_NAME).unlink(missing_ok=True)
+            except OSError as e:
+                raise write_error(self.run_dir / CONFIG_NAME, e) from None
         self._barrier()
 
     def checkpoint_state(self) -> dict:
@@ -502,8 +522,11 @@ class Trainer:
                              "time": t2 - t0, "data_wait": (t1 - t0) / max(t2 - t0, 1e-12),
                              "elapsed": self._elapsed(), "steps_total": self.planned_steps}
                         if metrics_file is not None and (self.step % cfg.log_every == 0 or self.done()):
-                            metrics_file.write(json.dumps(m, sort_keys=True) + "\n")
-                            metrics_file.flush()
+                            try:
+                                metrics_file.write(json.dumps(m, sort_keys=True) + "\n")
+                                metrics_file.flush()
+                            except OSError as e:
+                                raise write_error(self.run_dir / METRICS_NAME, e) from None
                         if self.dist.main and self.progress is not None:
                             self.progress(m)
                         if cfg.checkpoint_every is not None and self.step % cfg.checkpoint_every == 0:

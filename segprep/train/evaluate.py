@@ -13,6 +13,7 @@ and RUN_DIR/eval_<split>.npy (the C x C int64 confusion matrix, rows ground trut
 
 from __future__ import annotations
 
+import io
 import json
 import math
 import os
@@ -23,6 +24,7 @@ import numpy as np
 import torch
 
 from segprep.errors import InputError
+from segprep.store.sharded import write_error
 from segprep.labels import CLASSES, IGNORE
 
 __all__ = ["confusion_matrix", "evaluate", "format_table", "iou_from_confusion", "predict_points"]
@@ -143,12 +145,21 @@ def evaluate(run_dir, dataset: str, root, version: str | None = None, split: str
     }
     if write:
         base = run_dir if run_dir.is_dir() else run_dir.parent
-        for suffix, save in ((".npy", lambda p: np.save(p, cm)),
+        def save_npy(p):  # through Python's file write: np.save's ndarray.tofile can lose a short write silently
+            buf = io.BytesIO()
+            np.save(buf, cm)
+            p.write_bytes(buf.getvalue())
+
+        for suffix, save in ((".npy", save_npy),
                              (".json", lambda p: p.write_text(json.dumps(result, indent=1) + "\n"))):
             path = base / f"eval_{split}{suffix}"
             tmp = path.with_name(f".tmp-{os.getpid()}-{path.name}")
-            save(tmp)
-            os.replace(tmp, path)
+            try:
+                save(tmp)
+                os.replace(tmp, path)
+            except OSError as e:
+                tmp.unlink(missing_ok=True)
+                raise write_error(path, e) from None
         result["files"] = [str(base / f"eval_{split}.json"), str(base / f"eval_{split}.npy")]
     return result
 

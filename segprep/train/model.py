@@ -21,6 +21,7 @@ import torch
 from torch import nn
 
 from segprep.errors import InputError
+from segprep.store.sharded import os_error_in, write_error
 from segprep.model.cylinder3d import Cylinder3D
 from segprep.nerf import NeRFField, VoxelHash, predict_points, render_rays
 from segprep.voxel_grid import VoxelGrid
@@ -85,8 +86,16 @@ def save_inference_model(model: SegmentationModel, path: str | Path, meta: dict)
         "the inference model must hold the backbone and vox head only"
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    torch.save({"format": MODEL_FORMAT, "state_dict": sd, "meta": meta}, tmp)
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as f:  # a file object: a failed write (disk full) surfaces as its OSError
+            torch.save({"format": MODEL_FORMAT, "state_dict": sd, "meta": meta}, f)
+        os.replace(tmp, path)
+    except BaseException as e:
+        tmp.unlink(missing_ok=True)
+        ose = os_error_in(e)
+        if ose is not None and isinstance(e, Exception):
+            raise write_error(path, ose) from None
+        raise
 
 
 def load_inference_model(run_dir: str | Path, device: str | torch.device = "cpu",

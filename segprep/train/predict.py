@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from segprep.errors import InputError
+from segprep.store.sharded import write_error
 from segprep.labels import train_to_raw
 
 __all__ = ["prediction_path", "predict_run", "write_prediction"]
@@ -36,10 +37,15 @@ def write_prediction(path: Path, dataset: str, classes: np.ndarray) -> np.ndarra
     """Write training-class predictions (N,) as the dataset's raw labels; returns what was written."""
     raw = train_to_raw(dataset, classes)
     data = raw.astype(np.uint8) if dataset == "nuscenes" else raw.astype(np.uint32)
-    path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    data.tofile(tmp)
-    os.replace(tmp, path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with open(tmp, "wb") as f:  # (not ndarray.tofile, whose short writes carry no errno)
+            f.write(data.tobytes())
+        os.replace(tmp, path)
+    except OSError as e:
+        tmp.unlink(missing_ok=True)
+        raise write_error(path, e) from None
     return data
 
 
@@ -53,11 +59,13 @@ def predict_run(run_dir, dataset: str, root, out, version: str | None = None, sp
     reader = open_dataset(dataset, root, version=version, split=split)
     if not reader.scans:
         raise InputError(root, f"no scans in split {split!r}")
+    for info in reader.scans:  # LiDAR file sizes (cheap): a truncated scan is refused before anything is written
+        reader.num_points(info)
     out = Path(out)
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as e:
-        raise InputError(out, f"cannot create the output directory ({e.strerror})") from None
+        raise write_error(out, e, "cannot create the output directory") from None
     t0 = time.perf_counter()
     points = 0
     files = []
