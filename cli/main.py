@@ -1,10 +1,12 @@
 """`segprep` entry point. Command modules register themselves on the shared Typer app.
 
-Exit codes: 0 success, 1 failure, 2 bad input or usage.
+Exit codes: 0 success, 1 failure (also an environment failure such as a full disk), 2 bad input or usage
+(also an output location the user cannot write).
 """
 
 from __future__ import annotations
 
+import logging
 import os
 import sys
 import traceback
@@ -12,10 +14,12 @@ import traceback
 import typer
 
 from segprep.cli import data  # noqa: F401  (registers synth, calib, inspect)
+from segprep.cli import demo  # noqa: F401  (registers demo)
 from segprep.cli import masks  # noqa: F401
 from segprep.cli import sam  # noqa: F401  (registers export-sam)
 from segprep.cli import rays  # noqa: F401  (registers rays, parallax)
 from segprep.cli import train  # noqa: F401  (registers train, eval, predict)
+from segprep.cli import viz  # noqa: F401  (registers viz masks|rays|render|bev|parallax|all)
 from segprep.cli.app import app
 from segprep.errors import InputError
 
@@ -32,9 +36,22 @@ def main() -> None:
         app()
     except InputError as e:
         typer.echo(f"error: {e.message}", err=True)
-        sys.exit(2)
+        _exit(2)
+    except OSError as e:  # the environment failed (disk full, file size limit, I/O error): one line naming the file
+        if os.environ.get("SEGPREP_DEBUG"):
+            traceback.print_exc()
+        where = f"{e.filename}: " if e.filename else ""
+        typer.echo(f"error: {where}{e.strerror or e}", err=True)
+        _exit(1)
     except Exception as e:
         if os.environ.get("SEGPREP_DEBUG"):
             traceback.print_exc()
         typer.echo(f"error: {type(e).__name__}: {e} (set SEGPREP_DEBUG=1 for a traceback)", err=True)
-        sys.exit(1)
+        _exit(1)
+
+
+def _exit(code: int) -> None:
+    """Exit after an error line, keeping it the only line: a zarr read that failed leaves sibling asyncio
+    tasks pending, and asyncio would log "Task was destroyed but it is pending!" for each at shutdown."""
+    logging.getLogger("asyncio").disabled = True
+    sys.exit(code)

@@ -105,6 +105,7 @@ def parallax(
     far: float = typer.Option(50.0, help="Points farther than this (m) are left out."),
     per_view: bool = typer.Option(True, "--per-view/--summary-only", help="Print the per-view table too."),
     json_out: bool = typer.Option(False, "--json", help="Print the report as JSON."),
+    plot: Optional[Path] = typer.Option(None, "--plot", help="Also write a PNG plot of it."),
 ) -> None:
     """Parallax report: per view the LiDAR-camera time offset, the camera's motion and the pixel shift of plain projection.
 
@@ -124,3 +125,7 @@ def parallax(
         typer.echo(json.dumps({"views": views, "cameras": camera_summary(report)}, indent=1))
     else:
         typer.echo(format_parallax(report, per_view=per_view))
+    if plot is not None:
+        from segprep.viz.parallax import parallax_plot
+
+        typer.echo(f"wrote {parallax_plot(report, plot)}", err=json_out)

@@ -1,0 +1,81 @@
+"""PNG figures of what segprep computes (`segprep viz`), one module per figure kind:
+
+- `masks`: masks over the camera image, one colour per segment, boundaries drawn;
+- `rays`: the selected ray pixels of a view over its image and the share of visible voxels covered;
+- `render`: for a trained run with a NeRF head, rendered pixel semantics of a view, their entropy and the
+  refined pseudo-labels (the paper's entropy and qualitative 2D figures);
+- `bev`: bird's-eye-view error maps of a scan, ground truth and correct / incorrect points of up to two
+  runs (the paper's qualitative 3D figure);
+- `parallax`: the parallax report as a plot (pixel shift per camera).
+
+`colors` holds the class palettes and segment colours, `image` the raster helpers. Only `render` and
+`bev` need torch (imported inside them); matplotlib (Agg) is used by `bev` and `parallax` only.
+`write_figures` writes every figure the inputs allow (used by `segprep demo`).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["default_view", "write_figures"]
+
+
+def default_view(top) -> int:
+    """A view worth showing: the first view whose rays and masks are both done, preferring views of unlabeled
+    train scans (what the NeRF self-supervision renders); else the first with either; else 0."""
+    groups = {n for n, _ in top.groups()}
+    n = int(top["views"].attrs["count"])
+    rays = np.asarray(top["rays"]["done"][...], bool) if "rays" in groups else np.zeros(n, bool)
+    masks = np.asarray(top["masks"]["done"][...], bool) if "masks" in groups else np.zeros(n, bool)
+    scans = top["scans"]
+    split = np.array([str(x) for x in scans["split"][...].tolist()])
+    labeled = np.asarray(scans["labeled"][...], bool)
+    si = np.asarray(top["views"]["scan_index"][...], dtype=np.int64)
+    unlabeled_train = (split[si] == "train") & ~labeled[si]
+    for cand in (rays & masks & unlabeled_train, rays & masks, rays | masks):
+        if cand.any():
+            return int(np.flatnonzero(cand)[0])
+    return 0
+
+
+def write_figures(out_dir, *, dataset: str, root, store, runs: list, version: str | None = None,
+                  view: int | None = None, scan: int | None = None) -> list[Path]:
+    """Write every figure kind the inputs allow into `out_dir` and return their paths, in this order:
+
+    masks_view<V>.png (the store has masks for the view), rays_view<V>.png (it has rays for the view),
+    render_view<V>.png (runs[0] has a NeRF head: mode nerf, or no-sam; nerf also needs the view's masks),
+    bev_scan<S>.png (ground truth and runs[:2]; the scan needs labels), parallax.png (always).
+
+    view: the views row (default `default_view`); scan: the store scan row of the BEV figure (default: the first
+    labeled val scan). Bad input raises segprep.errors.InputError."""
+    from segprep.viz.bev import bev_figure, default_bev_scan
+    from segprep.viz.masks import masks_figure
+    from segprep.viz.parallax import parallax_figure
+    from segprep.viz.rays import rays_figure
+    from segprep.viz.render import render_figure, run_mode
+    from segprep.viz.source import open_viz_store, resolve_scan, resolve_view
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    runs = [Path(r) for r in runs]
+    top = open_viz_store(store, dataset)
+    groups = {n for n, _ in top.groups()}
+    v = default_view(top) if view is None else resolve_view(top, store, view)
+    has_masks = "masks" in groups and bool(top["masks"]["done"][v])
+    has_rays = "rays" in groups and bool(top["rays"]["done"][v])
+    common = dict(store=store, root=root, dataset=dataset)
+    paths = []
+    if has_masks:
+        paths.append(masks_figure(out_dir / f"masks_view{v}.png", view=v, **common))
+    if has_rays:
+        paths.append(rays_figure(out_dir / f"rays_view{v}.png", view=v, **common))
+    if runs:
+        mode = run_mode(runs[0])
+        if mode == "no-sam" or (mode == "nerf" and has_masks):
+            paths.append(render_figure(out_dir / f"render_view{v}.png", runs[0], view=v, version=version, **common))
+    s = resolve_scan(top, store, scan) if scan is not None else default_bev_scan(top, store)
+    paths.append(bev_figure(out_dir / f"bev_scan{s}.png", runs[:2], scan=s, version=version, **common))
+    paths.append(parallax_figure(out_dir / "parallax.png", **common))
+    return paths

@@ -1,0 +1,102 @@
+"""What the figures read from a store and a dataset root: views, scans, groups, with bad input as InputError."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from segprep.errors import InputError
+
+__all__ = ["ViewInfo", "load_scan", "open_viz_store", "require_group", "resolve_scan", "resolve_view", "view_info"]
+
+
+def open_viz_store(store: str | Path, dataset: str | None = None):
+    """The opened, checked store (segprep.store.open_store), read-only."""
+    from segprep.store import open_store
+
+    return open_store(store, mode="r", dataset=dataset)
+
+
+def require_group(top, store: str | Path, name: str, hint: str):
+    """Group `name` of the store, or InputError naming the command that makes it."""
+    if name not in {n for n, _ in top.groups()}:
+        raise InputError(store, f"no {name} group in this store ({hint})")
+    return top[name]
+
+
+def _num_views(top) -> int:
+    return int(top["views"].attrs["count"])
+
+
+def resolve_scan(top, store: str | Path, scan: int | str) -> int:
+    """Store scan row of `scan`: a row index (int, or a string of digits) or a scan id (nuScenes LIDAR_TOP
+    token, KITTI "SS/NNNNNN")."""
+    scans = top["scans"]
+    n = int(scans.attrs["count"])
+    if isinstance(scan, (int, np.integer)) or (isinstance(scan, str) and scan.strip().isdigit()):
+        k = int(scan)
+        if not 0 <= k < n:
+            raise InputError(store, f"scan index {k} is out of range (the store has {n} scans: 0..{n - 1})")
+        return k
+    ids = [str(x) for x in scans["id"][...].tolist()]
+    if scan not in ids:
+        raise InputError(store, f"no scan with id {scan!r} in this store")
+    return ids.index(scan)
+
+
+def resolve_view(top, store: str | Path, view: int | None = None, camera: str | None = None,
+                 scan: int | str | None = None) -> int:
+    """The views row of `view` (an index), or of the (camera, scan) pair. InputError when out of range or absent."""
+    n = _num_views(top)
+    if view is not None:
+        if camera is not None:
+            raise InputError(None, "give either --view INDEX or --camera NAME --scan SCAN, not both")
+        if not 0 <= int(view) < n:
+            raise InputError(store, f"view index {view} is out of range (the store has {n} views: 0..{n - 1})")
+        return int(view)
+    if camera is None or scan is None:
+        raise InputError(None, "say which view: --view INDEX, or --camera NAME with --scan SCAN")
+    k = resolve_scan(top, store, scan)
+    views = top["views"]
+    cams = np.array([str(c) for c in views["camera"][...].tolist()], dtype=object)
+    rows = np.flatnonzero((cams == camera) & (np.asarray(views["scan_index"][...]) == k))
+    if not len(rows):
+        known = ", ".join(dict.fromkeys(cams.tolist()))
+        raise InputError(store, f"scan {k} has no view of camera {camera!r} (cameras: {known})")
+    return int(rows[0])
+
+
+@dataclass
+class ViewInfo:
+    index: int
+    camera: str
+    image: str  # path relative to the dataset root
+    hw: tuple[int, int]
+    K: np.ndarray  # (3, 3)
+    T_lidar_cam: np.ndarray  # (4, 4) capture-time pose
+    scan_index: int
+    scan_id: str
+
+
+def view_info(top, i: int) -> ViewInfo:
+    v = top["views"]
+    hw = tuple(int(x) for x in v["hw"][i])
+    return ViewInfo(i, str(v["camera"][i]), str(v["image"][i]), hw, np.asarray(v["K"][i], dtype=np.float64),
+                    np.asarray(v["T_lidar_cam"][i], dtype=np.float64), int(v["scan_index"][i]), str(v["scan"][i]))
+
+
+def load_scan(top, root: str | Path, scan_row: int, dataset: str, version: str | None = None):
+    """The dataset reader's Scan (points (N, 4), labels) of store scan row `scan_row`."""
+    from segprep.datasets import open_dataset
+
+    meta = dict(top.attrs["segprep"])
+    reader = open_dataset(dataset, root, version=version if version is not None else meta.get("version"),
+                          split=meta.get("split", "all"))
+    sid = str(top["scans"]["id"][scan_row])
+    info = next((s for s in reader.scans if s.id == sid), None)
+    if info is None:
+        raise InputError(root, f"scan {sid} of the store is not in this dataset root (another dataset, version "
+                               "or split?)")
+    return reader.load(info)

@@ -1,0 +1,118 @@
+"""`segprep demo` end to end through the CLI, with settings even smaller than the default (1 sequence x 2
+scans, 1x1 SAM prompts, 2 training steps): every step reported, every output there (store groups complete,
+eval JSON with a mIoU, figures), a finished demo refused without --overwrite, an interrupted one continued,
+and --format semantickitti."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from segprep.demo import STEPS, DemoSettings
+
+TINY = ["--set", "sequences=1", "--set", "scans=2", "--set", "sam_points_per_side=1", "--set", "nerf_steps=2",
+        "--set", "sup_steps=2", "--set", "max_points=3000", "--set", "rays_per_view=64"]
+
+
+def demo(*args, timeout=300):
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    return subprocess.run([sys.executable, "-m", "segprep", "demo", *map(str, args)], capture_output=True, text=True,
+                          env=env, timeout=timeout)
+
+
+def check_outputs(out, fmt: str, r) -> dict:
+    assert r.returncode == 0, r.stdout + r.stderr
+    for k, (name, _, _) in enumerate(STEPS, 1):
+        assert f"[{k:>2}/{len(STEPS)}] {name}" in r.stdout, name
+    assert "summary" in r.stdout and "mIoU" in r.stdout
+    record = json.loads((out / "demo.json").read_text())
+    assert record["finished"] and set(record["steps"]) == {name for name, _, _ in STEPS}
+    assert record["settings"]["format"] == fmt
+
+    from segprep.store import open_store
+    from segprep.store.summary import store_summary
+
+    for store, groups in ((out / "store.zarr", {"views", "scans", "masks", "rays"}),
+                          (out / "sam.zarr", {"views", "scans", "masks"})):
+        top = open_store(store, dataset=fmt)
+        assert {n for n, _ in top.groups()} == groups
+        for name in groups - {"views", "scans"}:
+            assert bool(top[name]["done"][...].all()), (store, name)
+        assert store_summary(top)
+    top = open_store(out / "store.zarr")
+    assert top["masks"].attrs["generator"] == "slic"
+    assert open_store(out / "sam.zarr")["masks"].attrs["generator"] == "sam"
+    for mode in ("nerf", "sup-only"):
+        run = out / "runs" / mode
+        assert (run / "model.pt").is_file()
+        ev = json.loads((run / "eval_train.json").read_text())  # 1 sequence: no val scans, evaluated on train
+        assert ev["miou"] is not None and 0.0 <= ev["miou"] <= 100.0
+        assert record["summary"]["runs"][mode]["miou"] == ev["miou"]
+    figures = record["summary"]["figures"]
+    assert figures and all(os.path.getsize(f) > 0 for f in figures)
+    assert (out / "figures" / "sam_masks_view0.png").is_file()
+    return record
+
+
+def test_nuscenes_demo_and_reruns(tmp_path):
+    """One test (not a shared fixture), so that under `pytest -n 2` the demo runs once."""
+    from segprep.demo import run_demo
+    from segprep.errors import InputError
+
+    out = tmp_path / "nu"
+    r = demo("--out", out, *TINY)
+    check_outputs(out, "nuscenes", r)
+    assert "training uses the SLIC masks" in r.stdout
+
+    # a finished demo is refused without --overwrite, through the CLI (exit 2, one line) ...
+    again = demo("--out", out, *TINY)
+    assert again.returncode == 2 and "already holds a finished demo" in again.stderr
+    assert "Traceback" not in again.stderr
+    with pytest.raises(InputError, match="finished demo"):  # ... also with other settings
+        run_demo(out, DemoSettings(sequences=1, scans=3))
+
+    # an interrupted demo continues: as if killed during train-sup-only
+    record = json.loads((out / "demo.json").read_text())
+    for name in ("train-sup-only", "eval-nerf", "eval-sup-only", "figures"):
+        del record["steps"][name]
+    record["finished"] = False
+    (out / "demo.json").write_text(json.dumps(record))
+    with pytest.raises(InputError, match="other settings"):
+        run_demo(out, DemoSettings(sequences=1, scans=3))
+    again = demo("--out", out, *TINY)
+    assert again.returncode == 0, again.stdout + again.stderr
+    assert "[ 6/11] rays            done before" in again.stdout
+    assert "[ 8/11] train-sup-only  done in" in again.stdout
+    check_outputs(out, "nuscenes", again)
+
+
+def test_not_a_demo_directory_is_refused(tmp_path):
+    from segprep.demo import run_demo
+    from segprep.errors import InputError
+
+    (tmp_path / "keep.txt").write_text("mine")
+    with pytest.raises(InputError, match="not empty"):
+        run_demo(tmp_path, DemoSettings())
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["keep.txt"]
+
+
+def test_bad_setting_is_exit_2(tmp_path):
+    r = demo("--out", tmp_path / "d", "--set", "nonsense=1")
+    assert r.returncode == 2 and "unknown demo setting" in r.stderr and "Traceback" not in r.stderr
+    assert not (tmp_path / "d").exists()
+
+
+def test_semantickitti_demo(tmp_path):
+    out = tmp_path / "kitti"
+    r = demo("--out", out, "--format", "semantickitti", *TINY)
+    check_outputs(out, "semantickitti", r)
+
+
+def test_settings_defaults_validate():
+    s = DemoSettings()
+    assert s.validate() is s and (s.sequences, s.scans, s.width) == (2, 3, 4)
+    assert DemoSettings.from_overrides({"max_points": "none", "scans": "2"}).max_points is None

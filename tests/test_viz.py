@@ -1,0 +1,243 @@
+"""`segprep viz` and segprep.viz: the figures (masks, rays, render, bev, parallax), write_figures, the CLI.
+
+Data (module fixture, built once): synthetic nuScenes, 1 scene x 2 keyframes, 6 cameras at 200 x 112
+(--image-scale 0.125) -> calib --labeled-fraction 0.5 (1 labeled + 1 unlabeled train scan) -> masks
+--generator slic -> rays --min-cover; a second store with calib only; two tiny runs (nerf and sup-only,
+width 4, 2 steps, one thread) trained in-process. Figures are checked for their pixel size and for
+not being blank (several colours, std > 0); the CLI for exit 0 + file written, and one bad input per
+command (exit 2, one line, no traceback).
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+
+from segprep.errors import InputError
+from segprep.labels import IGNORE
+from test_train import _check, segprep_cli
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    n, det = torch.get_num_threads(), torch.are_deterministic_algorithms_enabled()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+    torch.use_deterministic_algorithms(det)
+
+
+@pytest.fixture(scope="module")
+def vdata(tmp_path_factory):
+    from segprep.train.config import TrainConfig
+    from segprep.train.engine import train
+
+    base = tmp_path_factory.mktemp("viz")
+    n, s = base / "n", base / "n.zarr"
+    _check(segprep_cli("synth", "--format", "nuscenes", "--out", n, "--scans", 2, "--image-scale", 0.125))
+    _check(segprep_cli("calib", "--dataset", "nuscenes", "--root", n, "--store", s, "--labeled-fraction", 0.5))
+    _check(segprep_cli("calib", "--dataset", "nuscenes", "--root", n, "--store", base / "bare.zarr"))
+    _check(segprep_cli("masks", "--dataset", "nuscenes", "--root", n, "--store", s, "--generator", "slic"))
+    _check(segprep_cli("rays", "--dataset", "nuscenes", "--root", n, "--store", s, "--min-cover"))
+    runs = {}
+    for mode in ("nerf", "sup-only"):
+        cfg = TrainConfig(dataset="nuscenes", root=str(n), store=str(s), mode=mode, width=4, max_steps=2, epochs=1,
+                          max_points=1500, rays_per_view=100, threads=1).validate()
+        train(cfg, base / mode)
+        runs[mode] = base / mode
+    (base / "empty_run").mkdir()
+    return {"root": n, "store": s, "bare": base / "bare.zarr", "runs": runs, "base": base}
+
+
+def _png(path) -> np.ndarray:
+    with Image.open(path) as im:
+        return np.asarray(im.convert("RGB"))
+
+
+def _not_blank(img: np.ndarray, min_colors: int = 8) -> None:
+    assert img.std() > 0
+    assert len(np.unique(img.reshape(-1, 3), axis=0)) >= min_colors
+
+
+def _hw(vdata, view: int) -> tuple[int, int]:
+    from segprep.store import open_store
+
+    return tuple(int(x) for x in open_store(vdata["store"])["views"]["hw"][view])
+
+
+# ---- pure functions -------------------------------------------------------------------------------
+
+def test_palettes_and_segment_colors():
+    from segprep.viz.colors import IGNORE_COLOR, class_palette, colorize_labels, segment_colors
+
+    for ds, c in (("nuscenes", 16), ("semantickitti", 19), ("scribblekitti", 19)):
+        pal = class_palette(ds)
+        assert pal.shape == (c, 3) and pal.dtype == np.uint8 and len(np.unique(pal, axis=0)) == c
+    assert tuple(class_palette("semantickitti")[0]) == (100, 150, 245)  # car, semantic-kitti.yaml BGR -> RGB
+    lab = colorize_labels(np.array([[0, IGNORE], [15, 99]]), class_palette("nuscenes"))
+    assert lab.shape == (2, 2, 3) and tuple(lab[0, 1]) == IGNORE_COLOR == tuple(lab[1, 1])
+    seg = segment_colors(200)
+    assert seg.shape == (201, 3) and tuple(seg[0]) == (0, 0, 0) and len(np.unique(seg[1:], axis=0)) == 200
+
+
+def test_masks_overlay_tints_segments_and_draws_boundaries():
+    from segprep.viz.colors import segment_colors
+    from segprep.viz.masks import masks_overlay
+
+    img = np.full((20, 30, 3), 100, np.uint8)
+    seg = np.zeros((20, 30), np.uint16)
+    seg[:, :10], seg[:, 10:20] = 1, 2  # columns 20.. unmasked
+    out = masks_overlay(img, seg, alpha=0.5)
+    assert np.all(out[:, 9] == 255) and np.all(out[:, 19] == 255)  # boundaries 1|2 and 2|none
+    assert np.all(out[:, 25] == 100)  # no mask: untouched
+    expect = np.round(0.5 * 100 + 0.5 * segment_colors(2)[1].astype(np.float32)).astype(np.uint8)
+    assert np.array_equal(out[5, 3], expect) and not np.array_equal(out[5, 3], out[5, 13])
+
+
+def test_bev_raster_orientation_and_highest_point_wins():
+    from segprep.viz.bev import bev_axes, bev_raster
+
+    pts = np.array([[10.0, 20.0, 0.0], [10.0, 20.0, 1.0], [-30.0, -40.0, 0.0]])  # nuScenes: x right, y forward
+    right, up, _ = bev_axes(pts, "nuscenes")
+    colors = np.array([[255, 0, 0], [0, 255, 0], [0, 0, 255]], np.uint8)
+    img = bev_raster(right, up, pts[:, 2], colors, extent=50.0, size=100, dot=1)
+    assert tuple(img[30, 60]) == (0, 255, 0)  # row (50 - 20) / 1, col (10 + 50) / 1; the higher point
+    assert tuple(img[90, 20]) == (0, 0, 255)
+    assert (np.any(img != 255, axis=2)).sum() == 2
+    r, u, _ = bev_axes(np.array([[5.0, 2.0, 0.0]]), "semantickitti")  # KITTI: x forward, y left
+    assert (r[0], u[0]) == (-2.0, 5.0)
+
+
+def test_upsample_grid_puts_each_value_on_its_pixel_centre():
+    from segprep.rays.bundle import stride_pixels
+    from segprep.viz.image import upsample_grid
+
+    hw, k = (23, 37), 4
+    uv = stride_pixels(hw, k)
+    gh, gw = len(range((k - 1) // 2, hw[0], k)), len(range((k - 1) // 2, hw[1], k))
+    vals = np.arange(gh * gw).reshape(gh, gw)
+    up = upsample_grid(vals, hw, k)
+    assert up.shape == hw
+    assert np.array_equal(up[np.floor(uv[:, 1]).astype(int), np.floor(uv[:, 0]).astype(int)], vals.ravel())
+
+
+# ---- figures --------------------------------------------------------------------------------------
+
+def test_write_figures_writes_every_kind(vdata, tmp_path):
+    from segprep.viz import write_figures
+
+    runs = [vdata["runs"]["nerf"], vdata["runs"]["sup-only"]]
+    paths = write_figures(tmp_path / "figs", dataset="nuscenes", root=vdata["root"], store=vdata["store"], runs=runs)
+    names = [p.name for p in paths]
+    v = int(names[0][len("masks_view"):-4])
+    assert names[:3] == [f"masks_view{v}.png", f"rays_view{v}.png", f"render_view{v}.png"]
+    assert names[3].startswith("bev_scan") and names[4] == "parallax.png"
+    H, W = _hw(vdata, v)
+    imgs = {p.name.split("_")[0].split(".")[0]: _png(p) for p in paths}
+    assert imgs["masks"].shape == (H, W, 3) and imgs["rays"].shape == (H, W, 3)
+    r = imgs["render"]
+    assert r.shape[1] == 2 * W + 4 and r.shape[0] > 2 * H + 4  # 2 x 2 panels + legend strip
+    assert imgs["bev"].shape[1] == 3 * 700 and imgs["bev"].shape[0] > 600  # 3 panels of 600 px + 1 in at 100 dpi
+    for name, img in imgs.items():
+        _not_blank(img, min_colors=8)
+    assert np.any(np.all(imgs["masks"] == 255, axis=2))  # boundaries drawn
+    assert np.any(np.all(imgs["rays"] == (255, 235, 0), axis=2))  # ray dots
+    # only the store's figures without runs; a sup-only first run is not rendered
+    few = write_figures(tmp_path / "few", dataset="nuscenes", root=vdata["root"], store=vdata["bare"],
+                        runs=[vdata["runs"]["sup-only"]])
+    assert [p.name.split("_")[0].split(".")[0] for p in few] == ["bev", "parallax"]
+
+
+def test_render_view_arrays(vdata):
+    from segprep.viz.render import render_view
+
+    r = render_view(vdata["runs"]["nerf"], store=vdata["store"], root=vdata["root"], dataset="nuscenes", view=1,
+                    stride=8, device="cpu")
+    H, W = _hw(vdata, 1)
+    shape = (len(range(3, H, 8)), len(range(3, W, 8)))
+    assert r["classes"].shape == r["entropy"].shape == r["pseudo"].shape == r["segment"].shape == shape
+    np.testing.assert_allclose(r["probs"].sum(-1), 1.0, atol=1e-5)
+    assert np.all(r["entropy"] >= -1e-6) and np.all(r["entropy"] <= np.log(16) + 1e-5)
+    assert np.array_equal(r["classes"], r["probs"].argmax(-1))
+    seg, ps = r["segment"].ravel(), r["pseudo"].ravel()
+    assert np.all(ps[seg == 0] == IGNORE)
+    for s in np.unique(seg[ps != IGNORE]):  # a kept segment labels all its rays alike
+        assert len(np.unique(ps[seg == s])) == 1
+
+
+def test_render_refuses_a_run_without_nerf_head(vdata, tmp_path):
+    from segprep.viz.render import render_figure
+
+    with pytest.raises(InputError, match="no NeRF head"):
+        render_figure(tmp_path / "x.png", vdata["runs"]["sup-only"], store=vdata["store"], root=vdata["root"], view=0)
+
+
+def test_masks_and_rays_figures_do_not_import_torch(vdata, tmp_path):
+    code = ("import sys\n"
+            "from segprep.viz.masks import masks_figure\n"
+            "from segprep.viz.rays import rays_figure\n"
+            f"masks_figure({str(tmp_path / 'm.png')!r}, store={str(vdata['store'])!r}, root={str(vdata['root'])!r}, "
+            "camera='CAM_FRONT', scan=0)\n"
+            f"rays_figure({str(tmp_path / 'r.png')!r}, store={str(vdata['store'])!r}, root={str(vdata['root'])!r}, "
+            "view=2)\n"
+            "assert 'torch' not in sys.modules and 'matplotlib' not in sys.modules\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "m.png").is_file() and (tmp_path / "r.png").is_file()
+
+
+# ---- CLI ------------------------------------------------------------------------------------------
+
+def test_cli_commands_write_their_figures(vdata, tmp_path):
+    from typer.testing import CliRunner
+
+    from segprep.cli.main import app
+
+    common = ["--dataset", "nuscenes", "--root", str(vdata["root"]), "--store", str(vdata["store"])]
+    cases = {
+        "masks": ["viz", "masks", *common, "--view", "3"],
+        "rays": ["viz", "rays", *common, "--camera", "CAM_BACK", "--scan", "1"],
+        "render": ["viz", "render", *common, "--view", "1", "--run", str(vdata["runs"]["nerf"]), "--stride", "6",
+                   "--device", "cpu"],
+        "bev": ["viz", "bev", *common, "--run", str(vdata["runs"]["sup-only"]), "--scan", "0", "--size", "200",
+                "--device", "cpu"],
+        "parallax": ["viz", "parallax", *common],
+        "report": ["parallax", *common, "--summary-only", "--plot"],
+    }
+    runner = CliRunner()
+    for name, args in cases.items():
+        out = tmp_path / f"{name}.png"
+        res = runner.invoke(app, [*args, str(out)] if name == "report" else [*args, "--out", str(out)])
+        assert res.exit_code == 0, (name, res.output, res.exception)
+        assert out.is_file(), name
+        _not_blank(_png(out))
+    assert _png(tmp_path / "masks.png").shape[:2] == _hw(vdata, 3)
+    bev = _png(tmp_path / "bev.png")
+    assert bev.shape[1] == 2 * 300 and bev.shape[0] > 200  # ground truth + one run, 200 px + 1 in each
+
+
+@pytest.mark.parametrize("case", ["masks", "rays", "render", "bev", "parallax"])
+def test_cli_bad_input_is_one_line_exit_2(vdata, tmp_path, case):
+    root, store = str(vdata["root"]), str(vdata["store"])
+    out = ["--out", str(tmp_path / "x.png")]
+    args = {
+        "masks": ["viz", "masks", "--dataset", "nuscenes", "--root", root, "--store", str(vdata["bare"]),
+                  "--view", "0"],
+        "rays": ["viz", "rays", "--dataset", "nuscenes", "--root", root, "--store", store, "--view", "999"],
+        "render": ["viz", "render", "--dataset", "nuscenes", "--root", root, "--store", store, "--view", "0",
+                   "--run", str(vdata["base"] / "empty_run")],
+        "bev": ["viz", "bev", "--dataset", "nuscenes", "--root", root, "--store", store, "--scan", "7"],
+        "parallax": ["viz", "parallax", "--dataset", "nuscenes", "--root", root, "--store", str(tmp_path / "none")],
+    }[case]
+    expect = {"masks": "no masks group", "rays": "out of range", "render": "no checkpoint.pt",
+              "bev": "out of range", "parallax": "no segprep store"}[case]
+    r = segprep_cli(*args, *out, timeout=120)
+    assert r.returncode == 2, r.stdout + r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and expect in lines[0], r.stderr
+    assert "Traceback" not in r.stderr and not (tmp_path / "x.png").exists()
