@@ -7,7 +7,8 @@ import pytest
 
 import segprep
 
-COMMANDS = ["synth", "calib", "inspect", "masks", "rays", "parallax", "train", "eval", "predict"]
+COMMANDS = ["synth", "calib", "inspect", "export-sam", "masks", "rays", "parallax", "train", "eval", "predict", "demo",
+            "viz", "viz all"]
 
 
 def run(*args):
@@ -21,7 +22,7 @@ def test_version():
 
 @pytest.mark.parametrize("command", COMMANDS)
 def test_help(command):
-    r = run(command, "--help")
+    r = run(*command.split(), "--help")
     assert r.returncode == 0 and "Usage" in r.stdout
 
 

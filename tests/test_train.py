@@ -431,11 +431,31 @@ def rendered_agreement(dataset, root, store, scans, grid=None) -> tuple[int, int
 
 def test_rendering_stored_rays_through_ground_truth_voxels_gives_the_image_class(data):
     """Issue 5 section 6. nuScenes: >= 90 % of the rays that hit a labeled surface render the ground-truth
-    image class. SemanticKITTI on the same [240, 180, 20] grid reaches ~87 % only: its camera looks
-    along the ground at grazing angles, where a ray crosses several 0.21 m rho bins of the 0.316 m-high
-    ground layer before the point it was aimed at (road / parking / sidewalk borders), and poles are
-    thinner than a 2-degree phi bin; the majority class of the voxel holding the true surface point
-    is itself right for only ~83 % of those rays. On a 2x finer grid the same stored rays reach >= 90 %."""
+    image class. SemanticKITTI on the same [240, 180, 20] grid reaches ~86 % only; on a 2x finer grid the
+    same stored rays reach >= 90 %. Discretisation, not a bug: under views/T_lidar_cam every pixel-centre
+    ray sees in the world exactly the class of the GT image (100 % of the pixels, both datasets), and the
+    LiDAR points lie on the camera rays (median 2e-7 m).
+
+    Measured failure causes (% of the labeled-surface rays; stored --min-cover rays, this data recipe;
+    true hit = the synthetic world cast along the exact ray):
+                                                      KITTI std  KITTI 2x  nuScenes std  nuScenes 2x
+      agreement                                          86.2      91.2        92.1          94.9
+      rendered > 0.5 m BEHIND the hit (thin objects:      5.4       2.9         2.8           2.5
+        a lone occupied voxel, trilinearly interpolated, never gets opaque; KITTI poles: 37 of 48 rays
+        render the building behind, nuScenes calls both manmade)
+      rendered > 0.5 m IN FRONT, ground-layer voxel       2.8       0.0         0.5           0.0
+        (the ground's z bin [-1.79, -1.47) m tops out 0.26 m above the KITTI road, LiDAR 1.73 m high,
+        vs 0.05 m above the nuScenes road, LiDAR 1.84 m: grazing rays stop in it metres early)
+      rendered in front, other voxel                      1.7       2.5         2.2           0.8
+      GT pixel centre != class at the ray's sub-pixel     2.4       2.7         0.7           0.8
+        position (KITTI 0.25-scale pixels: 180 px focal, grazing ground)
+      at the hit: voxel majority wrong / blending     0.3 / 1.2 0.2 / 0.4   0.3 / 0.8     0.0 / 0.0
+      hit above the grid's top cell or beyond far         0.0       0.0         0.7           0.9
+    The voxel holding the true hit point has the right majority class for 98.5 % of the KITTI rays
+    (the first occupied voxel along the ray for 77 %). One ray per seen point's projection instead of the
+    min cover: KITTI 89.5 % (2x: 94.2 %), nuScenes 87.3 % (2x: 87.7 %; 7-9 % aim at points above the grid's
+    top cell, which their own rays never reach). A steeper or softer oracle density only trades the behind
+    cases for in-front ones (KITTI std 84 %, 74 %, 84 % for exp(20 occ - 10), exp(28 occ - 10), exp(10 occ - 5))."""
     from segprep.voxel_grid import VoxelGrid
 
     ok, total = rendered_agreement("nuscenes", data["n_root"], data["n_store"], scans=2)
