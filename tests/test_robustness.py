@@ -26,8 +26,6 @@ SemanticKITTI (1 sequence x 2 scans, image scale 0.25), their calib stores, a ma
 per shard), a rays reference (min-cover, 2 views per shard, no masks) and a one-step sup-only run.
 Cases that damage data work on copies.
 
-One case is xfail (see XFAIL): a corrupt chunk inside a masks / rays group.
-
 Set SEGPREP_ROBUSTNESS_REPORT=FILE to append one JSON line per case (command, fault, exit code, stderr
 line, store state) -- the source of the matrix table in the README.
 """
@@ -662,12 +660,17 @@ def _(ctx):
 def _(ctx):
     store = ctx.copy(ctx.data.masks_store)
     garbage(store / "masks" / "done" / "c" / "0")
-    return Expect(masks_args(store, ctx.data.n, "--resume"), 2, store / "masks", r"corrupt|cannot read", [store])
+    return Expect(masks_args(store, ctx.data.n, "--resume"), 2, store / "masks" / "done", r"corrupt", [store])
 
 
-XFAIL = {"masks | corrupt chunk in the store (--resume)":
-         "a corrupt chunk of a masks / rays group (zarr checksum mismatch) is exit 1 with zarr's message, naming no "
-         "file: reads of sharded groups are not wrapped (only `inspect` names the group); not fixed here"}
+@case("rays", "corrupt chunk in the store (--resume)")
+def _(ctx):
+    store = ctx.copy(ctx.data.rays_store)
+    garbage(store / "rays" / "done" / "c" / "0")
+    return Expect(rays_args(store, ctx.data.n, "--resume"), 2, store / "rays" / "done", r"corrupt", [store])
+
+
+XFAIL: dict[str, str] = {}
 
 
 @case("masks", "SAM model directory without model.json")

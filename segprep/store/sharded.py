@@ -468,23 +468,31 @@ class ShardedGroup:
 
     # ---- reading and writing --------------------------------------------------------------
 
+    def _get(self, name: str, rows: slice = slice(None)) -> np.ndarray:
+        """Rows of one column; a chunk that fails to decode (checksum, codec) is bad input naming the array."""
+        try:
+            return self._arrays[name][rows]
+        except (ValueError, RuntimeError, TypeError) as e:
+            raise InputError(self.path / name, f"cannot read it (corrupt chunk: {e}); recompute the group with "
+                                               "--overwrite") from None
+
     def done(self, as_stored: bool = False) -> np.ndarray:
         """(V,) bool: views complete in the store; unless `as_stored`, this process's own are all
         False when it recomputes them (overwrite of a shared group)."""
-        done = np.asarray(self._arrays["done"][...], dtype=bool)
+        done = np.asarray(self._get("done"), dtype=bool)
         if self.recompute and not as_stored:
             done[[i for j in self.owned_shards() for i in self.shard_rows(j)]] = False
         return done
 
     def shard_done(self, j: int) -> np.ndarray:
         r = self.shard_rows(j)
-        done = np.asarray(self._arrays["done"][r.start:r.stop], dtype=bool)
+        done = np.asarray(self._get("done", slice(r.start, r.stop)), dtype=bool)
         return np.zeros_like(done) if self.recompute else done
 
     def read(self, j: int) -> dict[str, np.ndarray]:
         """Every column of shard j, as stored."""
         r = self.shard_rows(j)
-        return {c.name: self._arrays[c.name][r.start:r.stop] for c in self.columns if c.name != "done"}
+        return {c.name: self._get(c.name, slice(r.start, r.stop)) for c in self.columns if c.name != "done"}
 
     def blank(self, j: int) -> dict[str, np.ndarray]:
         """Fill-value rows for every column of shard j, to fill in and `write`."""
