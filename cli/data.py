@@ -22,7 +22,7 @@ def synth(
     overwrite: bool = typer.Option(False, help="Replace an existing output directory."),
 ) -> None:
     """Write a synthetic dataset in the real nuScenes / SemanticKITTI / ScribbleKITTI layout."""
-    from segprep.store.sharded import write_error
+    from segprep.errors import write_error
     from segprep.synth import synthesize
 
     t0 = time.perf_counter()

@@ -1,10 +1,12 @@
 """Errors that mean "the input is wrong", as opposed to a bug.
 
-The CLI turns an `InputError` into one line on stderr, `error: <file>: <problem>`, and exit code 2.
+The CLI turns an `InputError` into one line on stderr, `error: <file>: <problem>`, and exit code 2,
+and an OSError (the environment failing: disk full, I/O error) into one line naming its file and exit 1.
 """
 
 from __future__ import annotations
 
+import errno
 from pathlib import Path
 
 
@@ -19,3 +21,31 @@ class InputError(Exception):
     @property
     def message(self) -> str:
         return self.problem if self.path is None else f"{self.path}: {self.problem}"
+
+
+NOT_WRITABLE = (errno.EACCES, errno.EPERM, errno.EROFS)  # a location this user cannot write: bad input
+
+
+def write_error(path: str | Path, e: OSError, what: str = "cannot write") -> Exception:
+    """The exception to raise for a failed write of `path`, as the CLI reports it (one line naming `path`).
+
+    A location this user cannot write (permission denied, read-only file system) is bad input, like any
+    other unusable argument: InputError (exit code 2). Anything else -- disk full, file size limit, I/O
+    error -- is the environment failing: an OSError that names `path` (exit code 1).
+    """
+    problem = f"{what} ({e.strerror or e})"
+    if e.errno in NOT_WRITABLE:
+        return InputError(path, problem)
+    return OSError(e.errno, problem, str(path))
+
+
+def os_error_in(e: BaseException) -> OSError | None:
+    """The OSError behind `e` (itself, or its cause / context: torch.save reports a failed write as a
+    RuntimeError raised while handling the file's OSError), or None."""
+    seen = set()
+    while e is not None and id(e) not in seen:
+        if isinstance(e, OSError):
+            return e
+        seen.add(id(e))
+        e = e.__cause__ or e.__context__
+    return None

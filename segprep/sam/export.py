@@ -374,7 +374,7 @@ def export_sam(out: str | Path, variant: str, model_type: str | None = None, che
         raise InputError(None, "give exactly one of --checkpoint FILE and --tiny")
     if out.exists() and not overwrite and (not out.is_dir() or any(out.iterdir())):
         raise InputError(out, "exists and is not empty (use --overwrite)")
-    from segprep.store.sharded import os_error_in, write_error
+    from segprep.errors import os_error_in, write_error
 
     try:
         out.parent.mkdir(parents=True, exist_ok=True)

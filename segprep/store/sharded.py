@@ -67,7 +67,7 @@ import zarr
 from zarr.codecs import ZstdCodec
 from zarr.storage import LocalStore
 
-from segprep.errors import InputError
+from segprep.errors import InputError, write_error
 
 WORK_DIR = ".segprep"  # under the store root: locks/ and tmp/ (staging and trash of whole groups)
 TMP_MARK = ".segprep-tmp-"  # infix of the temporary files of atomic writes
@@ -79,32 +79,6 @@ MODES = ("create", "resume", "overwrite")
 # Failed writes
 # --------------------------------------------------------------------------------------------
 
-NOT_WRITABLE = (errno.EACCES, errno.EPERM, errno.EROFS)
-
-
-def write_error(path: str | Path, e: OSError, what: str = "cannot write") -> Exception:
-    """The exception to raise for a failed write of `path`, as the CLI reports it (one line naming `path`).
-
-    A location this user cannot write (permission denied, read-only file system) is bad input, like any
-    other unusable argument: InputError (exit code 2). Anything else -- disk full, file size limit, I/O
-    error -- is the environment failing: an OSError that names `path` (exit code 1).
-    """
-    problem = f"{what} ({e.strerror or e})"
-    if e.errno in NOT_WRITABLE:
-        return InputError(path, problem)
-    return OSError(e.errno, problem, str(path))
-
-
-def os_error_in(e: BaseException) -> OSError | None:
-    """The OSError behind `e` (itself, or its cause / context: torch.save reports a failed write as a
-    RuntimeError raised while handling the file's OSError), or None."""
-    seen = set()
-    while e is not None and id(e) not in seen:
-        if isinstance(e, OSError):
-            return e
-        seen.add(id(e))
-        e = e.__cause__ or e.__context__
-    return None
 
 
 # --------------------------------------------------------------------------------------------

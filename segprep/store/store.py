@@ -16,9 +16,8 @@ import numpy as np
 import zarr
 
 from segprep import __version__
-from segprep.errors import InputError
+from segprep.errors import InputError, write_error
 from segprep.store.schema import SCHEMA_VERSION, describe_group, has_schema, schema_errors
-from segprep.store.sharded import write_error
 
 ROW_CHUNK = 4096  # rows per chunk of the per-view / per-scan tables
 

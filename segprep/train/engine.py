@@ -59,9 +59,8 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
-from segprep.errors import InputError
+from segprep.errors import InputError, os_error_in, write_error
 from segprep.labels import CLASSES, IGNORE, num_classes
-from segprep.store.sharded import os_error_in, write_error
 from segprep.train.config import CONFIG_NAME, TrainConfig
 from segprep.train.data import MixedBatchSampler, ScanDataset, build_index, make_loader
 from segprep.train.losses import combined_loss, semantic_loss

@@ -23,8 +23,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from segprep.errors import InputError
-from segprep.store.sharded import write_error
+from segprep.errors import InputError, write_error
 from segprep.labels import CLASSES, IGNORE
 
 __all__ = ["confusion_matrix", "evaluate", "format_table", "iou_from_confusion", "predict_points"]

@@ -20,8 +20,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from segprep.errors import InputError
-from segprep.store.sharded import os_error_in, write_error
+from segprep.errors import InputError, os_error_in, write_error
 from segprep.model.cylinder3d import Cylinder3D
 from segprep.nerf import NeRFField, VoxelHash, predict_points, render_rays
 from segprep.voxel_grid import VoxelGrid

@@ -18,8 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from segprep.errors import InputError
-from segprep.store.sharded import write_error
+from segprep.errors import InputError, write_error
 from segprep.labels import train_to_raw
 
 __all__ = ["prediction_path", "predict_run", "write_prediction"]
