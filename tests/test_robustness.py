@@ -803,6 +803,14 @@ def _(ctx):
                   r"has \d+ labels but .* has \d+ points", [ctx.tmp / "out"])
 
 
+@case("train", "corrupt rays chunk in the store")
+def _(ctx):
+    store = ctx.copy(ctx.data.rays_store)
+    garbage(store / "rays" / "direction" / "c" / "0" / "0" / "0")
+    args = (*train_args(store, ctx.data.n, ctx.tmp / "out" / "run"), "--mode", "no-sam", "--labeled-fraction", 0.5)
+    return Expect(args, 2, store / "rays", "corrupt chunk", [store])
+
+
 @case("train", "output holds a run")
 def _(ctx):
     run = ctx.copy(ctx.data.run)

@@ -143,9 +143,14 @@ def check_masks(store: Path, top) -> tuple[object | None, int]:
 
 def load_view_rays(rays, i: int) -> RayBundle:
     """View i of a rays group as a RayBundle (rows beyond its count dropped)."""
-    if not bool(rays["done"][i]):
-        raise InputError(None, f"rays of view {i} have not been computed")
-    n = int(rays["count"][i])
-    return RayBundle(uv=rays["uv"][i, :n], origin=rays["origin"][i], directions=rays["direction"][i, :n],
-                     segment=rays["segment"][i, :n], visible=int(rays["visible_voxels"][i]),
-                     covered=int(rays["covered_voxels"][i]))
+    try:
+        if not bool(rays["done"][i]):
+            raise InputError(None, f"rays of view {i} have not been computed")
+        n = int(rays["count"][i])
+        return RayBundle(uv=rays["uv"][i, :n], origin=rays["origin"][i], directions=rays["direction"][i, :n],
+                         segment=rays["segment"][i, :n], visible=int(rays["visible_voxels"][i]),
+                         covered=int(rays["covered_voxels"][i]))
+    except (ValueError, RuntimeError) as e:  # a chunk that fails its checksum or codec
+        where = Path(getattr(rays.store, "root", "")) / rays.path
+        raise InputError(where, f"cannot read the rays of view {i} (corrupt chunk: {e}); recompute them with "
+                                "`segprep rays --overwrite`") from None

@@ -342,13 +342,23 @@ class ScanDataset(torch.utils.data.Dataset):
         pp, pv, ps = [], [], []
         for view in self.index.views_of[item.row]:
             pt, seg = project_points(xyz, self.index.K[view], self.index.T[view], tuple(self.index.hw[view]),
-                                     lambda h, w, view=view: np.asarray(segments[view, :h, :w]))
+                                     lambda h, w, view=view: _read_segments(segments, view, h, w))
             pp.append(pt)
             pv.append(np.full(len(pt), view, dtype=np.int64))
             ps.append(seg)
         item.proj_point = np.concatenate(pp) if pp else np.zeros(0, np.int64)
         item.proj_view = np.concatenate(pv) if pv else np.zeros(0, np.int64)
         item.proj_segment = np.concatenate(ps) if ps else np.zeros(0, np.int64)
+
+
+def _read_segments(segments, view: int, h: int, w: int) -> np.ndarray:
+    """(h, w) segment map of a view from masks/segments; a chunk failing its checksum is bad input naming it."""
+    try:
+        return np.asarray(segments[view, :h, :w])
+    except (ValueError, RuntimeError) as e:
+        where = Path(getattr(segments.store, "root", "")) / segments.path
+        raise InputError(where, f"cannot read the masks of view {view} (corrupt chunk: {e}); recompute them with "
+                                "`segprep masks --overwrite`") from None
 
 
 def project_points(xyz: np.ndarray, K: np.ndarray, T_lidar_cam: np.ndarray, hw: tuple[int, int], read_segments):
