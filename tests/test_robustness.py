@@ -574,13 +574,15 @@ def _(ctx):
 
 # ---- masks -------------------------------------------------------------------------------------------
 
-def resume_masks(ctx: Ctx, store: Path, root: Path, before: Callable[[], None] | None = None):
-    """After the fault: (fix it), --resume, and the masks group is the uninterrupted run's bytes."""
+def resume_group(ctx: Ctx, group: str, store: Path, root: Path, before: Callable[[], None] | None = None):
+    """After the fault: (fix it), --resume, and the masks / rays group is the uninterrupted run's bytes."""
+    args = {"masks": masks_args, "rays": rays_args}[group]
+
     def check():
         if before is not None:
             before()
-        ok(segprep(*masks_args(store, root, "--resume")))
-        assert digest(store, "masks") == ctx.data.refs["masks"]
+        ok(segprep(*args(store, root, "--resume")))
+        assert digest(store, group) == ctx.data.refs[group]
         assert not leftovers(store)
     return check
 
@@ -593,7 +595,7 @@ def image_fault(ctx, how: Callable[[Path], Path], problem: str) -> Expect:
     good = image.read_bytes()
     how(image)
     return Expect(masks_args(store, root), 2, image, problem, [store], state="resumable",
-                  after=resume_masks(ctx, store, root, lambda: image.write_bytes(good)))
+                  after=resume_group(ctx, "masks", store, root, lambda: image.write_bytes(good)))
 
 
 @case("masks", "missing image")
@@ -653,7 +655,7 @@ def _(ctx):
 def _(ctx):
     store = ctx.copy(ctx.data.n_store)
     return Expect(masks_args(store, ctx.data.n), 1, store / "masks", r"File too large|No space", [store],
-                  state="resumable", fsize=8_000, after=resume_masks(ctx, store, ctx.data.n))
+                  state="resumable", fsize=8_000, after=resume_group(ctx, "masks", store, ctx.data.n))
 
 
 @case("masks", "corrupt chunk in the store (--resume)")
@@ -692,16 +694,6 @@ def _(ctx):
 
 # ---- rays --------------------------------------------------------------------------------------------
 
-def resume_rays(ctx: Ctx, store: Path, root: Path, before: Callable[[], None] | None = None):
-    def check():
-        if before is not None:
-            before()
-        ok(segprep(*rays_args(store, root, "--resume")))
-        assert digest(store, "rays") == ctx.data.refs["rays"]
-        assert not leftovers(store)
-    return check
-
-
 def rays_scan_fault(ctx, how: Callable[[Path], Path], problem: str) -> Expect:
     """Scan 1 (views 6-11) is damaged after calib: shards 0-2 (scan 0) are written, shard 3 is refused."""
     root = ctx.copy(ctx.data.n, "root")
@@ -710,7 +702,7 @@ def rays_scan_fault(ctx, how: Callable[[Path], Path], problem: str) -> Expect:
     good = scan.read_bytes()
     how(scan)
     return Expect(rays_args(store, root), 2, scan, problem, [store], state="resumable",
-                  after=resume_rays(ctx, store, root, lambda: scan.write_bytes(good)))
+                  after=resume_group(ctx, "rays", store, root, lambda: scan.write_bytes(good)))
 
 
 @case("rays", "truncated scan")
@@ -753,7 +745,7 @@ def _(ctx):
 def _(ctx):
     store = ctx.copy(ctx.data.n_store)
     return Expect(rays_args(store, ctx.data.n), 1, store / "rays", r"File too large|No space", [store],
-                  state="resumable", fsize=4_000, after=resume_rays(ctx, store, ctx.data.n))
+                  state="resumable", fsize=4_000, after=resume_group(ctx, "rays", store, ctx.data.n))
 
 
 # ---- parallax ----------------------------------------------------------------------------------------
