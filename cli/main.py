@@ -6,10 +6,10 @@ Exit codes: 0 success, 1 failure (also an environment failure such as a full dis
 
 from __future__ import annotations
 
-import logging
 import os
 import sys
 import traceback
+import warnings
 
 import typer
 
@@ -32,6 +32,9 @@ def main() -> None:
     Typer itself handles usage errors (exit 2), --help and Ctrl-C; everything the library raises
     is turned into one line here.
     """
+    # zarr reads through asyncio: a failed read leaves sibling coroutines that are collected unawaited,
+    # and Python would print a RuntimeWarning after the error line (segprep itself has no coroutines)
+    warnings.filterwarnings("ignore", message="coroutine .* was never awaited", category=RuntimeWarning)
     try:
         app()
     except InputError as e:
@@ -51,7 +54,10 @@ def main() -> None:
 
 
 def _exit(code: int) -> None:
-    """Exit after an error line, keeping it the only line: a zarr read that failed leaves sibling asyncio
-    tasks pending, and asyncio would log "Task was destroyed but it is pending!" for each at shutdown."""
-    logging.getLogger("asyncio").disabled = True
-    sys.exit(code)
+    """Exit after an error line, keeping it the only line. A zarr read that failed leaves coroutines pending
+    on zarr's event loop; interpreter shutdown would print an "Exception ignored in" traceback or a "Task was
+    destroyed" line for each. Everything segprep writes is closed by the time the error gets here (atomic
+    writes, finally blocks, locks released with their files), so the shutdown is skipped."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)

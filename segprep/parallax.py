@@ -22,6 +22,7 @@ import numpy as np
 from segprep.rays.bundle import DEFAULT_FAR, DEFAULT_NEAR
 from segprep.rays.cover import Camera, project_points
 from segprep.store import open_store
+from segprep.store.calib import read_view_calibration
 
 
 def view_parallax(points: np.ndarray, K: np.ndarray, T_lidar_cam: np.ndarray, T_lidar_cam_lidar_time: np.ndarray,
@@ -45,9 +46,8 @@ def parallax_report(store: str | Path, root: str | Path, *, dataset: str | None 
     top = open_store(store, mode="r", dataset=dataset)
     views = top["views"]
     scans = StoreScans(top, Path(root), top.attrs["segprep"]["dataset"])
-    K = np.asarray(views["K"][...], dtype=np.float64)
-    T = np.asarray(views["T_lidar_cam"][...], dtype=np.float64)
-    TL = np.asarray(views["T_lidar_cam_lidar_time"][...], dtype=np.float64)
+    calib = read_view_calibration(top, store)
+    K, T, TL = calib["K"], calib["T_lidar_cam"], calib["T_lidar_cam_lidar_time"]
     hw = np.asarray(views["hw"][...], dtype=np.int64)
     scan_index = np.asarray(views["scan_index"][...], dtype=np.int64)
     n = len(hw)

@@ -391,6 +391,22 @@ def other_dataset(ctx: Ctx) -> Path:
     return ctx.copy(ctx.data.k_store, "kitti.zarr")
 
 
+def edited_after_calib(ctx: Ctx, column: str, view: int = 3) -> Path:
+    """A copy of the calib store whose views/<column> row `view` no longer is a camera: zero focal length
+    (K) or a transform scaled by 2 (T_*): what calib refuses, written into the store behind its back."""
+    import zarr
+
+    store = ctx.copy(ctx.data.n_store, "edited.zarr")
+    a = zarr.open_group(str(store), mode="r+")["views"][column]
+    row = a[view]
+    if column == "K":
+        row[0, 0] = 0.0
+    else:
+        row[:3, :3] *= 2.0
+    a[view] = row
+    return store
+
+
 # ---- synth -------------------------------------------------------------------------------------------
 
 SYNTH = ("synth", "--format", "nuscenes", "--scans", 1, "--image-scale", 0.1)
@@ -735,6 +751,13 @@ def _(ctx):
     return Expect(rays_args(store, ctx.data.n), 2, store, "schema version 999 is not supported", [store])
 
 
+@case("rays", "store edited after calib (zero focal length)")
+def _(ctx):
+    store = edited_after_calib(ctx, "K")
+    return Expect(rays_args(store, ctx.data.n), 2, store / "views", r"view 3 \(CAM_\w+ of scan .*\): K has a "
+                  "non-finite or non-positive focal length", [store])
+
+
 @case("rays", "read-only store")
 def _(ctx):
     store = ctx.copy(ctx.data.n_store)
@@ -774,6 +797,13 @@ def _(ctx):
     return Expect(parallax_args(store, ctx.data.n), 2, store, "schema version 999 is not supported", [store])
 
 
+@case("parallax", "store edited after calib (scaled rotation)")
+def _(ctx):
+    store = edited_after_calib(ctx, "T_lidar_cam_lidar_time")
+    return Expect(parallax_args(store, ctx.data.n), 2, store / "views",
+                  r"view 3 .*: T_lidar_cam_lidar_time is not a rigid transform", [store])
+
+
 # ---- train / eval / predict ----------------------------------------------------------------------------
 
 def train_args(store, root, out):
@@ -785,6 +815,13 @@ def _(ctx):
     store = other_dataset(ctx)
     return Expect(train_args(store, ctx.data.n, ctx.tmp / "out" / "run"), 2, store,
                   "store holds dataset 'semantickitti', not 'nuscenes'", [store, ctx.tmp / "out"])
+
+
+@case("train", "store edited after calib (scaled rotation)")
+def _(ctx):
+    store = edited_after_calib(ctx, "T_lidar_cam")
+    return Expect(train_args(store, ctx.data.n, ctx.tmp / "out" / "run"), 2, store / "views", r"view 3 .*: T_lidar_cam is not a rigid transform",
+                  [store, ctx.tmp / "out"])
 
 
 @case("train", "label count mismatch")

@@ -10,6 +10,7 @@ command (exit 2, one line, no traceback).
 
 from __future__ import annotations
 
+import shutil
 import subprocess
 import sys
 
@@ -241,3 +242,20 @@ def test_cli_bad_input_is_one_line_exit_2(vdata, tmp_path, case):
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: ") and expect in lines[0], r.stderr
     assert "Traceback" not in r.stderr and not (tmp_path / "x.png").exists()
+
+
+def test_a_view_edited_after_calib_is_refused(vdata, tmp_path):
+    """views/K with a zero focal length written into the store after calib: one line naming the view."""
+    import zarr
+
+    store = tmp_path / "edited.zarr"
+    shutil.copytree(vdata["store"], store)
+    K = zarr.open_group(str(store), mode="r+")["views"]["K"]
+    row = K[2]
+    row[0, 0] = 0.0
+    K[2] = row
+    r = segprep_cli("viz", "rays", "--dataset", "nuscenes", "--root", str(vdata["root"]), "--store", str(store),
+                    "--view", "2", "--out", str(tmp_path / "x.png"), timeout=120)
+    assert r.returncode == 2, r.stdout + r.stderr
+    assert r.stderr.startswith(f"error: {store / 'views'}: view 2 (") and len(r.stderr.splitlines()) == 1, r.stderr
+    assert "non-positive focal length" in r.stderr and not (tmp_path / "x.png").exists()

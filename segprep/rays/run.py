@@ -29,6 +29,7 @@ from segprep.rays.store import (
     ray_parameters,
 )
 from segprep.store import open_store
+from segprep.store.calib import read_view_calibration
 from segprep.store.sharded import ShardedGroup
 from segprep.voxel_grid import VoxelGrid
 
@@ -128,8 +129,8 @@ def run_rays(
     dataset = top.attrs["segprep"]["dataset"]
     grid = grid or VoxelGrid.preset(dataset)
     views = top["views"]
-    K = np.asarray(views["K"][...], dtype=np.float64)
-    T = np.asarray(views["T_lidar_cam"][...], dtype=np.float64)
+    calib = read_view_calibration(top, store, names=("K", "T_lidar_cam"))
+    K, T = calib["K"], calib["T_lidar_cam"]
     hw = np.asarray(views["hw"][...], dtype=np.int64)
     scan_index = np.asarray(views["scan_index"][...], dtype=np.int64)
     scans = StoreScans(top, root, dataset)

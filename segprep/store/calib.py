@@ -24,6 +24,34 @@ def check_view_calibration(view, root: Path) -> None:
             raise InputError(where, f"camera-to-LiDAR transform of {view.camera} is not a rigid transform")
 
 
+def read_view_calibration(top, store: str | Path, rows=slice(None),
+                          names=("K", "T_lidar_cam", "T_lidar_cam_lidar_time")) -> dict[str, np.ndarray]:
+    """views/{names} of `rows` as float64 ((V, 3, 3) K, (V, 4, 4) transforms), refused with an InputError
+    naming a bad view when one is not a pinhole camera on a rigid rig. calib checks the same when
+    it writes; reading checks again because a store can be edited afterwards."""
+    views = top["views"]
+    out = {n: np.asarray(views[n][rows], dtype=np.float64) for n in names}
+    index = np.arange(views["hw"].shape[0])[rows]
+    checks = []  # ((V,) bool bad, what is wrong)
+    if "K" in out:
+        K = out["K"].reshape(-1, 3, 3)
+        checks.append((~(np.isfinite(K).all((1, 2)) & (K[:, 0, 0] > 0) & (K[:, 1, 1] > 0)),
+                       "K has a non-finite or non-positive focal length"))
+    for n in names:
+        if n.startswith("T_"):
+            T = out[n].reshape(-1, 4, 4)
+            R = np.nan_to_num(T[:, :3, :3])
+            rigid = (np.isfinite(T).all((1, 2)) & (np.linalg.det(R) > 0) & (T[:, 3] == [0, 0, 0, 1]).all(1)
+                     & (np.abs(R @ R.transpose(0, 2, 1) - np.eye(3)).max((1, 2)) <= 1e-5))
+            checks.append((~rigid, f"{n} is not a rigid transform"))
+    for bad, what in checks:
+        if bad.any():
+            i = int(index[np.argmax(bad)])
+            raise InputError(Path(store) / "views", f"view {i} ({views['camera'][i]} of scan {views['scan'][i]}): "
+                                                    f"{what}; was the store edited after calib? (rerun `segprep calib`)")
+    return out
+
+
 def views_table(scans: list[ScanInfo]) -> dict[str, np.ndarray]:
     """Columns of group `views`: one row per (scan, camera), in scan then camera order."""
     rows = [(i, s, v) for i, s in enumerate(scans) for v in s.views]

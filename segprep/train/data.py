@@ -96,10 +96,12 @@ def build_index(cfg: TrainConfig) -> DataIndex:
     Bad input is an InputError: a store of another dataset, a missing rays group (nerf, no-sam) or
     masks group (nerf, perspective), rays or masks not computed for the unlabeled scans, rays whose
     segment ids are not those of the masks (nerf), an empty labeled subset, no unlabeled scans for a
-    semi-supervised mode, rays computed on another grid or with other samples than asked."""
+    semi-supervised mode, rays computed on another grid or with other samples than asked, a view whose
+    calibration is not a pinhole camera on a rigid rig."""
     from segprep.datasets import open_dataset
     from segprep.datasets.subsets import labeled_ids
     from segprep.store import open_store
+    from segprep.store.calib import read_view_calibration
     from segprep.voxel_grid import VoxelGrid
 
     store_path = Path(cfg.store)
@@ -146,9 +148,9 @@ def build_index(cfg: TrainConfig) -> DataIndex:
     scan_index = np.asarray(views["scan_index"][...], dtype=np.int64)
     views_of = {r: [int(v) for v in np.flatnonzero(scan_index == r)] for r in train_rows}
     hw = np.asarray(views["hw"][...], dtype=np.int64)
-    K = np.asarray(views["K"][...], dtype=np.float64)
     tname = "T_lidar_cam" if cfg.perspective_transform == "capture_time" else "T_lidar_cam_lidar_time"
-    T = np.asarray(views[tname][...], dtype=np.float64)
+    calib = read_view_calibration(top, store_path, names=("K", tname))
+    K, T = calib["K"], calib[tname]
     grid = VoxelGrid.preset(cfg.dataset)
     index = DataIndex(cfg.dataset, str(cfg.root), str(cfg.store), reader.version, split, ids,
                       {r: by_id[ids[r]] for r in train_rows}, labeled, unlabeled, views_of, hw, K, T, grid=grid)

@@ -107,7 +107,7 @@ def bev_figure(out: str | Path, runs: list, *, store: str | Path, root: str | Pa
     if scan is not None:
         k = resolve_scan(top, store, scan)
     elif view is not None:
-        k = view_info(top, resolve_view(top, store, view)).scan_index
+        k = view_info(top, store, resolve_view(top, store, view)).scan_index
     else:
         k = default_bev_scan(top, store)
     s = load_scan(top, root, k, ds, version)

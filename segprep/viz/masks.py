@@ -47,7 +47,7 @@ def masks_figure(out: str | Path, *, store: str | Path, root: str | Path, datase
     """PNG of view's masks over its image, at the image's own size, with a caption (view, camera, segment count)."""
     top = open_viz_store(store, dataset)
     i = resolve_view(top, store, view, camera, scan)
-    v = view_info(top, i)
+    v = view_info(top, store, i)
     seg = view_segments(top, store, i, v.hw)
     img = read_image(Path(root) / v.image, v.hw)
     fig = masks_overlay(img, seg, alpha)

@@ -42,7 +42,7 @@ def rays_figure(out: str | Path, *, store: str | Path, root: str | Path, dataset
     """PNG at the image's size: the view's stored rays as dots, caption with ray count and voxel coverage."""
     top = open_viz_store(store, dataset)
     i = resolve_view(top, store, view, camera, scan)
-    v = view_info(top, i)
+    v = view_info(top, store, i)
     b, params = view_rays(top, store, i)
     img = read_image(Path(root) / v.image, v.hw)
     fig = rays_overlay(img, b.uv)

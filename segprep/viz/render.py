@@ -118,7 +118,7 @@ def render_view(run_dir: str | Path, *, store: str | Path, root: str | Path, dat
         raise InputError(None, f"--stride must be at least 1, got {stride}")
     top = open_viz_store(store, dataset)
     i = resolve_view(top, store, view, camera, scan)
-    v = view_info(top, i)
+    v = view_info(top, store, i)
     ds = top.attrs["segprep"]["dataset"]
     dev = resolve_device(device)
     model, cfg = load_run_model(run_dir, dev)

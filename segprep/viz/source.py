@@ -80,11 +80,14 @@ class ViewInfo:
     scan_id: str
 
 
-def view_info(top, i: int) -> ViewInfo:
+def view_info(top, store: str | Path, i: int) -> ViewInfo:
+    from segprep.store.calib import read_view_calibration
+
     v = top["views"]
     hw = tuple(int(x) for x in v["hw"][i])
-    return ViewInfo(i, str(v["camera"][i]), str(v["image"][i]), hw, np.asarray(v["K"][i], dtype=np.float64),
-                    np.asarray(v["T_lidar_cam"][i], dtype=np.float64), int(v["scan_index"][i]), str(v["scan"][i]))
+    calib = read_view_calibration(top, store, slice(i, i + 1), names=("K", "T_lidar_cam"))
+    return ViewInfo(i, str(v["camera"][i]), str(v["image"][i]), hw, calib["K"][0], calib["T_lidar_cam"][0],
+                    int(v["scan_index"][i]), str(v["scan"][i]))
 
 
 def load_scan(top, root: str | Path, scan_row: int, dataset: str, version: str | None = None):
