@@ -384,8 +384,11 @@ def test_bad_data_files(tmp_path, ds):
     with pytest.raises(InputError, match="image is missing") as e:
         r.verify(info)
     assert e.value.path == str(image)
-    with pytest.raises(InputError, match="image is missing"):
-        r.load(info)
+    assert len(r.load(info).points) == len(pts)  # loading a scan is LiDAR only: eval / predict need no images
+    image.write_bytes(b"\xff\xd8\xff\xe0\x00\x10JFIF")
+    with pytest.raises(InputError, match="not a JPEG image") as e:
+        r.verify(info)
+    assert e.value.path == str(image)
     (root / info.label).unlink()
     with pytest.raises(InputError, match="label file is missing") as e:
         r.verify(info)

@@ -456,6 +456,12 @@ CALIB_INPUT = {
                                         r"has \d+ labels but .* has \d+ points"),
     "missing image (nuScenes)": ("nuscenes", lambda r: _unlink(first(r, "samples/CAM_BACK/*.jpg")),
                                  "image is missing"),
+    "truncated image (nuScenes)": ("nuscenes", lambda r: truncate(first(r, "samples/CAM_BACK/*.jpg"), 2000),
+                                   r"truncated JPEG \(no end-of-image marker\)"),
+    "corrupt image (nuScenes)": ("nuscenes", lambda r: garbage(first(r, "samples/CAM_BACK/*.jpg")),
+                                 "not a JPEG image"),
+    "image of another size (nuScenes)": ("nuscenes", lambda r: small_jpeg(first(r, "samples/CAM_BACK/*.jpg")),
+                                         "image is 40x30, sample_data says 400x225"),
     "zero focal length (nuScenes calibrated_sensor.json)": ("nuscenes", zero_focal_nuscenes, "focal length"),
     "non-orthonormal rotation (nuScenes calibrated_sensor.json)": ("nuscenes", non_unit_rotation_nuscenes,
                                                                    "not a unit quaternion"),
@@ -467,6 +473,8 @@ CALIB_INPUT = {
                                      r"labels? .*points|points .*labels?"),
     "missing image (KITTI)": ("semantickitti", lambda r: _unlink(first(r, "sequences/00/image_2/*.png")),
                               "image missing"),
+    "truncated image (KITTI)": ("semantickitti", lambda r: truncate(first(r, "sequences/00/image_2/*.png"), 2000),
+                                r"truncated PNG \(no IEND chunk\)"),
     "corrupt image (KITTI)": ("semantickitti", lambda r: garbage(first(r, "sequences/00/image_2/*.png")),
                               "not a PNG image"),
     "zero focal length (KITTI calib.txt P2)": ("semantickitti",
@@ -477,6 +485,14 @@ CALIB_INPUT = {
                                                                                       1, 0]),
                                                       "not orthonormal"),
 }
+
+
+def small_jpeg(path: Path) -> Path:
+    """Replace the image with a valid 40x30 JPEG."""
+    import cv2
+
+    cv2.imwrite(str(path), np.full((30, 40, 3), 128, np.uint8))
+    return path
 
 
 def _unlink(path: Path) -> Path:

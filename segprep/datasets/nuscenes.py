@@ -18,18 +18,21 @@ Every problem with the input raises `segprep.errors.InputError(path, problem)`: 
 root, no or several table folders, a missing / unparsable / malformed table (the file is named), a
 camera_intrinsic with a non-positive focal length, a non-unit rotation quaternion, a .pcd.bin whose
 size is not a multiple of 20 bytes, a lidarseg file whose length differs from the point count, a
-missing data file, and points with non-finite coordinates or intensity: such scans are refused (not
+missing data file, a camera image that is not a JPEG, is cut short or has another size than its
+sample_data (`verify`), and points with non-finite coordinates or intensity: such scans are refused (not
 repaired), the message says how many points are non-finite.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
 
+from segprep.datasets.image_files import jpeg_size
 from segprep.datasets.records import Scan, ScanInfo, View
 from segprep.errors import InputError
 from segprep.geometry import invert_T, pose_T
@@ -288,7 +291,8 @@ class NuScenesReader:
         return size // POINT_BYTES
 
     def verify(self, info: ScanInfo) -> int:
-        """Stat the scan's LiDAR, label and image files; return the point count."""
+        """Check the scan's LiDAR, label and image files without reading their data (image headers and end
+        markers only, segprep.datasets.image_files); return the point count."""
         n = self.num_points(info)
         if info.label is not None:
             path = self.root / info.label
@@ -302,11 +306,14 @@ class NuScenesReader:
             path = self.root / v.image
             if not path.is_file():
                 raise InputError(path, f"{v.camera} image is missing")
+            hw = jpeg_size(path)
+            if hw != v.hw:
+                raise InputError(path, f"image is {hw[1]}x{hw[0]}, sample_data says {v.hw[1]}x{v.hw[0]}")
         return n
 
     def load(self, info: ScanInfo) -> Scan:
-        """Read the scan's points and labels (after `verify`); refuses non-finite points."""
-        n = self.verify(info)
+        """Read the scan's points and labels (LiDAR only: its images are not needed); refuses non-finite points."""
+        n = self.verify(dataclasses.replace(info, views=()))
         path = self.root / info.lidar
         data = np.fromfile(path, dtype=np.float32)
         if data.size != n * 5:  # changed since verify

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import os
 import re
-import struct
 from pathlib import Path
 
 import numpy as np
@@ -30,6 +29,7 @@ import numpy as np
 from segprep.errors import InputError
 from segprep.geometry import invert_T, is_rotation, make_T
 from segprep.labels import raw_to_train
+from segprep.datasets.image_files import png_size
 from segprep.datasets.records import Scan, ScanInfo, View
 
 TRAIN_SEQUENCES = ("00", "01", "02", "03", "04", "05", "06", "07", "09", "10")
@@ -38,7 +38,6 @@ TEST_SEQUENCES = tuple(f"{i:02d}" for i in range(11, 22))
 SPLITS = ("train", "val", "test", "all")
 CAMERA = "image_2"
 _POINT_BYTES = 16
-_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
 def sequence_split(sequence: str) -> str:
@@ -47,23 +46,6 @@ def sequence_split(sequence: str) -> str:
     if sequence in VAL_SEQUENCES:
         return "val"
     return "test"
-
-
-def png_size(path: Path) -> tuple[int, int]:
-    """(H, W) from a PNG's IHDR chunk, without decoding the image."""
-    try:
-        with open(path, "rb") as f:
-            head = f.read(24)
-    except FileNotFoundError:
-        raise InputError(path, "image missing") from None
-    except OSError as e:
-        raise InputError(path, f"cannot read image ({e.strerror})") from None
-    if len(head) < 24 or head[:8] != _PNG_SIGNATURE or head[12:16] != b"IHDR":
-        raise InputError(path, "not a PNG image (no PNG signature / IHDR header)")
-    w, h = struct.unpack(">II", head[16:24])
-    if w == 0 or h == 0:
-        raise InputError(path, f"PNG header gives an empty image ({w}x{h})")
-    return int(h), int(w)
 
 
 def read_calib(path: Path) -> dict[str, np.ndarray]:
@@ -232,7 +214,8 @@ class SemanticKittiReader:
         return size // _POINT_BYTES
 
     def verify(self, info: ScanInfo) -> int:
-        """Stat the scan's LiDAR, label and image files; the point count."""
+        """Check the scan's LiDAR, label and image files without reading their data (image headers and end
+        markers only, segprep.datasets.image_files); the point count."""
         n = self.num_points(info)
         if info.label is not None:
             self._check_label_size(self._path(info.label), n)

@@ -18,6 +18,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from segprep.datasets.image_files import TAIL_BYTES, truncation
 from segprep.errors import InputError
 from segprep.masks.store import load_view_masks, open_masks, pack  # noqa: F401  (load_view_masks re-exported)
 from segprep.store import open_store
@@ -26,8 +27,6 @@ from segprep.store.sharded import DEFAULT_VIEWS_PER_SHARD
 # Test hook: seconds to sleep after each shard is written (lets tests interrupt a run between shards).
 SHARD_DELAY_ENV = "SEGPREP_MASKS_SHARD_DELAY"
 
-_JPEG_END = b"\xff\xd9"
-_PNG_END = b"IEND\xaeB`\x82"
 
 
 def read_image(path: Path, hw: tuple[int, int]) -> np.ndarray:
@@ -38,11 +37,9 @@ def read_image(path: Path, hw: tuple[int, int]) -> np.ndarray:
         raise InputError(path, "image not found") from None
     except OSError as e:
         raise InputError(path, f"cannot read the image ({e.strerror})") from None
-    # Decoders "succeed" on truncated files (libjpeg pads them with grey): check the end markers.
-    if data[:2] == b"\xff\xd8" and not data.rstrip(b"\x00\r\n\t ").endswith(_JPEG_END):
-        raise InputError(path, "truncated JPEG (no end-of-image marker)")
-    if data[:8] == b"\x89PNG\r\n\x1a\n" and not data.endswith(_PNG_END):
-        raise InputError(path, "truncated PNG (no IEND chunk)")
+    problem = truncation(data[:8], data[-TAIL_BYTES:])  # decoders "succeed" on truncated files
+    if problem:
+        raise InputError(path, problem)
     # Pixels as stored: EXIF orientation must not rotate an image away from its calibration.
     bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
     if bgr is None:

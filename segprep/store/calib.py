@@ -103,9 +103,12 @@ def write_calibration(
     scans = reader.scans
     if not scans:
         raise InputError(reader.root, f"no scans in split {reader.split!r}")
-    # Validate everything before creating anything, so bad input writes nothing. `check_points`
-    # reads every scan (catching non-finite points); otherwise only file sizes are checked.
-    count = (lambda s: len(reader.load(s).points)) if check_points else reader.verify
+    # Validate everything before creating anything, so bad input writes nothing: file sizes, image
+    # headers and end markers always; `check_points` also reads every scan (catching non-finite points).
+    def count(scan: ScanInfo) -> int:
+        n = reader.verify(scan)
+        return len(reader.load(scan).points) if check_points else n
+
     num_points = [count(s) for s in progress(scans)]
     for s in scans:
         for v in s.views:
