@@ -162,3 +162,53 @@ def test_eval_and_predict_refuse_bad_input(data, run, tmp_path):
     with pytest.raises(InputError, match="no labeled scans|does not belong"):
         evaluate(run, "nuscenes", data["n_root"], split="test")
     assert num_classes("nuscenes") == 16
+
+
+# ---- LiDAR only ------------------------------------------------------------------------------------
+
+def _without_images(src, dst, pattern: str):
+    """A copy of the dataset root `src` with every camera image (files matching `pattern`) left out."""
+    import shutil
+
+    shutil.copytree(src, dst, ignore=shutil.ignore_patterns(pattern))
+    assert not list(dst.rglob(pattern))
+    return dst
+
+
+def test_rays_train_eval_predict_need_no_camera_image(data, tmp_path):
+    """Everything camera-side after calib / masks comes from the store: on a dataset root without a single
+    image, rays gives the same bytes, and train (nerf), eval and predict run; KITTI eval and predict too."""
+    import shutil
+
+    from segprep.store import open_store
+
+    n_root = _without_images(data["n_root"], tmp_path / "nuscenes", "*.jpg")
+    store = tmp_path / "n.zarr"
+    shutil.copytree(data["n_store"], store)
+    r = segprep_cli("rays", "--dataset", "nuscenes", "--root", n_root, "--store", store, "--min-cover", "--overwrite")
+    assert r.returncode == 0, r.stderr
+    ours, ref = open_store(store)["rays"], open_store(data["n_store"])["rays"]
+    for name in ("uv", "direction", "segment"):
+        assert np.array_equal(ours[name][...], ref[name][...], equal_nan=name != "segment"), name
+    run = tmp_path / "run"
+    r = segprep_cli("train", "--dataset", "nuscenes", "--root", n_root, "--store", store, "--out", run, "--mode", "nerf",
+                    "--max-steps", 1, "--width", 4, "--max-points", 1500, "--threads", 1)
+    assert r.returncode == 0, r.stderr
+    for args in (("eval", "--split", "train"), ("predict", "--split", "train", "--out", tmp_path / "pred")):
+        r = segprep_cli(*args, "--run", run, "--dataset", "nuscenes", "--root", n_root, "--device", "cpu")
+        assert r.returncode == 0, (args, r.stderr)
+
+    from segprep.train.model import SegmentationModel, save_inference_model
+    from segprep.voxel_grid import VoxelGrid
+
+    k_root = _without_images(data["k_root"], tmp_path / "kitti", "*.png")
+    krun = tmp_path / "krun"
+    krun.mkdir()
+    torch.manual_seed(0)
+    save_inference_model(SegmentationModel(19, width=4, backend="torch", nerf=False), krun / "model.pt",
+                         {"dataset": "semantickitti", "num_classes": 19, "classes": CLASSES["semantickitti"],
+                          "grid": VoxelGrid.preset("semantickitti").to_json()})
+    for args in (("eval", "--split", "train"), ("predict", "--split", "train", "--out", tmp_path / "kpred")):
+        r = segprep_cli(*args, "--run", krun, "--dataset", "semantickitti", "--root", k_root, "--device", "cpu")
+        assert r.returncode == 0, (args, r.stderr)
+    assert len(list((tmp_path / "kpred").rglob("*.label"))) == 2

@@ -13,8 +13,9 @@ from segprep.errors import InputError
 DATASETS = ("nuscenes", "semantickitti", "scribblekitti")
 
 
-def open_dataset(name: str, root: str | Path, version: str | None = None, split: str = "all"):
-    """The reader of dataset `name` at `root`, restricted to `split`."""
+def open_dataset(name: str, root: str | Path, version: str | None = None, split: str = "all", cameras: bool = True):
+    """The reader of dataset `name` at `root`, restricted to `split`; `cameras=False` for LiDAR-only work
+    (train, eval, predict), which then needs no camera image on disk."""
     if name == "nuscenes":
         from segprep.datasets.nuscenes import NuScenesReader as Reader
     elif name == "semantickitti":
@@ -23,4 +24,4 @@ def open_dataset(name: str, root: str | Path, version: str | None = None, split:
         from segprep.datasets.semantickitti import ScribbleKittiReader as Reader
     else:
         raise InputError(None, f"unknown dataset {name!r} (expected one of {', '.join(DATASETS)})")
-    return Reader(Path(root), version=version, split=split)
+    return Reader(Path(root), version=version, split=split, cameras=cameras)

@@ -67,8 +67,9 @@ class NuScenesReader:
 
     name = "nuscenes"
 
-    def __init__(self, root, version: str | None = None, split: str = "all"):
+    def __init__(self, root, version: str | None = None, split: str = "all", cameras: bool = True):
         self.root = Path(root)
+        self.cameras = cameras  # False: LiDAR only (views from the tables are kept; images are never opened)
         if not self.root.is_dir():
             raise InputError(self.root, "nuScenes dataset root does not exist or is not a directory")
         if not any(self.root.iterdir()):
@@ -302,7 +303,7 @@ class NuScenesReader:
                 raise InputError(path, "lidarseg label file is missing") from None
             if size != n:
                 raise InputError(path, f"has {size} labels but {info.lidar} has {n} points")
-        for v in info.views:
+        for v in info.views if self.cameras else ():
             path = self.root / v.image
             if not path.is_file():
                 raise InputError(path, f"{v.camera} image is missing")

@@ -81,9 +81,10 @@ class SemanticKittiReader:
     name = "semantickitti"
     label_dir = "labels"
 
-    def __init__(self, root, version: str | None = None, split: str = "all"):
+    def __init__(self, root, version: str | None = None, split: str = "all", cameras: bool = True):
         self.root = Path(root)
         self.version = None  # KITTI has no versions; accepted for a uniform reader interface
+        self.cameras = cameras  # False: LiDAR only (no image_2 needed; every scan has views=())
         if split not in SPLITS:
             raise InputError(None, f"unknown split {split!r} for {self.name} (expected one of {', '.join(SPLITS)})")
         self.split = split
@@ -127,17 +128,17 @@ class SemanticKittiReader:
         if (d / "poses.txt").exists():
             self._read_lines(d / "poses.txt", len(names), 12)
 
-        img_dir = d / CAMERA
-        images = set(os.listdir(img_dir)) if img_dir.is_dir() else set()
-        for n in names:
-            if f"{n}.png" not in images:
-                raise InputError(img_dir / f"{n}.png", f"image missing (every scan needs its {CAMERA} image)")
-        hw = png_size(img_dir / f"{names[0]}.png")
-
-        P2, Tr = calib["P2"], calib["Tr"]
-        K = P2[:, :3].copy()
-        t2 = np.linalg.solve(K, P2[:, 3])
-        T_lidar_cam = invert_T(make_T(Tr[:, :3], Tr[:, 3])) @ make_T(np.eye(3), -t2)
+        if self.cameras:
+            img_dir = d / CAMERA
+            images = set(os.listdir(img_dir)) if img_dir.is_dir() else set()
+            for n in names:
+                if f"{n}.png" not in images:
+                    raise InputError(img_dir / f"{n}.png", f"image missing (every scan needs its {CAMERA} image)")
+            hw = png_size(img_dir / f"{names[0]}.png")
+            P2, Tr = calib["P2"], calib["Tr"]
+            K = P2[:, :3].copy()
+            t2 = np.linalg.solve(K, P2[:, 3])
+            T_lidar_cam = invert_T(make_T(Tr[:, :3], Tr[:, 3])) @ make_T(np.eye(3), -t2)
 
         split = sequence_split(seq)
         ldir = self._label_dir(seq)
@@ -145,11 +146,11 @@ class SemanticKittiReader:
         out = []
         for n, t in zip(names, times):
             t_us = int(round(float(t) * 1e6))
-            view = View(camera=CAMERA, image=f"{rel}/{CAMERA}/{n}.png", hw=hw, K=K, T_lidar_cam=T_lidar_cam,
-                        T_lidar_cam_lidar_time=T_lidar_cam, t_cam_us=t_us, t_lidar_us=t_us)
+            views = (View(camera=CAMERA, image=f"{rel}/{CAMERA}/{n}.png", hw=hw, K=K, T_lidar_cam=T_lidar_cam,
+                          T_lidar_cam_lidar_time=T_lidar_cam, t_cam_us=t_us, t_lidar_us=t_us),) if self.cameras else ()
             label = f"{rel}/{ldir}/{n}.label" if f"{n}.label" in labels else None
             out.append(ScanInfo(id=f"{seq}/{n}", lidar=f"{rel}/velodyne/{n}.bin", label=label, split=split,
-                                timestamp_us=t_us, views=(view,), token=""))
+                                timestamp_us=t_us, views=views, token=""))
         return out
 
     @staticmethod

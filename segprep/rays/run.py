@@ -52,11 +52,13 @@ def check_parameters(method: str, stride: int | None, near: float, far: float, s
 
 
 class StoreScans:
-    """Points of the store's scans, read through the dataset reader; the last scan is kept."""
+    """Points of the store's scans, read through the dataset reader; the last scan is kept. LiDAR only:
+    the cameras are the store's views, so no image has to be on disk."""
 
     def __init__(self, top, root: Path, dataset: str):
         meta = top.attrs["segprep"]
-        self.reader = open_dataset(dataset, root, version=meta.get("version"), split=meta.get("split", "all"))
+        self.reader = open_dataset(dataset, root, version=meta.get("version"), split=meta.get("split", "all"),
+                                   cameras=False)
         by_id = {s.id: s for s in self.reader.scans}
         scans = top["scans"]
         ids = scans["id"][...].tolist()

@@ -37,7 +37,6 @@ first, rays and projections concatenated with the batch index of their scan.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -109,7 +108,7 @@ def build_index(cfg: TrainConfig) -> DataIndex:
     meta = dict(top.attrs["segprep"])
     version = cfg.version if cfg.version is not None else meta.get("version")
     split = meta.get("split", "all")
-    reader = open_dataset(cfg.dataset, cfg.root, version=version, split=split)
+    reader = open_dataset(cfg.dataset, cfg.root, version=version, split=split, cameras=False)  # images: in the store
     scans = top["scans"]
     ids = [str(x) for x in scans["id"][...]]
     splits = [str(x) for x in scans["split"][...]]
@@ -122,8 +121,8 @@ def build_index(cfg: TrainConfig) -> DataIndex:
                                    f"(first: {missing[0]}): the store was made from another dataset")
     train_rows = [r for r, s in enumerate(splits) if s == "train"]
     stored_points = np.asarray(scans["num_points"][...], dtype=np.int64)
-    for r in train_rows:  # file sizes only (cheap; no image is read at train time): refuse bad scans before training
-        n = reader.verify(dataclasses.replace(by_id[ids[r]], views=()))
+    for r in train_rows:  # file sizes only (cheap; the reader has no views): refuse bad scans before training
+        n = reader.verify(by_id[ids[r]])
         if n != stored_points[r]:
             raise InputError(Path(cfg.root) / by_id[ids[r]].lidar, f"scan has {n} points, the store's scans table "
                                                                    f"says {stored_points[r]} (files changed since calib?)")
@@ -272,7 +271,8 @@ class ScanDataset(torch.utils.data.Dataset):
         if self._reader is None:
             from segprep.datasets import open_dataset
 
-            self._reader = open_dataset(self.index.dataset, self.index.root, self.index.version, self.index.split)
+            self._reader = open_dataset(self.index.dataset, self.index.root, self.index.version, self.index.split,
+                                        cameras=False)
         return self._reader
 
     @property

@@ -116,7 +116,7 @@ def evaluate(run_dir, dataset: str, root, version: str | None = None, split: str
 
     run_dir = Path(run_dir)
     model, meta, dev = inference_setup(run_dir, dataset, device, backend)
-    reader = open_dataset(dataset, root, version=version, split=split)
+    reader = open_dataset(dataset, root, version=version, split=split, cameras=False)  # LiDAR-only inference
     scans = [s for s in reader.scans if s.label is not None]
     if not scans:
         raise InputError(root, f"split {split!r} has no labeled scans to evaluate on")

@@ -55,7 +55,7 @@ def predict_run(run_dir, dataset: str, root, out, version: str | None = None, sp
     from segprep.train.evaluate import inference_setup, predict_points, scan_loader
 
     model, meta, dev = inference_setup(run_dir, dataset, device, backend)
-    reader = open_dataset(dataset, root, version=version, split=split)
+    reader = open_dataset(dataset, root, version=version, split=split, cameras=False)  # LiDAR-only inference
     if not reader.scans:
         raise InputError(root, f"no scans in split {split!r}")
     for info in reader.scans:  # LiDAR file sizes (cheap): a truncated scan is refused before anything is written
