@@ -37,7 +37,7 @@ def test_jpeg_size_reads_the_frame_header(tmp_path, variant):
     elif variant == "icc+restart":
         data = _pil_bytes("JPEG", icc_profile=b"\0" * 3000, restart_marker_blocks=1)
     else:
-        data = cv2.imencode(".jpg", _image())[1].tobytes() + b"\0" * 10
+        data = cv2.imencode(".jpg", _image())[1].tobytes() + b"\0" * 1000  # padded to a block size
     path = tmp_path / "x.jpg"
     path.write_bytes(data)
     assert jpeg_size(path) == (37, 53)

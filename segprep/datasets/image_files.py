@@ -16,7 +16,7 @@ PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 PNG_END = b"IEND\xaeB`\x82"
 JPEG_START = b"\xff\xd8"
 JPEG_END = b"\xff\xd9"
-TAIL_BYTES = 64  # read from the end of a file for `truncation`
+TAIL_BYTES = 4096  # read from the end of a file for `truncation` (room for padding after the end marker)
 # JPEG frame headers (SOF0-3, 5-7, 9-11, 13-15) carry the image size; DHT (C4), JPG (C8), DAC (CC) do not
 _SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
 

@@ -18,7 +18,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from segprep.datasets.image_files import TAIL_BYTES, truncation
+from segprep.datasets.image_files import truncation
 from segprep.errors import InputError
 from segprep.masks.store import load_view_masks, open_masks, pack  # noqa: F401  (load_view_masks re-exported)
 from segprep.store import open_store
@@ -26,7 +26,6 @@ from segprep.store.sharded import DEFAULT_VIEWS_PER_SHARD
 
 # Test hook: seconds to sleep after each shard is written (lets tests interrupt a run between shards).
 SHARD_DELAY_ENV = "SEGPREP_MASKS_SHARD_DELAY"
-
 
 
 def read_image(path: Path, hw: tuple[int, int]) -> np.ndarray:
@@ -37,7 +36,7 @@ def read_image(path: Path, hw: tuple[int, int]) -> np.ndarray:
         raise InputError(path, "image not found") from None
     except OSError as e:
         raise InputError(path, f"cannot read the image ({e.strerror})") from None
-    problem = truncation(data[:8], data[-TAIL_BYTES:])  # decoders "succeed" on truncated files
+    problem = truncation(data[:8], data)  # decoders "succeed" on truncated files
     if problem:
         raise InputError(path, problem)
     # Pixels as stored: EXIF orientation must not rotate an image away from its calibration.
