@@ -63,7 +63,7 @@ def run_one(base: Path, mode: str, seed: int, a) -> dict:
     common = dict(dataset="nuscenes", root=str(base / "nuscenes"), store=str(base / "n.zarr"), mode=mode,
                   width=a.width, seed=seed, threads=a.threads, max_points=a.max_points,
                   rays_per_view=a.rays_per_view, lr=a.lr, batch_unlabeled=0 if mode == "sup-only" else 1,
-                  **{k: float(v) for k, v in a.set})
+                  **{k: int(v) if v.lstrip("-").isdigit() else float(v) for k, v in a.set})
     probe = TrainConfig(**common, epochs=1).validate()
     index = build_index(probe)
     per_epoch = MixedBatchSampler(index.labeled, index.unlabeled, probe.batch_labeled, probe.unlabeled_per_batch,

@@ -65,6 +65,11 @@ class TrainConfig:
     backend: str = "auto"  # sparse conv backend: auto | torch | spconv
     nerf_hidden: int = 64
     density_bias: float | None = None  # initial bias of the density output (None: PyTorch's init, as the paper)
+    # Not in the paper (an experiment on its density bootstrap, README "Experiment"): per labeled scan, render
+    # this many rays from the LiDAR through labeled points and supervise them with the points' classes
+    # (weight lidar_ray_weight, mu CE + nu Lovasz), which gives the density a signal from the start. 0 = off.
+    lidar_rays: int = 0
+    lidar_ray_weight: float = 1.0
     # --- losses and pseudo-labels ---------------------------------------------------------
     beta: float = 0.5  # L3D_vox
     lam: float = 0.1  # L2D_nerf (and the perspective mode's 3D pseudo-label term)
@@ -191,6 +196,10 @@ class TrainConfig:
             bad(f"perspective_transform must be 'capture_time' or 'lidar_time', got {self.perspective_transform!r}")
         if not 0 < self.scale_min <= self.scale_max:
             bad("need 0 < scale_min <= scale_max")
+        if self.lidar_rays < 0 or self.lidar_ray_weight < 0:
+            bad("lidar_rays and lidar_ray_weight must be >= 0")
+        if self.lidar_rays and not self.has_nerf_head:
+            bad(f"lidar_rays needs a NeRF head (modes nerf, no-sam), not mode {self.mode}")
         for name in ("max_points", "rays_per_view", "log_every", "checkpoint_every", "samples"):
             v = getattr(self, name)
             if v is not None and int(v) < 1:

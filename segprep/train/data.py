@@ -251,6 +251,8 @@ class Item:
     proj_point: np.ndarray | None = None  # (Q,) int64 row into points
     proj_view: np.ndarray | None = None
     proj_segment: np.ndarray | None = None
+    lidar_point: np.ndarray | None = None  # (L,) int64 rows into points: labeled points for LiDAR rays
+    lidar_origin: np.ndarray | None = None  # (3,) float64 the LiDAR's position in the augmented frame
 
 
 class ScanDataset(torch.utils.data.Dataset):
@@ -307,8 +309,14 @@ class ScanDataset(torch.utils.data.Dataset):
             self._rays(item, rng)
         if kind == UNLABELED and cfg.mode == "perspective":
             self._project(item)
+        if kind == LABELED and cfg.lidar_rays:
+            valid = np.flatnonzero(labels != IGNORE)
+            pick = rng.choice(len(valid), size=min(int(cfg.lidar_rays), len(valid)), replace=False)
+            item.lidar_point, item.lidar_origin = np.sort(valid[pick]), np.zeros(3)
         A, t = augmentation(rng, cfg)
         if cfg.augment:
+            if item.lidar_origin is not None:
+                item.lidar_origin = t.astype(np.float64)
             xyz = points[:, :3].astype(np.float64) @ A.T + t
             item.points = np.concatenate([xyz.astype(np.float32), points[:, 3:4]], axis=1)
             if item.ray_origin is not None:
@@ -401,11 +409,13 @@ class Batch:
     proj_point: torch.Tensor  # (Q,) int64 row into points
     proj_view: torch.Tensor
     proj_segment: torch.Tensor
+    lidar_point: torch.Tensor  # (L,) int64 row into points (config lidar_rays)
+    lidar_origin: torch.Tensor  # (L, 3) float64 origin of each of those rays
     scan_ids: list[str]
     keys: list[tuple]
 
     _TENSORS = ("points", "labels", "ray_origin", "ray_direction", "ray_batch", "ray_view", "ray_segment", "ray_uv",
-                "proj_point", "proj_view", "proj_segment")
+                "proj_point", "proj_view", "proj_segment", "lidar_point", "lidar_origin")
 
     def to(self, device, non_blocking: bool = False) -> Batch:
         kw = {n: getattr(self, n).to(device, non_blocking=non_blocking) for n in self._TENSORS}
@@ -424,7 +434,7 @@ class Batch:
 
 def collate(items: list[Item]) -> Batch:
     """Concatenate items (labeled first, as the sampler orders them) with batch indices."""
-    pts, lab, o, d, rb, rv, rs, ruv, qp, qv, qs = ([] for _ in range(11))
+    pts, lab, o, d, rb, rv, rs, ruv, qp, qv, qs, lp, lo = ([] for _ in range(13))
     offset = 0
     for b, it in enumerate(items):
         n = len(it.points)
@@ -442,6 +452,9 @@ def collate(items: list[Item]) -> Batch:
             qp.append(it.proj_point + offset)
             qv.append(it.proj_view)
             qs.append(it.proj_segment)
+        if it.lidar_point is not None:
+            lp.append(it.lidar_point + offset)
+            lo.append(np.broadcast_to(it.lidar_origin, (len(it.lidar_point), 3)))
         offset += n
 
     def cat(parts, shape, dtype):
@@ -453,7 +466,8 @@ def collate(items: list[Item]) -> Batch:
         ray_origin=cat(o, (0, 3), np.float64), ray_direction=cat(d, (0, 3), np.float64),
         ray_batch=cat(rb, (0,), np.int64), ray_view=cat(rv, (0,), np.int64), ray_segment=cat(rs, (0,), np.int64),
         ray_uv=cat(ruv, (0, 2), np.float32), proj_point=cat(qp, (0,), np.int64), proj_view=cat(qv, (0,), np.int64),
-        proj_segment=cat(qs, (0,), np.int64), scan_ids=[it.scan_id for it in items],
+        proj_segment=cat(qs, (0,), np.int64), lidar_point=cat(lp, (0,), np.int64),
+        lidar_origin=cat(lo, (0, 3), np.float64), scan_ids=[it.scan_id for it in items],
         keys=[(it.kind, it.row) for it in items])
 
 

@@ -22,6 +22,9 @@ tensor; the batch index tells them apart; labeled scans first). Then, per mode:
   vox3D head on the unlabeled scans against those 3D pseudo-labels (on voxels by majority vote, or
   on points, as vox_loss), logged as "persp3d".
 - sup-only: labeled scans only, L = beta L3D_vox.
+- lidar2d (not in the paper; config lidar_rays > 0, modes with a NeRF head): rays from each labeled scan's
+  LiDAR origin through lidar_rays of its labeled points, rendered with the camera rays and supervised
+  with the points' labels (weight lidar_ray_weight): a density signal from the start (README "Experiment").
 
 L = beta L3D_vox + gamma L3D_nerf + lambda L2D_nerf (each term mu CE + nu Lovasz; segprep.train.losses).
 
@@ -111,6 +114,19 @@ def voxel_majority(voxel_row: torch.Tensor, labels: torch.Tensor, num_voxels: in
     lab = counts.argmax(1)
     lab = torch.where(lab == C, ignore_index, lab)
     return torch.where(counts.sum(1) > 0, lab, ignore_index)
+
+
+def lidar_rays(batch, t_samples: torch.Tensor):
+    """The rays of config `lidar_rays`: from each labeled scan's LiDAR origin through its chosen labeled
+    points, kept where the point lies inside the sampled range (t_samples[0], t_samples[-1]).
+    Returns origins (L, 3) float64, unit directions (L, 3) float64, batch indices (L,), target labels (L,)."""
+    idx = batch.lidar_point
+    o = batch.lidar_origin
+    v = batch.points[idx, 1:4].double() - o
+    r = v.norm(dim=1)
+    keep = (r > float(t_samples[0])) & (r < float(t_samples[-1]))
+    idx, o, v, r = idx[keep], o[keep], v[keep], r[keep]
+    return o, v / r[:, None], batch.points[idx, 0].long(), batch.labels[idx]
 
 
 def _autocast_dtype(cfg: TrainConfig, device: torch.device) -> torch.dtype | None:
@@ -366,8 +382,14 @@ class Trainer:
             sel = labeled_pts & (batch.labels != IGNORE)
             nerf_idx = torch.nonzero(sel).squeeze(1)
             kw.update(nerf_points=batch.points[nerf_idx, 1:4], nerf_batch=pb[nerf_idx])
-            if batch.ray_origin.shape[0]:
-                kw.update(ray_origin=batch.ray_origin, ray_direction=batch.ray_direction, ray_batch=batch.ray_batch)
+            ray_origin, ray_direction, ray_batch = batch.ray_origin, batch.ray_direction, batch.ray_batch
+            R = ray_origin.shape[0]
+            if cfg.lidar_rays:  # appended after the camera rays, rendered in the same call
+                lidar = lidar_rays(batch, self.model.t_samples)
+                ray_origin, ray_direction = torch.cat([ray_origin, lidar[0]]), torch.cat([ray_direction, lidar[1]])
+                ray_batch = torch.cat([ray_batch, lidar[2]])
+            if ray_origin.shape[0]:
+                kw.update(ray_origin=ray_origin, ray_direction=ray_direction, ray_batch=ray_batch)
         ac = (torch.autocast(self.device.type, dtype=self.amp_dtype) if self.amp_dtype is not None else nullcontext())
         with ac:
             out = self.module(batch.points, batch.batch_size, **kw)
@@ -389,6 +411,15 @@ class Trainer:
         nerf3d = nerf2d = None
         if head:
             nerf3d = (out["nerf_point_logits"].float(), batch.labels[nerf_idx])
+            if cfg.lidar_rays and "ray_logits" in out:
+                t = semantic_loss(out["ray_logits"][R:].float(), lidar[3], cfg.mu, cfg.nu)
+                lidar_loss = cfg.lidar_ray_weight * t.loss
+                values["lidar2d"], values["lidar2d/ce"], values["lidar2d/lovasz"] = (
+                    t.loss.detach(), t.ce.detach(), t.lovasz.detach())
+                values["lidar_opacity"] = out["ray_accumulation"][R:].detach().float().mean()
+                out["ray_logits"], out["ray_accumulation"] = out["ray_logits"][:R], out["ray_accumulation"][:R]
+                if not R:
+                    del out["ray_logits"]
             if "ray_logits" in out:
                 ray_logits = out["ray_logits"].float()
                 with torch.no_grad():
@@ -407,6 +438,8 @@ class Trainer:
                 nerf2d = (ray_logits, targets)
         lo = combined_loss(self.loss_cfg, gamma, vox3d=vox3d, nerf3d=nerf3d, nerf2d=nerf2d)
         total = lo.total
+        if "lidar2d" in values:
+            total = total + lidar_loss
         for name, t in lo.terms.items():
             if name == "vox3d" or (head and name in ("nerf3d", "nerf2d")):
                 values[name] = t.detach()
@@ -439,6 +472,8 @@ class Trainer:
         if self.cfg.has_nerf_head:
             names += [f"{t}{p}" for t in ("nerf3d", "nerf2d") for p in ("", "/ce", "/lovasz")]
             names += ["rays", "rays_labeled", "ray_opacity"]
+        if self.cfg.lidar_rays:
+            names += ["lidar2d", "lidar2d/ce", "lidar2d/lovasz", "lidar_opacity"]
         if self.cfg.mode == "nerf":
             names += ["segments", "segments_kept"]
         if self.cfg.mode == "perspective":
