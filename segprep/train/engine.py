@@ -416,7 +416,8 @@ class Trainer:
                 lidar_loss = cfg.lidar_ray_weight * t.loss
                 values["lidar2d"], values["lidar2d/ce"], values["lidar2d/lovasz"] = (
                     t.loss.detach(), t.ce.detach(), t.lovasz.detach())
-                values["lidar_opacity"] = out["ray_accumulation"][R:].detach().float().mean()
+                acc = out["ray_accumulation"][R:].detach().float()
+                values["lidar_opacity"] = acc.mean() if acc.numel() else torch.zeros((), device=acc.device)
                 out["ray_logits"], out["ray_accumulation"] = out["ray_logits"][:R], out["ray_accumulation"][:R]
                 if not R:
                     del out["ray_logits"]
