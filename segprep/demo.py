@@ -247,7 +247,7 @@ def _step_rays(c: Context) -> dict:
 def _train(c: Context, mode: str, steps: int) -> dict:
     from segprep.train.config import TrainConfig, resolve_config
     from segprep.train.data import build_index
-    from segprep.train.engine import CHECKPOINT_NAME, train
+    from segprep.train.engine import CHECKPOINT_NAME, read_checkpoint, train
 
     s = c.s
     run = c.run_dir(mode)
@@ -269,9 +269,7 @@ def _train(c: Context, mode: str, steps: int) -> dict:
         shutil.rmtree(run)  # an earlier try that wrote no checkpoint (or other settings): start again
     ticks = iter(c.progress(f"train {mode}", "step")(range(steps)))
     if resume:
-        import torch
-
-        done = int(torch.load(run / CHECKPOINT_NAME, map_location="cpu", weights_only=False)["step"])
+        done = int(read_checkpoint(run / CHECKPOINT_NAME)["step"])
         for _ in range(min(done, steps)):
             next(ticks, None)
     r = train(cfg, run, resume=resume, progress=lambda m: next(ticks, None))

@@ -12,16 +12,10 @@ from segprep.synth import nuscenes as synth_nusc
 from segprep.synth.world import World
 from segprep.voxel_grid import VoxelGrid
 
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
 NUM_CLASSES = 16
 
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    """CI runs pytest with 2 workers on 2 cores: one thread each avoids oversubscribed OpenMP spinning."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 @pytest.fixture(scope="module")
@@ -111,7 +105,7 @@ def test_one_and_two_threads(scans):
     model = build()
     state = {k: v.clone() for k, v in model.state_dict().items()}
     res = {}
-    for n in (1, 2):
+    for n in (2, 1):  # ends on conftest.py's one thread
         torch.set_num_threads(n)
         model.load_state_dict(state)  # the training pass below moves BN's running statistics
         model.eval()

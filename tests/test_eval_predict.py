@@ -16,21 +16,13 @@ from segprep.errors import InputError
 from segprep.labels import CLASSES, IGNORE, TRAIN_TO_RAW, num_classes
 from test_train import segprep_cli, shared_data, tiny
 
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
 
 @pytest.fixture(scope="module")
 def data(tmp_path_factory):
     return shared_data(tmp_path_factory)
 
-
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """One torch thread here (runs set it through TrainConfig.threads, and deterministic algorithms);
-    both restored for other modules."""
-    n, det = torch.get_num_threads(), torch.are_deterministic_algorithms_enabled()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-    torch.use_deterministic_algorithms(det)
 
 
 @pytest.fixture(scope="module")

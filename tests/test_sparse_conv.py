@@ -19,17 +19,11 @@ from segprep.model.sparse import (
     subm_map,
 )
 
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
 KERNELS = [(1, 3, 3), (3, 1, 3), (3, 3, 1), (3, 1, 1), (1, 3, 1), (1, 1, 3), (3, 3, 3)]
 SHAPE = (9, 8, 6)
 
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    """CI runs pytest with 2 workers on 2 cores: one thread each (tests that need 2 set it themselves)."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 def random_sparse(channels=5, shape=SHAPE, batch=2, density=0.25, seed=0, dtype=torch.float32):
@@ -198,8 +192,11 @@ def test_identical_with_one_and_two_threads():
     layers = [SubMConv3d(16, 32, 3), SparseConv3d(32, 32, 3, 2, 1, indice_key="a"),
               SubMConv3d(32, 32, (1, 3, 3)), SparseInverseConv3d(32, 16, 3, indice_key="a")]
     one = _fwd_bwd(layers, x)
-    torch.set_num_threads(2)  # restored by the autouse fixture
-    two = _fwd_bwd(layers, x)
+    torch.set_num_threads(2)
+    try:
+        two = _fwd_bwd(layers, x)
+    finally:
+        torch.set_num_threads(1)
     for a, b in zip(one, two):
         assert torch.equal(a, b)
 
@@ -260,7 +257,7 @@ def test_make_backend():
 @pytest.fixture
 def spconv_one_thread():
     pytest.importorskip("spconv.pytorch")
-    return make_backend("spconv")  # one thread: the autouse fixture
+    return make_backend("spconv")  # one thread: conftest.py
 
 
 def _to_spconv(bk, mine):
@@ -312,5 +309,8 @@ def test_strided_and_inverse_match_spconv(spconv_one_thread, stride):
 
 def test_spconv_refuses_cpu_with_threads(spconv_one_thread):
     torch.set_num_threads(2)
-    with pytest.raises(RuntimeError):
-        spconv_one_thread.to_native(random_sparse())
+    try:
+        with pytest.raises(RuntimeError):
+            spconv_one_thread.to_native(random_sparse())
+    finally:
+        torch.set_num_threads(1)

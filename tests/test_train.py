@@ -25,6 +25,8 @@ import torch
 
 from segprep.errors import InputError
 
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
 DATA_VERSION = "1"  # bump when the data recipe changes
 
 
@@ -76,16 +78,6 @@ def shared_data(tmp_path_factory) -> dict:
 def data(tmp_path_factory):
     return shared_data(tmp_path_factory)
 
-
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """One torch thread here (runs set it through TrainConfig.threads, and deterministic algorithms);
-    both restored for other modules."""
-    n, det = torch.get_num_threads(), torch.are_deterministic_algorithms_enabled()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-    torch.use_deterministic_algorithms(det)
 
 
 def tiny(data, **kw):

@@ -16,21 +16,13 @@ import sys
 
 import numpy as np
 import pytest
-import torch
 from PIL import Image
 
 from segprep.errors import InputError
 from segprep.labels import IGNORE
 from test_train import _check, segprep_cli
 
-
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    n, det = torch.get_num_threads(), torch.are_deterministic_algorithms_enabled()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-    torch.use_deterministic_algorithms(det)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")

@@ -140,12 +140,8 @@ def run_masks(
     with open_masks(store, top, generator, mode=mode, shard=shard, views_per_shard=views_per_shard,
                     durable=durable) as group:
         kmax = int(group.group.attrs["kmax"])
-        done = group.done()
-        owned = group.owned_shards()
-        plan = {j: [i for i in group.shard_rows(j) if not done[i]] for j in owned}
-        plan = {j: rows for j, rows in plan.items() if rows}
+        plan, skipped = group.pending()
         order = [i for rows in plan.values() for i in rows]
-        skipped = sum(len(group.shard_rows(j)) for j in owned) - len(order)
         counts: list[int] = []
         timings = {"encoder": 0.0, "decoder": 0.0, "post": 0.0}
         waited = 0.0

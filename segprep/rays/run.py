@@ -148,12 +148,8 @@ def run_rays(
     compute = 0.0
     with open_rays(store, params, capacity, mode=mode, shard=shard, views_per_shard=views_per_shard,
                    durable=durable) as group:
-        done = group.done()
-        owned = group.owned_shards()
-        plan = {j: [i for i in group.shard_rows(j) if not done[i]] for j in owned}
-        plan = {j: rows for j, rows in plan.items() if rows}
+        plan, skipped = group.pending()
         order = [i for rows in plan.values() for i in rows]
-        skipped = sum(len(group.shard_rows(j)) for j in owned) - len(order)
         shards_written = 0
         ticks = iter(progress(order))
         for j, rows in plan.items():

@@ -458,6 +458,15 @@ class ShardedGroup:
             done[[i for j in self.owned_shards() for i in self.shard_rows(j)]] = False
         return done
 
+    def pending(self) -> tuple[dict[int, list[int]], int]:
+        """({owned shard: its views still to compute, in order}, shards with none left omitted; the number of
+        this process's views already done)."""
+        done = self.done()
+        owned = self.owned_shards()
+        plan = {j: [i for i in self.shard_rows(j) if not done[i]] for j in owned}
+        plan = {j: rows for j, rows in plan.items() if rows}
+        return plan, sum(len(self.shard_rows(j)) for j in owned) - sum(map(len, plan.values()))
+
     def shard_done(self, j: int) -> np.ndarray:
         r = self.shard_rows(j)
         done = np.asarray(self._get("done", slice(r.start, r.stop)), dtype=bool)

@@ -79,6 +79,18 @@ CHECKPOINT_FORMAT = "segprep-train-checkpoint-1"
 
 # ---- helpers ----------------------------------------------------------------------------------
 
+
+def read_checkpoint(path: Path) -> dict:
+    """The training state written by Trainer.save_checkpoint (all on the CPU); InputError naming `path` when
+    it cannot be read or is not a segprep training checkpoint."""
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as e:
+        raise InputError(path, f"cannot read the checkpoint ({type(e).__name__}: {e})") from None
+    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
+        raise InputError(path, "not a segprep training checkpoint")
+    return state
+
 def resolve_device(name: str, local_rank: int = 0) -> torch.device:
     if name == "auto":
         name = "cuda" if torch.cuda.is_available() else "cpu"
@@ -329,13 +341,7 @@ class Trainer:
                 "mode": self.cfg.mode, "step": self.step, "epoch": self.epoch, "seed": self.cfg.seed}
 
     def _load_checkpoint(self) -> None:
-        path = self.run_dir / CHECKPOINT_NAME
-        try:
-            state = torch.load(path, map_location="cpu", weights_only=False)
-        except Exception as e:
-            raise InputError(path, f"cannot read the checkpoint ({type(e).__name__}: {e})") from None
-        if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
-            raise InputError(path, "not a segprep training checkpoint")
+        state = read_checkpoint(self.run_dir / CHECKPOINT_NAME)
         self.sampler.check_state(state["sampler"])
         self.model.load_state_dict(state["model"])
         self.optimizer.load_state_dict(state["optimizer"])

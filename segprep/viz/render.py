@@ -31,18 +31,10 @@ def _checkpoint(run_dir: str | Path) -> dict:
     if not path.is_file():
         raise InputError(run_dir, "no checkpoint.pt in this run directory (train a run first: `segprep train "
                                   "--out RUN_DIR`)")
-    import torch
-
-    from segprep.train.engine import CHECKPOINT_FORMAT, CHECKPOINT_NAME
+    from segprep.train.engine import CHECKPOINT_NAME, read_checkpoint
 
     assert path.name == CHECKPOINT_NAME
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as e:
-        raise InputError(path, f"cannot read the checkpoint ({type(e).__name__}: {e})") from None
-    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
-        raise InputError(path, "not a segprep training checkpoint")
-    return state
+    return read_checkpoint(path)
 
 
 def run_mode(run_dir: str | Path) -> str | None:
