@@ -182,16 +182,16 @@ def test_rays_train_eval_predict_need_no_camera_image(data, tmp_path):
     ours, ref = open_store(store)["rays"], open_store(data["n_store"])["rays"]
     for name in ("uv", "direction", "segment"):
         assert np.array_equal(ours[name][...], ref[name][...], equal_nan=name != "segment"), name
-    run = tmp_path / "run"
-    r = segprep_cli("train", "--dataset", "nuscenes", "--root", n_root, "--store", store, "--out", run, "--mode", "nerf",
-                    "--max-steps", 1, "--width", 4, "--max-points", 1500, "--threads", 1)
-    assert r.returncode == 0, r.stderr
-    for args in (("eval", "--split", "train"), ("predict", "--split", "train", "--out", tmp_path / "pred")):
-        r = segprep_cli(*args, "--run", run, "--dataset", "nuscenes", "--root", n_root, "--device", "cpu")
-        assert r.returncode == 0, (args, r.stderr)
-
+    from segprep.train.engine import train
+    from segprep.train.evaluate import evaluate
     from segprep.train.model import SegmentationModel, save_inference_model
+    from segprep.train.predict import predict_run
     from segprep.voxel_grid import VoxelGrid
+
+    run = tmp_path / "run"  # in-process from here on: the CLI only parses options (test_train, tests above)
+    train(tiny(data, root=str(n_root), store=str(store), max_steps=1, max_points=1500), run)
+    assert evaluate(run, "nuscenes", n_root, split="train", device="cpu")["miou"] is not None
+    predict_run(run, "nuscenes", n_root, tmp_path / "pred", split="train", device="cpu")
 
     k_root = _without_images(data["k_root"], tmp_path / "kitti", "*.png")
     krun = tmp_path / "krun"
@@ -200,7 +200,6 @@ def test_rays_train_eval_predict_need_no_camera_image(data, tmp_path):
     save_inference_model(SegmentationModel(19, width=4, backend="torch", nerf=False), krun / "model.pt",
                          {"dataset": "semantickitti", "num_classes": 19, "classes": CLASSES["semantickitti"],
                           "grid": VoxelGrid.preset("semantickitti").to_json()})
-    for args in (("eval", "--split", "train"), ("predict", "--split", "train", "--out", tmp_path / "kpred")):
-        r = segprep_cli(*args, "--run", krun, "--dataset", "semantickitti", "--root", k_root, "--device", "cpu")
-        assert r.returncode == 0, (args, r.stderr)
+    assert evaluate(krun, "semantickitti", k_root, split="train", device="cpu")["miou"] is not None
+    predict_run(krun, "semantickitti", k_root, tmp_path / "kpred", split="train", device="cpu")
     assert len(list((tmp_path / "kpred").rglob("*.label"))) == 2
