@@ -57,7 +57,15 @@ def _exit(code: int) -> None:
     """Exit after an error line, keeping it the only line. A zarr read that failed leaves coroutines pending
     on zarr's event loop; interpreter shutdown would print an "Exception ignored in" traceback or a "Task was
     destroyed" line for each. Everything segprep writes is closed by the time the error gets here (atomic
-    writes, finally blocks, locks released with their files), so the shutdown is skipped."""
+    writes, finally blocks, locks released with their files), so the shutdown is skipped. Child processes
+    (DataLoader workers) would outlive a skipped shutdown by seconds, holding stderr open: stopped first."""
     sys.stdout.flush()
     sys.stderr.flush()
+    mp = sys.modules.get("multiprocessing")
+    if mp is not None:
+        children = mp.active_children()
+        for p in children:
+            p.terminate()
+        for p in children:
+            p.join(timeout=5)
     os._exit(code)

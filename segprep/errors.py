@@ -23,6 +23,18 @@ class InputError(Exception):
         return self.problem if self.path is None else f"{self.path}: {self.problem}"
 
 
+class CarriedInputError:
+    """An InputError as data, for a DataLoader worker to return instead of raising: torch re-raises a
+    worker's exception as its type called with the formatted traceback, which InputError cannot take (the
+    user would see a TypeError, exit 1, instead of the file and the problem)."""
+
+    def __init__(self, e: InputError):
+        self.path, self.problem = e.path, e.problem
+
+    def error(self) -> InputError:
+        return InputError(self.path, self.problem)
+
+
 NOT_WRITABLE = (errno.EACCES, errno.EPERM, errno.EROFS)  # a location this user cannot write: bad input
 
 

@@ -856,6 +856,17 @@ def _(ctx):
     return Expect(args, 2, store / "rays", "corrupt chunk", [store])
 
 
+@case("train", "corrupt rays chunk, read in a DataLoader worker")
+def _(ctx):
+    """torch re-raises a worker's exception as its type called with the traceback text: the file and the
+    problem must still arrive as the one line, and the workers must not keep the command alive."""
+    store = ctx.copy(ctx.data.rays_store)
+    garbage(store / "rays" / "direction" / "c" / "0" / "0" / "0")
+    args = (*train_args(store, ctx.data.n, ctx.tmp / "out" / "run"), "--mode", "no-sam", "--labeled-fraction", 0.5,
+            "--workers", 2)
+    return Expect(args, 2, store / "rays", "corrupt chunk", [store])
+
+
 @case("train", "output holds a run")
 def _(ctx):
     run = ctx.copy(ctx.data.run)
@@ -910,6 +921,14 @@ def _(ctx):
     labels = truncate(nus_lidarseg(root, nus_scan(root, 1)), 3)
     run = ctx.copy(ctx.data.run)
     return Expect(eval_args(run, root), 2, labels, r"has \d+ labels but .* has \d+ points", [run])
+
+
+@case("eval", "label count mismatch, read in a DataLoader worker")
+def _(ctx):
+    root = ctx.copy(ctx.data.n, "root")
+    labels = truncate(nus_lidarseg(root, nus_scan(root, 1)), 3)
+    run = ctx.copy(ctx.data.run)
+    return Expect((*eval_args(run, root), "--workers", 2), 2, labels, r"has \d+ labels but .* has \d+ points", [run])
 
 
 @case("eval", "read-only run directory")

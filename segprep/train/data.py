@@ -44,7 +44,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from segprep.errors import InputError
+from segprep.errors import CarriedInputError, InputError
 from segprep.labels import IGNORE
 from segprep.train.config import TrainConfig
 
@@ -121,7 +121,7 @@ def build_index(cfg: TrainConfig) -> DataIndex:
                                    f"(first: {missing[0]}): the store was made from another dataset")
     train_rows = [r for r, s in enumerate(splits) if s == "train"]
     stored_points = np.asarray(scans["num_points"][...], dtype=np.int64)
-    for r in train_rows:  # file sizes only (cheap; the reader has no views): refuse bad scans before training
+    for r in train_rows:  # file sizes only (cheap, no image opened): refuse bad scans before training
         n = reader.verify(by_id[ids[r]])
         if n != stored_points[r]:
             raise InputError(Path(cfg.root) / by_id[ids[r]].lidar, f"scan has {n} points, the store's scans table "
@@ -547,10 +547,34 @@ def _worker_init(_):
     torch.set_num_threads(1)
 
 
+class _CarryInputErrors(torch.utils.data.Dataset):
+    """A worker's view of `dataset`: an InputError comes back as a CarriedInputError item."""
+
+    def __init__(self, dataset: ScanDataset):
+        self.dataset = dataset
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __getitem__(self, key: ItemKey) -> Item | CarriedInputError:
+        try:
+            return self.dataset[key]
+        except InputError as e:
+            return CarriedInputError(e)
+
+
+def _collate_or_carry(items: list) -> Batch | CarriedInputError:
+    return next((x for x in items if isinstance(x, CarriedInputError)), None) or collate(items)
+
+
 def make_loader(dataset: ScanDataset, sampler: MixedBatchSampler, workers: int, pin_memory: bool = False,
                 prefetch_factor: int = 2):
-    kw = {}
-    if workers > 0:
-        kw = {"persistent_workers": True, "prefetch_factor": int(prefetch_factor), "worker_init_fn": _worker_init}
-    return torch.utils.data.DataLoader(dataset, batch_sampler=sampler, collate_fn=collate, num_workers=int(workers),
-                                       pin_memory=pin_memory, **kw)
+    """Batches of `sampler`'s keys; with workers, a batch whose item met bad input is a CarriedInputError
+    (raise its .error() in the main process)."""
+    if workers <= 0:
+        return torch.utils.data.DataLoader(dataset, batch_sampler=sampler, collate_fn=collate,
+                                           pin_memory=pin_memory)
+    return torch.utils.data.DataLoader(_CarryInputErrors(dataset), batch_sampler=sampler,
+                                       collate_fn=_collate_or_carry, num_workers=int(workers), pin_memory=pin_memory,
+                                       persistent_workers=True, prefetch_factor=int(prefetch_factor),
+                                       worker_init_fn=_worker_init)

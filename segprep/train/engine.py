@@ -62,7 +62,7 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
-from segprep.errors import InputError, os_error_in, write_error
+from segprep.errors import CarriedInputError, InputError, os_error_in, write_error
 from segprep.labels import CLASSES, IGNORE, num_classes
 from segprep.train.config import CONFIG_NAME, TrainConfig
 from segprep.train.data import MixedBatchSampler, ScanDataset, build_index, make_loader
@@ -550,6 +550,8 @@ class Trainer:
                     while self.step_in_epoch < self.steps_per_epoch and not self.done():
                         t0 = time.perf_counter()
                         batch = next(it)
+                        if isinstance(batch, CarriedInputError):
+                            raise batch.error()
                         t1 = time.perf_counter()
                         values = self.train_step(batch)
                         if self.device.type == "cuda":

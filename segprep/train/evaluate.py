@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from segprep.errors import InputError, write_error
+from segprep.errors import CarriedInputError, InputError, write_error
 from segprep.labels import CLASSES, IGNORE
 
 __all__ = ["confusion_matrix", "evaluate", "format_table", "iou_from_confusion", "predict_points"]
@@ -99,10 +99,15 @@ def scan_loader(reader, scans, workers: int = 0):
             return len(scans)
 
         def __getitem__(self, i):
-            return i, reader.load(scans[i])
+            try:
+                return i, reader.load(scans[i])
+            except InputError as e:  # raised again below, in this process (CarriedInputError)
+                return i, CarriedInputError(e)
 
     loader = torch.utils.data.DataLoader(_Scans(), batch_size=None, num_workers=workers)
     for i, scan in loader:
+        if isinstance(scan, CarriedInputError):
+            raise scan.error()
         yield scans[int(i)], scan
 
 
