@@ -97,6 +97,25 @@ def pixel_rays(K: np.ndarray, T_frame_cam: np.ndarray, uv: np.ndarray) -> tuple[
     return o, d
 
 
+RIGID_TOL = 1e-5  # |R R^T - I| allowed in dataset calibration: calib and every later read of a store use it
+
+
+def rotation_mask(R: np.ndarray, tol: float = 1e-6) -> np.ndarray:
+    """(..., 3, 3) -> (...,) bool: finite, orthonormal (|R R^T - I| <= tol elementwise) and right-handed."""
+    R = np.asarray(R, dtype=np.float64)
+    finite = np.isfinite(R).all((-2, -1))
+    R = np.where(finite[..., None, None], R, 0.0)
+    return finite & (np.abs(R @ np.swapaxes(R, -1, -2) - np.eye(3)).max((-2, -1)) <= tol) & (np.linalg.det(R) > 0)
+
+
+def rigid_mask(T: np.ndarray, tol: float = RIGID_TOL) -> np.ndarray:
+    """(..., 4, 4) -> (...,) bool: a rigid transform (rotation_mask of the rotation, finite translation,
+    bottom row exactly [0, 0, 0, 1])."""
+    T = np.asarray(T, dtype=np.float64)
+    return (rotation_mask(T[..., :3, :3], tol) & np.isfinite(T[..., :3, 3]).all(-1)
+            & (T[..., 3, :] == [0, 0, 0, 1]).all(-1))
+
+
 def is_rotation(R: np.ndarray, tol: float = 1e-6) -> bool:
     """True for an orthonormal, right-handed (3, 3) matrix."""
-    return bool(np.allclose(R @ R.T, np.eye(3), atol=tol) and np.linalg.det(R) > 0)
+    return bool(rotation_mask(R, tol))

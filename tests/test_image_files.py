@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from segprep.datasets.image_files import jpeg_size, png_size, truncation
+from segprep.datasets.image_files import TAIL_BYTES, jpeg_size, png_size, truncation
 from segprep.errors import InputError
 
 
@@ -24,7 +24,8 @@ def _pil_bytes(fmt: str, **kw) -> bytes:
     return buf.getvalue()
 
 
-@pytest.mark.parametrize("variant", ["opencv", "progressive", "exif", "icc+restart", "trailing nulls"])
+@pytest.mark.parametrize("variant", ["opencv", "progressive", "exif", "icc+restart", "trailing nulls",
+                                     "trailing nulls beyond TAIL_BYTES"])
 def test_jpeg_size_reads_the_frame_header(tmp_path, variant):
     if variant == "opencv":
         data = cv2.imencode(".jpg", _image())[1].tobytes()
@@ -36,11 +37,14 @@ def test_jpeg_size_reads_the_frame_header(tmp_path, variant):
         data = _pil_bytes("JPEG", exif=exif.tobytes())
     elif variant == "icc+restart":
         data = _pil_bytes("JPEG", icc_profile=b"\0" * 3000, restart_marker_blocks=1)
-    else:
+    elif variant == "trailing nulls":
         data = cv2.imencode(".jpg", _image())[1].tobytes() + b"\0" * 1000  # padded to a block size
+    else:
+        data = cv2.imencode(".jpg", _image())[1].tobytes() + b"\0" * (2 * TAIL_BYTES + 5)
     path = tmp_path / "x.jpg"
     path.write_bytes(data)
     assert jpeg_size(path) == (37, 53)
+    assert truncation(data[:8], data) is None  # what masks checks on the bytes it decodes: the same verdict
     decoded = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
     assert decoded.shape[:2] == (37, 53)
 
@@ -66,7 +70,10 @@ def test_a_cut_file_is_truncated(tmp_path, fmt):
 
 @pytest.mark.parametrize("content, problem", [
     (b"", "not a JPEG image"),
-    (b"\xff\xd8", "not a JPEG image (no frame header"),
+    (b"\xff\xd8", "truncated JPEG (cut before its frame header)"),
+    (b"\xff\xd8\xff\xe0\x00\x10JFIF\x00\x01\x01\x00\x00\x01\x00\x01\x00\x00\xff",
+     "truncated JPEG (cut before its frame header)"),
+    (b"\xff\xd8\xff\xd9\x00\x00", "not a JPEG image (no frame header"),
     (b"GIF89a" + b"\0" * 100, "not a JPEG image"),
     (b"\xff\xd8\xff\xc0\x00\x11", "truncated JPEG (frame header cut short)"),
 ])

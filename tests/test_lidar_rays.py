@@ -11,6 +11,8 @@ import torch
 from segprep.errors import InputError
 from test_train import shared_data, tiny
 
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
 
 @pytest.fixture(scope="module")
 def data(tmp_path_factory):
@@ -43,4 +45,6 @@ def test_lidar_ray_term_is_trained_and_logged(data, tmp_path):
     train(tiny(data, lidar_rays=64, max_steps=2), tmp_path / "run")
     rows = [json.loads(line) for line in open(tmp_path / "run" / "metrics.jsonl")]
     assert len(rows) == 2 and all(r["lidar2d"] > 0 and 0 <= r["lidar_opacity"] <= 1 for r in rows)
-    assert all(r["loss"] > r["lidar2d"] for r in rows)  # added to the other terms
+    for r in rows:  # added to the paper's terms with its weight (1.0)
+        paper = 0.5 * r["vox3d"] + r["gamma"] * r["nerf3d"] + 0.1 * r["nerf2d"]
+        assert r["loss"] == pytest.approx(paper + 1.0 * r["lidar2d"], rel=1e-4)

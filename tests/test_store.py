@@ -99,6 +99,32 @@ def test_bad_calibration_writes_nothing(tmp_path):
     assert list(tmp_path.iterdir()) == []
 
 
+@pytest.mark.parametrize("error", [0.8e-5, 1.5e-5])
+def test_calib_and_later_reads_agree_on_a_rigid_transform(tmp_path, error):
+    """|R R^T - I| = error on the diagonal: calib and read_view_calibration (rays, train, viz) use one
+    tolerance (geometry.RIGID_TOL), so a store calib wrote is never refused later as "edited"."""
+    import dataclasses
+
+    from segprep.geometry import RIGID_TOL
+    from segprep.store.calib import read_view_calibration
+
+    reader = FakeReader(tmp_path)
+    v = reader.scans[1].views[0]
+    T = v.T_lidar_cam.copy()
+    T[:3, :3] *= np.sqrt(1 + error)
+    reader.scans[1] = dataclasses.replace(reader.scans[1], views=(dataclasses.replace(v, T_lidar_cam=T),
+                                                                  *reader.scans[1].views[1:]))
+    store = tmp_path / "s.zarr"
+    if error > RIGID_TOL:
+        with pytest.raises(InputError, match="CAM_FRONT/1.jpg: camera-to-LiDAR transform of CAM_FRONT is not a rigid"):
+            write_calibration(reader, store, set(), PARAMS)
+        assert not store.exists()
+    else:
+        write_calibration(reader, store, set(), PARAMS)
+        out = read_view_calibration(open_store(store), store)
+        np.testing.assert_array_equal(out["T_lidar_cam"][2], T)
+
+
 def test_other_dataset_and_schema_version_are_refused(tmp_path):
     store = tmp_path / "s.zarr"
     write_calibration(FakeReader(tmp_path), store, set(), PARAMS)

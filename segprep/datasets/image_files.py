@@ -16,7 +16,8 @@ PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 PNG_END = b"IEND\xaeB`\x82"
 JPEG_START = b"\xff\xd8"
 JPEG_END = b"\xff\xd9"
-TAIL_BYTES = 4096  # read from the end of a file for `truncation` (room for padding after the end marker)
+TAIL_BYTES = 4096  # read from the end of a file for `truncation`, more while it is all padding
+PADDING = b"\x00\r\n\t "  # bytes some writers leave after a JPEG's end-of-image marker
 # JPEG frame headers (SOF0-3, 5-7, 9-11, 13-15) carry the image size; DHT (C4), JPG (C8), DAC (CC) do not
 _SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
 
@@ -24,7 +25,7 @@ _SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 
 def truncation(head: bytes, tail: bytes) -> str | None:
     """What is wrong with an image file whose first bytes are `head` and last bytes `tail` if it was cut
     short; None when its end marker is there (or it is neither JPEG nor PNG)."""
-    if head[:2] == JPEG_START and not tail.rstrip(b"\x00\r\n\t ").endswith(JPEG_END):
+    if head[:2] == JPEG_START and not tail.rstrip(PADDING).endswith(JPEG_END):
         return "truncated JPEG (no end-of-image marker)"
     if head[:8] == PNG_SIGNATURE and not tail.endswith(PNG_END):
         return "truncated PNG (no IEND chunk)"
@@ -56,7 +57,9 @@ def jpeg_size(path: Path) -> tuple[int, int]:
             if len(seg) == 4 and seg[0] == 0xFF and seg[1] == 0xFF:  # fill byte before a marker
                 f.seek(-3, 1)
                 continue
-            if len(seg) < 4 or seg[0] != 0xFF or seg[1] in (0xD9, 0xDA):
+            if len(seg) < 4:
+                raise InputError(path, "truncated JPEG (cut before its frame header)")
+            if seg[0] != 0xFF or seg[1] in (0xD9, 0xDA):
                 raise InputError(path, "not a JPEG image (no frame header before the image data)")
             if seg[1] in _SOF:
                 frame = f.read(5)  # precision, height, width
@@ -81,8 +84,14 @@ def _open(path: Path):
 
 
 def _check_tail(path: Path, f, head: bytes) -> None:
-    size = f.seek(0, 2)
-    f.seek(max(0, size - TAIL_BYTES))
-    problem = truncation(head, f.read())
+    """Reads TAIL_BYTES blocks from the end until one holds more than padding (or the file is read)."""
+    end = f.seek(0, 2)
+    tail = b""
+    while end > 0 and len(tail.rstrip(PADDING)) < len(PNG_END):
+        start = max(0, end - TAIL_BYTES)
+        f.seek(start)
+        tail = f.read(end - start) + tail
+        end = start
+    problem = truncation(head, tail)
     if problem:
         raise InputError(path, problem)

@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from segprep.errors import InputError
-from segprep.geometry import invert_T, is_rotation, make_T
+from segprep.geometry import RIGID_TOL, invert_T, is_rotation, make_T
 from segprep.labels import raw_to_train
 from segprep.datasets.image_files import png_size
 from segprep.datasets.records import Scan, ScanInfo, View
@@ -162,7 +162,7 @@ class SemanticKittiReader:
         P2, Tr = calib["P2"], calib["Tr"]
         if P2[0, 0] == 0 or P2[1, 1] == 0 or P2[2, 2] == 0 or abs(np.linalg.det(P2[:, :3])) < 1e-12:
             raise InputError(path, f"P2 is not a camera matrix (fx={P2[0, 0]:g}, fy={P2[1, 1]:g}, P2[2,2]={P2[2, 2]:g})")
-        if not is_rotation(Tr[:, :3], tol=1e-5):  # the store checks T_lidar_cam at 1e-5
+        if not is_rotation(Tr[:, :3], tol=RIGID_TOL):  # as the store checks T_lidar_cam
             err = np.abs(Tr[:, :3] @ Tr[:, :3].T - np.eye(3)).max()
             raise InputError(path, f"Tr rotation is not orthonormal (max |R R^T - I| = {err:.2e}, det = {np.linalg.det(Tr[:, :3]):.4f})")
         return calib

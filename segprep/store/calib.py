@@ -9,7 +9,7 @@ import numpy as np
 
 from segprep.datasets.records import ScanInfo
 from segprep.errors import InputError
-from segprep.geometry import is_rotation
+from segprep.geometry import rigid_mask
 from segprep.store.store import atomic_store, open_store, root_attributes, write_table
 
 
@@ -20,7 +20,7 @@ def check_view_calibration(view, root: Path) -> None:
     if not (np.isfinite(K).all() and K[0, 0] > 0 and K[1, 1] > 0):
         raise InputError(where, f"invalid intrinsics for {view.camera} (focal lengths {K[0, 0]}, {K[1, 1]})")
     for T in (view.T_lidar_cam, view.T_lidar_cam_lidar_time):
-        if not (np.isfinite(T).all() and is_rotation(T[:3, :3], tol=1e-5)):
+        if not rigid_mask(T):
             raise InputError(where, f"camera-to-LiDAR transform of {view.camera} is not a rigid transform")
 
 
@@ -39,11 +39,7 @@ def read_view_calibration(top, store: str | Path, rows=slice(None),
                        "K has a non-finite or non-positive focal length"))
     for n in names:
         if n.startswith("T_"):
-            T = out[n].reshape(-1, 4, 4)
-            R = np.nan_to_num(T[:, :3, :3])
-            rigid = (np.isfinite(T).all((1, 2)) & (np.linalg.det(R) > 0) & (T[:, 3] == [0, 0, 0, 1]).all(1)
-                     & (np.abs(R @ R.transpose(0, 2, 1) - np.eye(3)).max((1, 2)) <= 1e-5))
-            checks.append((~rigid, f"{n} is not a rigid transform"))
+            checks.append((~rigid_mask(out[n].reshape(-1, 4, 4)), f"{n} is not a rigid transform"))
     for bad, what in checks:
         if bad.any():
             i = int(index[np.argmax(bad)])
