@@ -385,8 +385,8 @@ def test_bad_data_files(tmp_path, ds):
         r.verify(info)
     assert e.value.path == str(image)
     assert len(r.load(info).points) == len(pts)  # loading a scan is LiDAR only: eval / predict need no images
-    image.write_bytes(b"\xff\xd8\xff\xe0\x00\x10JFIF")
-    with pytest.raises(InputError, match="not a JPEG image") as e:
+    image.write_bytes(b"\xff\xd8\xff\xe0\x00\x10JFIF")  # the APP0 segment promises 16 bytes: cut short
+    with pytest.raises(InputError, match=r"truncated JPEG \(cut before its frame header\)") as e:
         r.verify(info)
     assert e.value.path == str(image)
     (root / info.label).unlink()
