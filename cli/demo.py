@@ -47,6 +47,9 @@ def demo(
     format: DemoFormat = typer.Option(DemoFormat.nuscenes, "--format", help="Synthetic dataset format."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace the demo's outputs in --out (a finished demo "
                                                               "is refused without it)."),
+    sam_model: Optional[Path] = typer.Option(None, "--sam-model", help="An exported model directory (segprep "
+                                             "export-sam, e.g. HQ-SAM ViT-B) for the SAM store, instead of a tiny "
+                                             "random HQ-SAM."),
     set_: Optional[List[str]] = typer.Option(None, "--set", hidden=True, help="KEY=VALUE: override a demo setting "
                                                                               "(segprep.demo.DemoSettings; tests)."),
 ) -> None:
@@ -55,7 +58,8 @@ def demo(
     outputs, then a summary. Rerun on an interrupted demo to continue it."""
     from segprep.demo import DemoSettings, run_demo
 
-    settings = DemoSettings.from_overrides({"format": format.value, **_parse_sets(set_ or [])})
+    given = {"format": format.value, **({"sam_model": str(sam_model)} if sam_model else {})}
+    settings = DemoSettings.from_overrides({**given, **_parse_sets(set_ or [])})
     typer.echo(f"segprep demo: {settings.format}, {settings.sequences} sequence(s) x {settings.scans} scans at image "
                f"scale {settings.image_scale}, into {out}")
     record = run_demo(out, settings, overwrite=overwrite, report=_echo_step,
@@ -65,7 +69,8 @@ def demo(
     typer.echo(f"summary ({total:.1f} s over all steps, {record['seconds_this_run']:.1f} s this run):")
     typer.echo(f"  dataset         {s['dataset']}")
     typer.echo(f"  store           {s['store']}  (SLIC masks + rays: the training store)")
-    typer.echo(f"  SAM store       {s['sam_store']}  (tiny random SAM masks; model {s['sam_model']})")
+    kind = "SAM masks" if s.get("sam_model_given") else "tiny random SAM masks"
+    typer.echo(f"  SAM store       {s['sam_store']}  ({kind}; model {s['sam_model']})")
     for mode, r in s["runs"].items():
         miou = "n/a" if r["miou"] is None else f"{r['miou']:.2f} %"
         typer.echo(f"  run {mode:<11} {r['run']}  mIoU ({r['split']}) {miou}; table {r['eval']}")

@@ -7,6 +7,7 @@ Steps (each timed, each output path reported through the caller's `report` callb
     calib       the training store, labeled subset floor(0.5 x train scans), and the SAM store with
                 the views of the first `sam_scans` scan(s)                  -> DIR/store.zarr, DIR/sam.zarr
     export-sam  a tiny random HQ-SAM exported to ONNX (`export-sam --tiny`)  -> DIR/sam-model
+                (with `sam_model`: that exported model directory is checked and used instead)
     masks-sam   SAM automatic masks (tiny grid of prompts) into DIR/sam.zarr group masks
     masks-slic  SLIC superpixels into DIR/store.zarr group masks
     rays        `rays --min-cover` into DIR/store.zarr group rays (segment ids from the SLIC masks)
@@ -61,7 +62,7 @@ OWNED = ("data", "store.zarr", "sam.zarr", "sam-model", "runs", "figures", RECOR
 
 @dataclass
 class DemoSettings:
-    """Every setting of the demo; the defaults are the embedded default run (~3-5 minutes on 2 CPU cores)."""
+    """Every setting of the demo; the defaults are the embedded default run (~2.5 minutes on 2 CPU cores)."""
 
     format: str = "nuscenes"  # nuscenes | semantickitti
     sequences: int = 2  # synth: sequence 0 is train, sequence 1 val
@@ -70,12 +71,14 @@ class DemoSettings:
     seed: int = 0
     labeled_fraction: float = 0.5  # calib: floor(p * train scans) labeled
     sam_variant: str = "hq"  # export-sam --tiny --variant
+    sam_model: str | None = None  # an exported model directory (segprep export-sam) for the SAM store, outside
+    #                               the demo directory; None: export a tiny random one into DIR/sam-model
     sam_scans: int = 1  # the SAM store holds the views of the first N scans
     sam_points_per_side: int = 2  # SAM prompt grid per image side
     slic_n_segments: int = 150
     width: int = 4  # Cylinder3D width
-    nerf_steps: int = 60
-    sup_steps: int = 60
+    nerf_steps: int = 30
+    sup_steps: int = 30
     max_points: int | None = 6000  # random subset of points per scan during training
     rays_per_view: int | None = 128  # random subset of stored rays per view during training
     threads: int | None = 1  # torch threads (1 is fastest on a shared 2-core machine)
@@ -90,6 +93,8 @@ class DemoSettings:
                 raise InputError(None, f"demo setting {name} must be at least 1")
         if self.sequences * self.scans < 2:
             raise InputError(None, "the demo needs at least 2 scans (1 labeled + 1 unlabeled train scan)")
+        if self.sam_model is not None:
+            self.sam_model = str(Path(self.sam_model).resolve())  # the record holds where it is, not how it was given
         if self.sam_variant not in ("sam", "hq"):
             raise InputError(None, f"sam_variant must be sam or hq, not {self.sam_variant!r}")
         return self
@@ -109,7 +114,7 @@ class DemoSettings:
 
 
 def _convert(text: str, default, key: str):
-    if text.lower() in ("none", "null") and key in ("max_points", "rays_per_view", "threads"):
+    if text.lower() in ("none", "null") and key in ("max_points", "rays_per_view", "threads", "sam_model"):
         return None
     try:
         if isinstance(default, bool):
@@ -146,7 +151,7 @@ class Context:
 
     @property
     def sam_model(self) -> Path:
-        return self.out / "sam-model"
+        return Path(self.s.sam_model) if self.s.sam_model else self.out / "sam-model"
 
     def run_dir(self, mode: str) -> Path:
         return self.out / "runs" / mode
@@ -198,6 +203,13 @@ def _step_calib(c: Context) -> dict:
 def _step_export_sam(c: Context) -> dict:
     from segprep.sam.export import export_sam
 
+    if c.s.sam_model:
+        from segprep.sam.model_dir import read_model_json, verify_files
+
+        meta = read_model_json(c.sam_model)
+        verify_files(c.sam_model, meta)
+        return {"outputs": {"SAM model": str(c.sam_model)},
+                "lines": [f"given {meta['variant']} {meta['model_type']} model (checksums verified), not exported"]}
     meta = export_sam(c.sam_model, c.s.sam_variant, tiny=True, seed=c.s.seed, overwrite=True)
     check = meta["export_check"]
     return {"outputs": {"SAM model": str(c.sam_model)},
@@ -217,9 +229,10 @@ def _step_masks_sam(c: Context) -> dict:
     n = c.s.sam_points_per_side
     gen = SamMaskGenerator(c.sam_model, provider="auto", points_per_side=n)
     m = run_masks(c.sam_store, c.data, gen, dataset=c.s.format, mode="resume", progress=c.progress("masks sam", "image"))
+    why = "training uses the SLIC masks" if c.s.sam_model else \
+        "a tiny SAM with random weights gives few, arbitrary masks, so training uses the SLIC masks"
     return {"outputs": {"SAM masks": str(c.sam_store / "masks")},
-            "lines": _masks_lines(m) + [f"{n}x{n} prompts per image; a tiny SAM with random weights gives few, "
-                                        "arbitrary masks, so training uses the SLIC masks"]}
+            "lines": _masks_lines(m) + [f"{n}x{n} prompts per image; {why}"]}
 
 
 def _step_masks_slic(c: Context) -> dict:
@@ -418,6 +431,9 @@ def run_demo(
     outputs, lines) or "skip" (a step finished by an earlier run; info as recorded)."""
     out = Path(out)
     settings = (settings or DemoSettings()).validate()
+    if settings.sam_model and Path(settings.sam_model).is_relative_to(out.resolve()):
+        raise InputError(settings.sam_model, "the SAM model directory must be outside the demo directory "
+                                             "(--overwrite replaces the demo directory's contents)")
     record, done = _prepare(out, settings, overwrite)
     c = Context(out=out, s=settings, progress=progress, record=record)
     total = len(STEPS)
@@ -451,7 +467,8 @@ def demo_outputs(out: Path, record: dict) -> dict:
                       "split": ev.get("split"), "miou": ev.get("miou")}
     return {
         "dataset": str(out / "data"), "store": str(out / "store.zarr"), "sam_store": str(out / "sam.zarr"),
-        "sam_model": str(out / "sam-model"), "runs": runs,
+        "sam_model": record["settings"].get("sam_model") or str(out / "sam-model"),
+        "sam_model_given": bool(record["settings"].get("sam_model")), "runs": runs,
         "figures": steps.get("figures", {}).get("figures", []), "figures_dir": str(out / "figures"),
         "record": str(out / RECORD_NAME),
         "seconds": {name: round(steps[name]["seconds"], 2) for name, _, _ in STEPS if name in steps},

@@ -3,9 +3,17 @@
 one_torch_thread: one torch thread for a whole module (CI runs pytest with 2 workers on 2 cores, and
 oversubscribed OpenMP threads spin), torch's thread count and deterministic-algorithms flag restored after
 it; a module opts in with `pytestmark = pytest.mark.usefixtures("one_torch_thread")`. A test that needs
-more threads sets them and restores them itself."""
+more threads sets them and restores them itself.
+
+tiny_sam: `tiny_sam(variant, external_data=False)` is the directory of a tiny random SAM / HQ-SAM (seed 0),
+exported once per test run for all xdist workers together (an export takes ~15-20 s on 2 cores). Tests read
+it; a test that changes a model directory copies it first."""
 
 from __future__ import annotations
+
+import fcntl
+import os
+from pathlib import Path
 
 import pytest
 
@@ -22,3 +30,24 @@ def one_torch_thread():
     yield
     torch.set_num_threads(n)
     torch.use_deterministic_algorithms(det)
+
+
+@pytest.fixture(scope="session")
+def tiny_sam(tmp_path_factory):
+    base = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        base = base.parent  # the directory the workers of this run share
+    cache = base / "tiny-sam"
+    cache.mkdir(exist_ok=True)
+
+    def get(variant: str, external_data: bool = False) -> Path:
+        from segprep.sam.export import export_sam
+
+        d = cache / (variant + ("-external-data" if external_data else ""))
+        with open(cache / f"{d.name}.lock", "w") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)  # the other worker waits for this export instead of repeating it
+            if not (d / "model.json").is_file():  # export_sam renames a finished directory into place
+                export_sam(d, variant, tiny=True, seed=0, overwrite=True, external_data=external_data)
+        return d
+
+    return get

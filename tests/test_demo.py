@@ -14,6 +14,8 @@ import pytest
 
 from segprep.demo import STEPS, DemoSettings
 
+pytestmark = pytest.mark.xdist_group("tiny-sam")  # the run's tiny HQ-SAM (conftest.tiny_sam) is exported on this worker
+
 TINY = ["--set", "sequences=1", "--set", "scans=2", "--set", "sam_points_per_side=1", "--set", "nerf_steps=2",
         "--set", "sup_steps=2", "--set", "max_points=3000", "--set", "rays_per_view=64"]
 
@@ -106,10 +108,25 @@ def test_bad_setting_is_exit_2(tmp_path):
     assert not (tmp_path / "d").exists()
 
 
-def test_semantickitti_demo(tmp_path):
+def test_semantickitti_demo_with_a_given_sam_model(tmp_path, tiny_sam):
+    """--format semantickitti, and --sam-model: the given model directory is checked and used, not exported
+    (or changed), and the summary names it."""
+    model = tiny_sam("hq")
+    before = {p.name: p.read_bytes() for p in model.iterdir()}
     out = tmp_path / "kitti"
-    r = demo("--out", out, "--format", "semantickitti", *TINY)
-    check_outputs(out, "semantickitti", r)
+    r = demo("--out", out, "--format", "semantickitti", "--sam-model", model, *TINY)
+    record = check_outputs(out, "semantickitti", r)
+    assert "given hq tiny model (checksums verified), not exported" in r.stdout
+    assert record["settings"]["sam_model"] == str(model.resolve()) and not (out / "sam-model").exists()
+    assert f"(SAM masks; model {model.resolve()})" in r.stdout
+    assert {p.name: p.read_bytes() for p in model.iterdir()} == before
+
+
+def test_a_sam_model_inside_the_demo_directory_is_refused(tmp_path):
+    (tmp_path / "d" / "m").mkdir(parents=True)
+    r = demo("--out", tmp_path / "d", "--sam-model", tmp_path / "d" / "m")
+    assert r.returncode == 2 and "must be outside the demo directory" in r.stderr and "Traceback" not in r.stderr
+    assert r.stderr.count("\n") == 1 and [p.name for p in (tmp_path / "d").iterdir()] == ["m"]
 
 
 def test_settings_defaults_validate():

@@ -9,6 +9,7 @@ import pytest
 
 pytest.importorskip("segment_anything")
 pytest.importorskip("segment_anything_hq")
+pytestmark = pytest.mark.xdist_group("tiny-sam")  # one worker exports and uses the tiny models
 
 from typer.testing import CliRunner  # noqa: E402
 
@@ -17,23 +18,25 @@ from segprep.sam.model_dir import load_model_dir, preprocess, resized_shape, sel
 
 
 @pytest.fixture(scope="module")
-def models(tmp_path_factory):
-    """Tiny sam (library call), tiny hq (through the CLI), and tiny sam with forced external data."""
-    from segprep.sam.export import export_sam
-
+def models(tmp_path_factory, tiny_sam):
+    """Copies of the run's tiny sam, tiny hq, and tiny sam with forced external data (conftest.tiny_sam)."""
     root = tmp_path_factory.mktemp("models")
-    shared = tmp_path_factory.getbasetemp() / "tiny-models" / "sam"  # exported once per session (parity tests)
-    if not (shared / "model.json").is_file():
-        export_sam(shared, "sam", tiny=True, seed=0, overwrite=True)
-    shutil.copytree(shared, root / "sam")
-    export_sam(root / "sam_ext", "sam", tiny=True, seed=0, external_data=True)
-    import segprep.cli.sam  # noqa: F401  (registers export-sam; the lead wires it into cli/main.py)
-    from segprep.cli.app import app
+    for name, d in (("sam", tiny_sam("sam")), ("hq", tiny_sam("hq")), ("sam_ext", tiny_sam("sam", external_data=True))):
+        shutil.copytree(d, root / name)
+    return root
 
-    r = CliRunner().invoke(app, ["export-sam", "--tiny", "--variant", "hq", "--seed", "0", "--out", str(root / "hq")])
+
+def test_cli_export_writes_the_files_of_the_library_export(models, tmp_path):
+    """`segprep export-sam --tiny` gives byte-identical files to the library call: the export is deterministic."""
+    from segprep.cli.app import app
+    from segprep.cli import sam  # noqa: F401  (registers export-sam)
+
+    r = CliRunner().invoke(app, ["export-sam", "--tiny", "--variant", "hq", "--seed", "0", "--out", str(tmp_path / "hq")])
     assert r.exit_code == 0, r.output + repr(r.exception)
     assert "wrote hq tiny" in r.output
-    return root
+    ours, ref = (json.loads((d / "model.json").read_text()) for d in (tmp_path / "hq", models / "hq"))
+    assert set(ours["checksums"]) == {"encoder.onnx", "decoder.onnx", "tiny_state_dict.pt", "tiny_config.json"}
+    assert ours["checksums"] == ref["checksums"]
 
 
 @pytest.mark.parametrize("variant", ["sam", "hq"])

@@ -15,6 +15,7 @@ import pytest
 
 pytest.importorskip("segment_anything")
 pytest.importorskip("segment_anything_hq")
+pytestmark = pytest.mark.xdist_group("tiny-sam")  # one worker exports and uses the tiny models
 torch = pytest.importorskip("torch")
 
 from segprep.masks.sam_generator import SamMaskGenerator  # noqa: E402
@@ -72,23 +73,13 @@ class CachedPredictor:
         self._p.reset_image()
 
 
-def tiny_model_dir(tmp_path_factory, variant: str):
-    """A tiny model directory, exported once per test session (shared with test_sam_export.py)."""
-    from segprep.sam.export import export_sam
-
-    d = tmp_path_factory.getbasetemp() / "tiny-models" / variant
-    if not (d / "model.json").is_file():
-        export_sam(d, variant, tiny=True, seed=0, overwrite=True)
-    return d
-
-
 @pytest.fixture(scope="module")
-def setup(tmp_path_factory):
+def setup(tiny_sam):
     from segprep.sam.export import build_official_model
 
     out = {"image": street_image(), "ours": {}}
     for v in ("sam", "hq"):
-        d = tiny_model_dir(tmp_path_factory, v)
+        d = tiny_sam(v)
         out[v] = (d, build_official_model(d), {})
     return out
 
