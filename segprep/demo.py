@@ -204,10 +204,7 @@ def _step_export_sam(c: Context) -> dict:
     from segprep.sam.export import export_sam
 
     if c.s.sam_model:
-        from segprep.sam.model_dir import read_model_json, verify_files
-
-        meta = read_model_json(c.sam_model)
-        verify_files(c.sam_model, meta)
+        meta = _check_given_model(c.s.sam_model, c.out)
         return {"outputs": {"SAM model": str(c.sam_model)},
                 "lines": [f"given {meta['variant']} {meta['model_type']} model (checksums verified), not exported"]}
     meta = export_sam(c.sam_model, c.s.sam_variant, tiny=True, seed=c.s.seed, overwrite=True)
@@ -215,6 +212,18 @@ def _step_export_sam(c: Context) -> dict:
     return {"outputs": {"SAM model": str(c.sam_model)},
             "lines": [f"tiny random {meta['variant']} (encoder.onnx, decoder.onnx, model.json); max |onnx - torch| "
                       f"= {check['max_abs_error']:.2g}"]}
+
+
+def _check_given_model(path: str, out: Path) -> dict:
+    """model.json of a given model directory, its files' checksums verified; refused inside the demo directory."""
+    from segprep.sam.model_dir import read_model_json, verify_files
+
+    if Path(path).resolve().is_relative_to(out.resolve()):
+        raise InputError(path, "the SAM model directory must be outside the demo directory (--overwrite replaces "
+                               "the demo directory's contents)")
+    meta = read_model_json(path)
+    verify_files(path, meta)
+    return meta
 
 
 def _masks_lines(m: dict) -> list[str]:
@@ -431,9 +440,8 @@ def run_demo(
     outputs, lines) or "skip" (a step finished by an earlier run; info as recorded)."""
     out = Path(out)
     settings = (settings or DemoSettings()).validate()
-    if settings.sam_model and Path(settings.sam_model).is_relative_to(out.resolve()):
-        raise InputError(settings.sam_model, "the SAM model directory must be outside the demo directory "
-                                             "(--overwrite replaces the demo directory's contents)")
+    if settings.sam_model:
+        _check_given_model(settings.sam_model, out)  # before anything in `out` is replaced
     record, done = _prepare(out, settings, overwrite)
     c = Context(out=out, s=settings, progress=progress, record=record)
     total = len(STEPS)

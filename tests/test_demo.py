@@ -122,11 +122,16 @@ def test_semantickitti_demo_with_a_given_sam_model(tmp_path, tiny_sam):
     assert {p.name: p.read_bytes() for p in model.iterdir()} == before
 
 
-def test_a_sam_model_inside_the_demo_directory_is_refused(tmp_path):
+def test_a_bad_sam_model_is_refused_before_anything_is_replaced(tmp_path):
+    """Inside the demo directory, or not a model directory: one line, exit 2, even with --overwrite the demo
+    directory is left as it was."""
     (tmp_path / "d" / "m").mkdir(parents=True)
-    r = demo("--out", tmp_path / "d", "--sam-model", tmp_path / "d" / "m")
-    assert r.returncode == 2 and "must be outside the demo directory" in r.stderr and "Traceback" not in r.stderr
-    assert r.stderr.count("\n") == 1 and [p.name for p in (tmp_path / "d").iterdir()] == ["m"]
+    (tmp_path / "d" / "runs").mkdir()
+    for model, problem in ((tmp_path / "d" / "m", "must be outside the demo directory"),
+                           (tmp_path / "elsewhere", "elsewhere: missing")):
+        r = demo("--out", tmp_path / "d", "--overwrite", "--sam-model", model)
+        assert r.returncode == 2 and problem in r.stderr and "Traceback" not in r.stderr, r.stderr
+        assert r.stderr.count("\n") == 1 and sorted(p.name for p in (tmp_path / "d").iterdir()) == ["m", "runs"]
 
 
 def test_settings_defaults_validate():
