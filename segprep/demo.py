@@ -62,7 +62,7 @@ OWNED = ("data", "store.zarr", "sam.zarr", "sam-model", "runs", "figures", RECOR
 
 @dataclass
 class DemoSettings:
-    """Every setting of the demo; the defaults are the embedded default run (~2.5 minutes on 2 CPU cores)."""
+    """Every setting of the demo; the defaults are the embedded default run (~2 minutes on 2 CPU cores)."""
 
     format: str = "nuscenes"  # nuscenes | semantickitti
     sequences: int = 2  # synth: sequence 0 is train, sequence 1 val
@@ -77,8 +77,8 @@ class DemoSettings:
     sam_points_per_side: int = 2  # SAM prompt grid per image side
     slic_n_segments: int = 150
     width: int = 4  # Cylinder3D width
-    nerf_steps: int = 30
-    sup_steps: int = 30
+    nerf_steps: int = 20
+    sup_steps: int = 20
     max_points: int | None = 6000  # random subset of points per scan during training
     rays_per_view: int | None = 128  # random subset of stored rays per view during training
     threads: int | None = 1  # torch threads (1 is fastest on a shared 2-core machine)

@@ -60,18 +60,21 @@ def check_outputs(out, fmt: str, r) -> dict:
     return record
 
 
-def test_nuscenes_demo_and_reruns(tmp_path):
-    """One test (not a shared fixture), so that under `pytest -n 2` the demo runs once."""
+def test_nuscenes_demo_and_reruns(tmp_path, tiny_sam):
+    """One test (not a shared fixture), so that under `pytest -n 2` the demo runs once. The run's tiny HQ-SAM
+    stands in for the demo's own export (export-sam is tested in test_sam_export.py; CI's set-up command runs the
+    demo with it)."""
     from segprep.demo import run_demo
     from segprep.errors import InputError
 
     out = tmp_path / "nu"
-    r = demo("--out", out, *TINY)
+    tiny = [*TINY, "--sam-model", tiny_sam("hq")]
+    r = demo("--out", out, *tiny)
     check_outputs(out, "nuscenes", r)
     assert "training uses the SLIC masks" in r.stdout
 
     # a finished demo is refused without --overwrite, through the CLI (exit 2, one line) ...
-    again = demo("--out", out, *TINY)
+    again = demo("--out", out, *tiny)
     assert again.returncode == 2 and "already holds a finished demo" in again.stderr
     assert "Traceback" not in again.stderr
     with pytest.raises(InputError, match="finished demo"):  # ... also with other settings
@@ -85,7 +88,7 @@ def test_nuscenes_demo_and_reruns(tmp_path):
     (out / "demo.json").write_text(json.dumps(record))
     with pytest.raises(InputError, match="other settings"):
         run_demo(out, DemoSettings(sequences=1, scans=3))
-    again = demo("--out", out, *TINY)
+    again = demo("--out", out, *tiny)
     assert again.returncode == 0, again.stdout + again.stderr
     assert "[ 6/11] rays            done before" in again.stdout
     assert "[ 8/11] train-sup-only  done in" in again.stdout

@@ -22,7 +22,8 @@ from segprep.errors import InputError
 from segprep.labels import IGNORE
 from test_train import _check, segprep_cli
 
-pytestmark = pytest.mark.usefixtures("one_torch_thread")
+# one worker builds the module's store and runs (xdist_group), with one torch thread
+pytestmark = [pytest.mark.xdist_group("viz"), pytest.mark.usefixtures("one_torch_thread")]
 
 
 @pytest.fixture(scope="module")
