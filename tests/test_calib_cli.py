@@ -3,16 +3,15 @@ one line naming the file and the problem, exit code 2, no traceback, no store wr
 
 import re
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
+import cli_process
 import numpy as np
 import pytest
 
 
 def segprep(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "segprep", *map(str, args)], capture_output=True, text=True, cwd=cwd)
+    return cli_process.run(args, cwd=cwd)
 
 
 @pytest.fixture(scope="module")

@@ -1,8 +1,10 @@
 """The command-line contract: --help everywhere, --version, exit codes, one-line errors."""
 
+import shutil
 import subprocess
 import sys
 
+import cli_process
 import pytest
 
 import segprep
@@ -12,7 +14,7 @@ COMMANDS = ["synth", "calib", "inspect", "export-sam", "masks", "rays", "paralla
 
 
 def run(*args):
-    return subprocess.run([sys.executable, "-m", "segprep", *args], capture_output=True, text=True)
+    return cli_process.run(args)
 
 
 def test_version():
@@ -47,3 +49,28 @@ def test_library_never_imports_the_cli():
             "print(any(m.startswith('segprep.cli') for m in sys.modules))")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert r.stdout.strip() == "False", r.stderr
+
+
+def test_a_fork_of_the_test_server_gives_what_a_fresh_interpreter_gives(tmp_path):
+    """The tests run commands as forks of a server that has imported segprep (tests/cli_process.py); here the
+    same commands in fresh interpreters, as users run them: same exit code, stdout and stderr, and the
+    same bytes written."""
+    from segprep.synth import synthesize
+
+    root = synthesize("nuscenes", tmp_path / "ds", scans=1, image_scale=0.25)
+    for k, argv in enumerate([["--version"], ["inspect", tmp_path / "nope.zarr"], ["calib", "--dataset", "nuscenes"],
+                              ["calib", "--dataset", "nuscenes", "--root", root, "--store", tmp_path / "s.zarr"],
+                              ["inspect", tmp_path / "s.zarr"],
+                              ["train", "--dataset", "nuscenes", "--root", root, "--store", tmp_path / "s.zarr",
+                               "--out", tmp_path / "run"]]):
+        forked = cli_process.run(argv)
+        if argv[0] == "calib" and forked.returncode == 0:
+            stored = sorted((p.relative_to(tmp_path), p.read_bytes()) for p in (tmp_path / "s.zarr").rglob("*")
+                            if p.is_file())
+            shutil.rmtree(tmp_path / "s.zarr")
+        fresh = subprocess.run([sys.executable, "-m", "segprep", *map(str, argv)], capture_output=True, text=True)
+        assert (forked.returncode, forked.stdout, forked.stderr) == (fresh.returncode, fresh.stdout, fresh.stderr), argv
+        if argv[0] == "calib" and forked.returncode == 0:
+            assert sorted((p.relative_to(tmp_path), p.read_bytes()) for p in (tmp_path / "s.zarr").rglob("*")
+                          if p.is_file()) == stored
+    assert fresh.returncode == 2 and fresh.stderr.count("\n") == 1 and "mode nerf needs" in fresh.stderr  # torch loaded

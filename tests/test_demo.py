@@ -7,9 +7,8 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
-import sys
 
+import cli_process
 import pytest
 
 from segprep.demo import STEPS, DemoSettings
@@ -21,9 +20,7 @@ TINY = ["--set", "sequences=1", "--set", "scans=2", "--set", "sam_points_per_sid
 
 
 def demo(*args, timeout=300):
-    env = dict(os.environ, OMP_NUM_THREADS="1")
-    return subprocess.run([sys.executable, "-m", "segprep", "demo", *map(str, args)], capture_output=True, text=True,
-                          env=env, timeout=timeout)
+    return cli_process.run(["demo", *args], env=dict(os.environ, OMP_NUM_THREADS="1"), timeout=timeout)
 
 
 def check_outputs(out, fmt: str, r) -> dict:

@@ -16,6 +16,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import cli_process
 import cv2
 import numpy as np
 import pytest
@@ -95,8 +96,7 @@ def fake(store, root, mode="create", shard="0/1", per_shard=2, delay=0.0, wait=T
 
 
 def cli(*args, env=None, wait=True):
-    p = subprocess.Popen([sys.executable, "-m", "segprep", "masks", *map(str, args)], stdout=subprocess.PIPE,
-                         stderr=subprocess.PIPE, text=True, env={**os.environ, **(env or {})})
+    p = cli_process.start(["masks", *args], env={**os.environ, **(env or {})})
     return _finish(p) if wait else p
 
 
@@ -139,8 +139,7 @@ def dataset(tmp_path_factory):
 
     base = tmp_path_factory.mktemp("masks")
     root = synthesize("nuscenes", base / "ds", scans=2, image_scale=0.25)
-    r = subprocess.run([sys.executable, "-m", "segprep", "calib", "--dataset", "nuscenes", "--root", str(root),
-                        "--store", str(base / "calib.zarr")], capture_output=True, text=True)
+    r = cli_process.run(["calib", "--dataset", "nuscenes", "--root", root, "--store", base / "calib.zarr"])
     assert r.returncode == 0, r.stderr
     return root, base / "calib.zarr"
 
@@ -230,7 +229,7 @@ def test_layout_schema_done_and_inspect(store, root):
         assert np.isnan(m["iou"][i, k:]).all() and (m["area"][i, k:] == 0).all()
     text = format_summary(str(store), store_summary(g))
     assert "masks          12 rows  complete 12/12 (100.0 %)" in text
-    r = subprocess.run([sys.executable, "-m", "segprep", "inspect", str(store)], capture_output=True, text=True)
+    r = cli_process.run(["inspect", store])
     assert r.returncode == 0 and "complete 12/12" in r.stdout
 
 

@@ -12,10 +12,10 @@ import re
 import shutil
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
+import cli_process
 import numpy as np
 import pytest
 import zarr
@@ -93,8 +93,7 @@ def temp_files(store: Path) -> list[Path]:
 
 
 def cli(*args, env=None, wait=True):
-    p = subprocess.Popen([sys.executable, "-m", "segprep", *map(str, args)], stdout=subprocess.PIPE,
-                         stderr=subprocess.PIPE, text=True, env={**os.environ, **(env or {})})
+    p = cli_process.start(args, env={**os.environ, **(env or {})})
     if not wait:
         return p
     out, err = p.communicate(timeout=120)

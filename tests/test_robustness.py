@@ -32,13 +32,11 @@ line, store state) -- the source of the matrix table in the README.
 
 from __future__ import annotations
 
-import ctypes
 import fcntl
 import hashlib
 import json
 import os
 import re
-import resource
 import shutil
 import signal
 import stat
@@ -50,6 +48,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cli_process
 import numpy as np
 import pytest
 
@@ -62,37 +61,12 @@ TRAIN = ("--mode", "sup-only", "--max-steps", 1, "--epochs", 1, "--width", 4, "-
 
 # ---- running the CLI -------------------------------------------------------------------------------
 
-def _limit_file_size(nbytes: int):
-    def preexec():
-        resource.setrlimit(resource.RLIMIT_FSIZE, (nbytes, nbytes))
-    return preexec
-
-
-_PR_CAPBSET_DROP, _CAP_DAC_OVERRIDE, _CAP_DAC_READ_SEARCH = 24, 1, 2
-
-
-_LIBC = ctypes.CDLL(None, use_errno=True)  # loaded here: the child between fork and exec only calls prctl
-
-
-def _drop_dac_override():
-    """preexec_fn for root: without CAP_DAC_OVERRIDE the child obeys permission bits (read-only dirs)."""
-    for cap in (_CAP_DAC_OVERRIDE, _CAP_DAC_READ_SEARCH):
-        if _LIBC.prctl(_PR_CAPBSET_DROP, cap, 0, 0, 0) != 0:
-            raise OSError(ctypes.get_errno(), "prctl(PR_CAPBSET_DROP) failed")
-
-
 def segprep(*args, env=None, fsize: int | None = None, read_only: bool = False, wait=True, timeout=240):
-    """`python -m segprep ARGS` in a subprocess; `fsize`: a file size limit (full disk); `read_only`: run so
-    that chmod a-w directories cannot be written even by root."""
-    preexec = None
-    if fsize is not None:
-        preexec = _limit_file_size(fsize)
-    elif read_only and os.geteuid() == 0:
-        preexec = _drop_dac_override
+    """`python -m segprep ARGS` in a child process (cli_process); `fsize`: a file size limit (full disk);
+    `read_only`: run so that chmod a-w directories cannot be written even by root."""
     e = {**os.environ, "OMP_NUM_THREADS": "1", **(env or {})}
     e.pop("SEGPREP_DEBUG", None)
-    p = subprocess.Popen([sys.executable, "-m", "segprep", *map(str, args)], stdout=subprocess.PIPE,
-                         stderr=subprocess.PIPE, text=True, env=e, preexec_fn=preexec)
+    p = cli_process.start(args, env=e, fsize=fsize, drop_dac=read_only and fsize is None)
     if not wait:
         return p
     return finish(p, timeout)
@@ -128,7 +102,7 @@ def read_only_works(tmp: Path) -> tuple[bool, str]:
         d.mkdir()
         d.chmod(0o555)
         try:
-            preexec = _drop_dac_override if os.geteuid() == 0 else None
+            preexec = cli_process.drop_dac_override if os.geteuid() == 0 else None
             r = subprocess.run([sys.executable, "-c", f"open({str(d / 'x')!r}, 'w')"], capture_output=True,
                                preexec_fn=preexec, check=False)
             _readonly_probe = ((r.returncode != 0), "running as root and cannot drop CAP_DAC_OVERRIDE: "

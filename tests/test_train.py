@@ -19,6 +19,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import cli_process
 import numpy as np
 import pytest
 import torch
@@ -31,9 +32,7 @@ DATA_VERSION = "1"  # bump when the data recipe changes
 
 
 def segprep_cli(*args, env=None, timeout=300):
-    e = dict(os.environ, OMP_NUM_THREADS="1", **(env or {}))
-    return subprocess.run([sys.executable, "-m", "segprep", *map(str, args)], capture_output=True, text=True,
-                          env=e, timeout=timeout)
+    return cli_process.run(args, env=dict(os.environ, OMP_NUM_THREADS="1", **(env or {})), timeout=timeout)
 
 
 def _check(r):
