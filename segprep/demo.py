@@ -201,14 +201,14 @@ def _step_calib(c: Context) -> dict:
 
 
 def _step_export_sam(c: Context) -> dict:
-    from segprep.sam.export import export_sam
-
     if c.s.sam_model:  # run_demo verified its checksums when this run started
         from segprep.sam.model_dir import read_model_json
 
         meta = read_model_json(c.sam_model)
         return {"outputs": {"SAM model": str(c.sam_model)},
                 "lines": [f"given {meta['variant']} {meta['model_type']} model (checksums verified), not exported"]}
+    from segprep.sam.export import export_sam  # torch and the SAM packages: only to export
+
     meta = export_sam(c.sam_model, c.s.sam_variant, tiny=True, seed=c.s.seed, overwrite=True)
     check = meta["export_check"]
     return {"outputs": {"SAM model": str(c.sam_model)},
