@@ -81,7 +81,7 @@ class DemoSettings:
     sup_steps: int = 20
     max_points: int | None = 6000  # random subset of points per scan during training
     rays_per_view: int | None = 128  # random subset of stored rays per view during training
-    threads: int | None = 1  # torch threads (1 is fastest on a shared 2-core machine)
+    threads: int | None = None  # torch threads; None: torch's default (OMP_NUM_THREADS, else one per core)
     device: str = "auto"  # training and eval device
 
     def validate(self) -> DemoSettings:

@@ -11,11 +11,10 @@ it; a test that changes a model directory copies it first."""
 
 from __future__ import annotations
 
-import fcntl
-import os
 from pathlib import Path
 
 import pytest
+from shared import built_once
 
 
 @pytest.fixture(scope="module")
@@ -34,20 +33,11 @@ def one_torch_thread():
 
 @pytest.fixture(scope="session")
 def tiny_sam(tmp_path_factory):
-    base = tmp_path_factory.getbasetemp()
-    if os.environ.get("PYTEST_XDIST_WORKER"):
-        base = base.parent  # the directory the workers of this run share
-    cache = base / "tiny-sam"
-    cache.mkdir(exist_ok=True)
-
     def get(variant: str, external_data: bool = False) -> Path:
         from segprep.sam.export import export_sam
 
-        d = cache / (variant + ("-external-data" if external_data else ""))
-        with open(cache / f"{d.name}.lock", "w") as lock:
-            fcntl.flock(lock, fcntl.LOCK_EX)  # the other worker waits for this export instead of repeating it
-            if not (d / "model.json").is_file():  # export_sam renames a finished directory into place
-                export_sam(d, variant, tiny=True, seed=0, overwrite=True, external_data=external_data)
-        return d
+        name = f"tiny-sam-{variant}" + ("-external-data" if external_data else "")
+        return built_once(tmp_path_factory, name, lambda d: export_sam(d, variant, tiny=True, seed=0, overwrite=True,
+                                                                       external_data=external_data))
 
     return get

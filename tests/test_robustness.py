@@ -51,8 +51,8 @@ from pathlib import Path
 import cli_process
 import numpy as np
 import pytest
+from shared import built_once
 
-DATA_VERSION = "1"  # bump when the data recipe changes
 VIEWS = 12  # 2 scans x 6 cameras
 PER_SHARD = 2  # views per Zarr shard in every masks / rays run here: 6 shards
 TRAIN = ("--mode", "sup-only", "--max-steps", 1, "--epochs", 1, "--width", 4, "--max-points", 1500,
@@ -221,19 +221,7 @@ class Data:
 
 @pytest.fixture(scope="session")
 def data(tmp_path_factory) -> Data:
-    base = tmp_path_factory.getbasetemp()
-    if os.environ.get("PYTEST_XDIST_WORKER"):
-        base = base.parent  # the session's directory, shared by the workers
-    base = base / f"segprep-robustness-data-{DATA_VERSION}"
-    base.mkdir(parents=True, exist_ok=True)
-    with open(base / ".lock", "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        if not (base / ".done").exists():
-            for p in base.iterdir():
-                if p.name != ".lock":
-                    shutil.rmtree(p) if p.is_dir() else p.unlink()
-            build_data(base)
-            (base / ".done").write_text("ok\n")
+    base = built_once(tmp_path_factory, "segprep-robustness-data", build_data)
     return Data(base, json.loads((base / "refs.json").read_text()))
 
 

@@ -11,7 +11,6 @@ Runs are tiny (width 4, at most 3000 points per scan, 150 rays per view, one thr
 from __future__ import annotations
 
 import dataclasses
-import fcntl
 import json
 import os
 import shutil
@@ -23,12 +22,12 @@ import cli_process
 import numpy as np
 import pytest
 import torch
+from shared import built_once
 
 from segprep.errors import InputError
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
-DATA_VERSION = "1"  # bump when the data recipe changes
 
 
 def segprep_cli(*args, env=None, timeout=300):
@@ -56,19 +55,7 @@ def build_data(base: Path) -> dict:
 
 
 def shared_data(tmp_path_factory) -> dict:
-    base = tmp_path_factory.getbasetemp()
-    if os.environ.get("PYTEST_XDIST_WORKER"):
-        base = base.parent  # the session's directory, shared by the workers
-    base = base / f"segprep-train-data-{DATA_VERSION}"
-    base.mkdir(parents=True, exist_ok=True)
-    with open(base / ".lock", "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        if not (base / ".done").exists():
-            for p in base.iterdir():
-                if p.name not in (".lock",):
-                    shutil.rmtree(p) if p.is_dir() else p.unlink()
-            build_data(base)
-            (base / ".done").write_text("ok\n")
+    base = built_once(tmp_path_factory, "segprep-train-data", build_data)
     return {"n_root": base / "nuscenes", "n_store": base / "n.zarr", "k_root": base / "kitti",
             "k_store": base / "k.zarr", "base": base}
 
