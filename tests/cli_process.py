@@ -21,6 +21,7 @@ from __future__ import annotations
 import ctypes
 import json
 import os
+import resource
 import select
 import selectors
 import signal
@@ -55,8 +56,6 @@ def drop_dac_override() -> None:
 
 
 def _limits(fsize: int | None, drop_dac: bool) -> None:
-    import resource
-
     if fsize is not None:
         resource.setrlimit(resource.RLIMIT_FSIZE, (fsize, fsize))
     if drop_dac and os.geteuid() == 0:
