@@ -87,36 +87,50 @@ class ForkedProcess:
         finally:
             os.close(out_w)
             os.close(err_w)
-        self._reply = self._conn.makefile("rb")
-        self.pid = int(self._reply.readline())
+        self._buf = bytearray()  # what the server sent and was not read yet: "PID\n", later "STATUS\n"
+        self.pid = int(self._line())
         self._pipes = {out_r: bytearray(), err_r: bytearray()}
         self._out, self._err = out_r, err_r
+        self._open = {out_r, err_r}  # read ends not yet at EOF
+
+    def __del__(self):
+        for fd in getattr(self, "_open", ()):
+            os.close(fd)
+
+    def _line(self, block: bool = True) -> bytes | None:
+        """The server's next line; None if block is False and it has not arrived."""
+        while b"\n" not in self._buf:
+            if not block and not select.select([self._conn], [], [], 0)[0]:
+                return None
+            chunk = self._conn.recv(64)
+            if not chunk:
+                raise RuntimeError("the segprep test server ended before the command's exit status")
+            self._buf += chunk
+        line, _, rest = bytes(self._buf).partition(b"\n")
+        self._buf = bytearray(rest)
+        return line
+
+    def _got_status(self, line: bytes | None) -> None:
+        if line is not None:
+            self.returncode = int(line)
+            self._conn.close()
 
     def poll(self) -> int | None:
         if self.returncode is None:
-            ready, _, _ = select.select([self._conn], [], [], 0)
-            if ready:
-                self._read_status()
+            self._got_status(self._line(block=False))
         return self.returncode
 
     def wait(self, timeout: float | None = None) -> int:
         if self.returncode is None:
             self._conn.settimeout(timeout)
             try:
-                self._read_status()
+                line = self._line()
             except socket.timeout:
-                self._conn.settimeout(None)
                 raise subprocess.TimeoutExpired(self.args, timeout) from None
+            finally:
+                self._conn.settimeout(None)
+            self._got_status(line)
         return self.returncode
-
-    def _read_status(self) -> None:
-        """Read the exit status line the server sends when the child ends (raises while it runs)."""
-        line = self._reply.readline()
-        if not line:
-            raise RuntimeError("the segprep test server ended before the command's exit status")
-        self.returncode = int(line)
-        self._reply.close()
-        self._conn.close()
 
     def communicate(self, input=None, timeout: float | None = None) -> tuple[str, str]:
         assert input is None, "stdin is /dev/null"
@@ -135,6 +149,7 @@ class ForkedProcess:
                     else:
                         sel.unregister(key.fd)
                         os.close(key.fd)
+                        self._open.discard(key.fd)
         self.wait(None if deadline is None else max(0.0, deadline - time.monotonic()))
         return _text(bytes(self._pipes[self._out])), _text(bytes(self._pipes[self._err]))
 
@@ -154,7 +169,7 @@ _state: dict = {}
 
 def _server() -> str:
     """The socket of this process's server, started on first use (imports: ~6 s once)."""
-    if _state.get("pid") != os.getpid():
+    if _state.get("pid") != os.getpid() or _state["proc"].poll() is not None:  # none yet, or it died
         d = tempfile.mkdtemp(prefix="segprep-cli-")
         path = os.path.join(d, "socket")
         env = {**os.environ, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")}
