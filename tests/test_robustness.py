@@ -18,8 +18,9 @@ asserts what a user can rely on:
 
 Faults: a full disk is a file size limit (RLIMIT_FSIZE in the child; CPython ignores SIGXFSZ, so writes
 fail with EFBIG); a read-only directory is chmod a-w, and when the tests run as root the child drops
-CAP_DAC_OVERRIDE from its bounding set so that the permission bits apply to it (skipped, with the reason,
-where that is impossible).
+CAP_DAC_OVERRIDE (cli_process.drop_dac_override) so that the permission bits apply to it (skipped, with the
+reason, where that is impossible). Commands run through tests/cli_process.py (forks of a pre-imported
+server; SEGPREP_TEST_FRESH_PROCESS=1 for fresh interpreters).
 
 Data (built once per session, shared by xdist workers under a file lock): synthetic nuScenes and
 SemanticKITTI (1 sequence x 2 scans, image scale 0.25), their calib stores, a masks reference (SLIC, 2 views
