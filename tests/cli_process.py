@@ -5,8 +5,8 @@ more when the command imports torch (2.14, CUDA build): on 2 cores that is most 
 costs. So each pytest worker keeps one server process that has imported them once and does nothing else (one
 thread, no command run). Every command is a fork of it that runs exactly what `python -m segprep` runs
 (segprep.__main__ through runpy) with the given argv, environment, working directory, file size limit and
-capabilities, in a process of its own: own pid, stdout / stderr pipes, exit status, signals, atexit handlers
-and interpreter shutdown.
+capabilities, in a process of its own: own pid, stdout / stderr pipes, exit status, signals and atexit
+handlers. It exits as the interpreter does but without the module teardown (see _run_command).
 
     p = start(["masks", ...], env=..., fsize=..., drop_dac=...)   # a Popen-like handle (text mode)
     r = run(["calib", ...])                                        # a subprocess.CompletedProcess
@@ -168,7 +168,7 @@ _state: dict = {}
 
 
 def _server() -> str:
-    """The socket of this process's server, started on first use (imports: ~6 s once)."""
+    """The socket of this process's server, started on first use (its imports take ~4 s, once)."""
     if _state.get("pid") != os.getpid() or _state["proc"].poll() is not None:  # none yet, or it died
         d = tempfile.mkdtemp(prefix="segprep-cli-")
         path = os.path.join(d, "socket")
