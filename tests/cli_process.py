@@ -19,6 +19,7 @@ Run as a script, this module is that server: `python cli_process.py SOCKET`.
 from __future__ import annotations
 
 import ctypes
+import gc
 import json
 import os
 import resource
@@ -228,8 +229,6 @@ def _serve(path: str) -> dict | None:
     sel = selectors.DefaultSelector()
     for f in (listener, wake_r, sys.stdin):
         sel.register(f, selectors.EVENT_READ)
-    import gc
-
     gc.freeze()  # the imports' objects stay out of the children's collections
     print("ready", flush=True)
     waiting: dict[int, socket.socket] = {}  # pid -> the client's connection, told the exit status
@@ -244,7 +243,15 @@ def _serve(path: str) -> dict | None:
                 (n,) = struct.unpack("!I", head)
                 body = b""
                 while len(body) < n:
-                    body += conn.recv(n - len(body))
+                    chunk = conn.recv(n - len(body))
+                    if not chunk:
+                        break  # the client went away mid-request
+                    body += chunk
+                if len(body) < n:
+                    for fd in fds:
+                        os.close(fd)
+                    conn.close()
+                    continue
                 pid = os.fork()
                 if pid == 0:
                     signal.set_wakeup_fd(-1)
@@ -273,9 +280,8 @@ def _serve(path: str) -> dict | None:
 
 
 def _run_command(req: dict) -> None:
-    """In the forked child: become `python -m segprep ARGV` (then the interpreter's normal exit)."""
+    """In the forked child: become `python -m segprep ARGV`, then exit as the interpreter would (below)."""
     import atexit
-    import gc
     import runpy
     import threading
 
