@@ -57,20 +57,21 @@ def test_a_fork_of_the_test_server_gives_what_a_fresh_interpreter_gives(tmp_path
     same bytes written."""
     from segprep.synth import synthesize
 
-    root = synthesize("nuscenes", tmp_path / "ds", scans=1, image_scale=0.25)
-    for k, argv in enumerate([["--version"], ["inspect", tmp_path / "nope.zarr"], ["calib", "--dataset", "nuscenes"],
-                              ["calib", "--dataset", "nuscenes", "--root", root, "--store", tmp_path / "s.zarr"],
-                              ["inspect", tmp_path / "s.zarr"],
-                              ["train", "--dataset", "nuscenes", "--root", root, "--store", tmp_path / "s.zarr",
-                               "--out", tmp_path / "run"]]):
+    root, store = synthesize("nuscenes", tmp_path / "ds", scans=1, image_scale=0.25), tmp_path / "s.zarr"
+
+    def written():
+        return sorted((p.relative_to(store), p.read_bytes()) for p in store.rglob("*") if p.is_file())
+
+    for argv in ([["--version"], ["inspect", tmp_path / "nope.zarr"], ["calib", "--dataset", "nuscenes"],
+                  ["calib", "--dataset", "nuscenes", "--root", root, "--store", store], ["inspect", store],
+                  ["train", "--dataset", "nuscenes", "--root", root, "--store", store, "--out", tmp_path / "run"]]):
         forked = cli_process.run(argv)
-        if argv[0] == "calib" and forked.returncode == 0:
-            stored = sorted((p.relative_to(tmp_path), p.read_bytes()) for p in (tmp_path / "s.zarr").rglob("*")
-                            if p.is_file())
-            shutil.rmtree(tmp_path / "s.zarr")
+        writes = argv[0] == "calib" and forked.returncode == 0
+        if writes:
+            stored = written()
+            shutil.rmtree(store)
         fresh = subprocess.run([sys.executable, "-m", "segprep", *map(str, argv)], capture_output=True, text=True)
         assert (forked.returncode, forked.stdout, forked.stderr) == (fresh.returncode, fresh.stdout, fresh.stderr), argv
-        if argv[0] == "calib" and forked.returncode == 0:
-            assert sorted((p.relative_to(tmp_path), p.read_bytes()) for p in (tmp_path / "s.zarr").rglob("*")
-                          if p.is_file()) == stored
+        if writes:
+            assert written() == stored
     assert fresh.returncode == 2 and fresh.stderr.count("\n") == 1 and "mode nerf needs" in fresh.stderr  # torch loaded

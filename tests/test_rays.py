@@ -11,7 +11,6 @@ import os
 import re
 import shutil
 import signal
-import subprocess
 import time
 from pathlib import Path
 
@@ -93,11 +92,8 @@ def temp_files(store: Path) -> list[Path]:
 
 
 def cli(*args, env=None, wait=True):
-    p = cli_process.start(args, env={**os.environ, **(env or {})})
-    if not wait:
-        return p
-    out, err = p.communicate(timeout=120)
-    return subprocess.CompletedProcess(p.args, p.returncode, out, err)
+    env = {**os.environ, **(env or {})}
+    return cli_process.run(args, env=env, timeout=120) if wait else cli_process.start(args, env=env)
 
 
 def rays_cli(store, root, *extra, dataset="nuscenes", **kw):
