@@ -169,7 +169,7 @@ _state: dict = {}
 
 
 def _server() -> str:
-    """The socket of this process's server, started on first use (its imports take ~4 s, once)."""
+    """The socket of this process's server, started on first use (its imports take a few seconds, once)."""
     if _state.get("pid") != os.getpid() or _state["proc"].poll() is not None:  # none yet, or it died
         d = tempfile.mkdtemp(prefix="segprep-cli-")
         path = os.path.join(d, "socket")
@@ -218,6 +218,7 @@ def _serve(path: str) -> dict | None:
     import zarr  # noqa: F401
 
     import segprep.cli.main  # noqa: F401
+    import torch._dynamo  # noqa: F401  (torch.optim's first optimizer imports it: 1-2 s per train command)
 
     listener = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
     listener.bind(path)
