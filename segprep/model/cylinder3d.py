@@ -90,15 +90,18 @@ def _act_bn(x, act: nn.Module, bn: nn.Module):
 class ResContextBlock(nn.Module):
     """Two asymmetric branches, (1,3,3)->(3,1,3) and (3,1,3)->(1,3,3), summed. (N, Ci) -> (N, Co)."""
 
+    kernels = ((1, 3, 3), (3, 1, 3))  # branch a: kernels[0] -> kernels[1]; branch b: the reverse
+
     def __init__(self, bk, cin: int, cout: int, key: str):
         super().__init__()
-        self.conv1 = bk.SubMConv3d(cin, cout, (1, 3, 3), indice_key=key + "bef1")
+        k0, k1 = self.kernels
+        self.conv1 = bk.SubMConv3d(cin, cout, k0, indice_key=key + "bef1")
         self.bn0 = nn.BatchNorm1d(cout)
-        self.conv1_2 = bk.SubMConv3d(cout, cout, (3, 1, 3), indice_key=key + "bef2")
+        self.conv1_2 = bk.SubMConv3d(cout, cout, k1, indice_key=key + "bef2")
         self.bn0_2 = nn.BatchNorm1d(cout)
-        self.conv2 = bk.SubMConv3d(cin, cout, (3, 1, 3), indice_key=key + "bef3")
+        self.conv2 = bk.SubMConv3d(cin, cout, k1, indice_key=key + "bef3")
         self.bn1 = nn.BatchNorm1d(cout)
-        self.conv3 = bk.SubMConv3d(cout, cout, (1, 3, 3), indice_key=key + "bef4")
+        self.conv3 = bk.SubMConv3d(cout, cout, k0, indice_key=key + "bef4")
         self.bn2 = nn.BatchNorm1d(cout)
         self.act = nn.LeakyReLU()
 
@@ -108,27 +111,19 @@ class ResContextBlock(nn.Module):
         return b.replace_feature(b.features + a.features)
 
 
-class ResBlock(nn.Module):
-    """Asymmetric residual block then a strided 3^3 SparseConv3d (key `key`). Returns (pooled, unpooled)."""
+class ResBlock(ResContextBlock):
+    """The same two branches with the kernels swapped, then a strided 3^3 SparseConv3d (key `key`).
+    Returns (pooled, unpooled)."""
+
+    kernels = ((3, 1, 3), (1, 3, 3))
 
     def __init__(self, bk, cin: int, cout: int, key: str, height_pooling: bool):
-        super().__init__()
-        self.conv1 = bk.SubMConv3d(cin, cout, (3, 1, 3), indice_key=key + "bef1")
-        self.bn0 = nn.BatchNorm1d(cout)
-        self.conv1_2 = bk.SubMConv3d(cout, cout, (1, 3, 3), indice_key=key + "bef2")
-        self.bn0_2 = nn.BatchNorm1d(cout)
-        self.conv2 = bk.SubMConv3d(cin, cout, (1, 3, 3), indice_key=key + "bef3")
-        self.bn1 = nn.BatchNorm1d(cout)
-        self.conv3 = bk.SubMConv3d(cout, cout, (3, 1, 3), indice_key=key + "bef4")
-        self.bn2 = nn.BatchNorm1d(cout)
-        self.act = nn.LeakyReLU()
+        super().__init__(bk, cin, cout, key)
         stride = 2 if height_pooling else (2, 2, 1)
         self.pool = bk.SparseConv3d(cout, cout, 3, stride, 1, indice_key=key)
 
     def forward(self, x):
-        a = _act_bn(self.conv1_2(_act_bn(self.conv1(x), self.act, self.bn0)), self.act, self.bn0_2)
-        b = _act_bn(self.conv3(_act_bn(self.conv2(x), self.act, self.bn1)), self.act, self.bn2)
-        b = b.replace_feature(b.features + a.features)
+        b = super().forward(x)
         return self.pool(b), b
 
 
