@@ -35,17 +35,21 @@ class CarriedInputError:
         return InputError(self.path, self.problem)
 
 
-NOT_WRITABLE = (errno.EACCES, errno.EPERM, errno.EROFS)  # a location this user cannot write: bad input
+# a location this user cannot write (permission, read-only file system), or one a file or directory is in the
+# way of (EEXIST: the path is a file; ENOTDIR: a parent is; EISDIR: a file's path is a directory): bad input
+NOT_WRITABLE = (errno.EACCES, errno.EPERM, errno.EROFS, errno.EEXIST, errno.ENOTDIR, errno.EISDIR)
 
 
 def write_error(path: str | Path, e: OSError, what: str = "cannot write") -> Exception:
     """The exception to raise for a failed write of `path`, as the CLI reports it (one line naming `path`).
 
-    A location this user cannot write (permission denied, read-only file system) is bad input, like any
-    other unusable argument: InputError (exit code 2). Anything else -- disk full, file size limit, I/O
-    error -- is the environment failing: an OSError that names `path` (exit code 1).
+    A location this user cannot write (permission denied, read-only file system) or that a file is in the
+    way of is bad input, like any other unusable argument: InputError (exit code 2). Anything else -- disk
+    full, file size limit, I/O error -- is the environment failing: an OSError that names `path` (exit 1).
     """
-    problem = f"{what} ({e.strerror or e})"
+    in_the_way = e.errno == errno.EEXIST and e.filename and Path(e.filename) != Path(path)
+    where = f": {e.filename}" if in_the_way else ""  # a file where a parent directory of `path` should be
+    problem = f"{what} ({e.strerror or e}{where})"
     if e.errno in NOT_WRITABLE:
         return InputError(path, problem)
     return OSError(e.errno, problem, str(path))

@@ -489,6 +489,15 @@ def _(ctx):
                   "Permission denied", [ctx.tmp / "out"], read_only=[ctx.tmp / "out"])
 
 
+@case("calib", "a file in the store's path")
+def _(ctx):
+    blocker = ctx.tmp / "out"
+    blocker.write_text("mine\n")
+    store = blocker / "s.zarr"
+    return Expect(("calib", "--dataset", "nuscenes", "--root", ctx.data.n, "--store", store), 2, store,
+                  r"\(File exists: .*out\)|Not a directory", [blocker])
+
+
 @case("calib", "full disk (new store)")
 def _(ctx):
     (ctx.tmp / "out").mkdir()
@@ -557,6 +566,14 @@ def _(ctx):
     out = ctx.tmp / "out" / "m"
     return Expect((*EXPORT, "--out", out), 2, out, "Permission denied", [ctx.tmp / "out"],
                   read_only=[ctx.tmp / "out"])
+
+
+@case("export-sam", "a file in the output's path")
+def _(ctx):
+    blocker = ctx.tmp / "out"
+    blocker.write_text("mine\n")
+    out = blocker / "m"
+    return Expect((*EXPORT, "--out", out), 2, out, r"\(File exists: .*out\)|Not a directory", [blocker])
 
 
 @case("export-sam", "full disk")
@@ -843,6 +860,13 @@ def _(ctx):
                   "Permission denied", [ctx.tmp / "out"], read_only=[ctx.tmp / "out"])
 
 
+@case("train", "output path is a file")
+def _(ctx):
+    out = ctx.tmp / "run"
+    out.write_text("mine\n")
+    return Expect(train_args(ctx.data.n_store, ctx.data.n, out), 2, out, r"File exists", [out])
+
+
 @case("train", "full disk")
 def _(ctx):
     (ctx.tmp / "out").mkdir()
@@ -919,6 +943,13 @@ def _(ctx):
     (ctx.tmp / "out").mkdir()
     return Expect(predict_args(ctx.data.run, ctx.data.n, ctx.tmp / "out" / "p"), 2, ctx.tmp / "out" / "p",
                   "Permission denied", [ctx.tmp / "out"], read_only=[ctx.tmp / "out"])
+
+
+@case("predict", "output path is a file")
+def _(ctx):
+    out = ctx.tmp / "pred"
+    out.write_text("mine\n")
+    return Expect(predict_args(ctx.data.run, ctx.data.n, out), 2, out, r"File exists", [out])
 
 
 @case("predict", "full disk")
