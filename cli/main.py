@@ -12,6 +12,7 @@ import traceback
 import warnings
 
 import typer
+from typer.exceptions import TyperException
 
 from segprep.cli import data  # noqa: F401  (registers synth, calib, inspect)
 from segprep.cli import demo  # noqa: F401  (registers demo)
@@ -29,14 +30,21 @@ __all__ = ["app", "main"]
 def main() -> None:
     """Console entry point: bad input is one line on stderr and exit code 2, never a traceback.
 
-    Typer itself handles usage errors (exit 2), --help and Ctrl-C; everything the library raises
-    is turned into one line here.
+    Typer handles --help, --version and Ctrl-C; a usage error (click's, vendored by Typer) and everything
+    the library raises are turned into one line here.
     """
     # zarr reads through asyncio: a failed read leaves sibling coroutines that are collected unawaited,
     # and Python would print a RuntimeWarning after the error line (segprep itself has no coroutines)
     warnings.filterwarnings("ignore", message="coroutine .* was never awaited", category=RuntimeWarning)
     try:
-        app()
+        code = app(standalone_mode=False)
+    except TyperException as e:  # bad options or arguments: one line, as for any other bad input
+        if type(e).__name__ != "NoArgsIsHelpError":  # `segprep` or `segprep viz` alone: the help is printed
+            typer.echo(usage_error_line(e), err=True)
+        _exit(e.exit_code)
+    except typer.Abort:  # end of input at a prompt
+        typer.echo("error: aborted", err=True)
+        _exit(1)
     except InputError as e:
         typer.echo(f"error: {e.message}", err=True)
         _exit(2)
@@ -51,6 +59,14 @@ def main() -> None:
             traceback.print_exc()
         typer.echo(f"error: {type(e).__name__}: {e} (set SEGPREP_DEBUG=1 for a traceback)", err=True)
         _exit(1)
+    sys.exit(code if isinstance(code, int) else 0)  # --help, --version: 0; Ctrl-C: 130
+
+
+def usage_error_line(e: TyperException) -> str:
+    """`error: COMMAND: MESSAGE (see `COMMAND --help`)` on one line, instead of click's usage box."""
+    ctx = getattr(e, "ctx", None)
+    command = ctx.command_path if ctx is not None else "segprep"
+    return f"error: {command}: {' '.join(e.format_message().split())} (see `{command} --help`)"
 
 
 def _exit(code: int) -> None:

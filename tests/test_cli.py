@@ -28,14 +28,25 @@ def test_help(command):
     assert r.returncode == 0 and "Usage" in r.stdout
 
 
-def test_usage_error_is_exit_2():
-    r = run("calib", "--dataset", "nuscenes")
-    assert r.returncode == 2 and "Traceback" not in r.stderr
+@pytest.mark.parametrize("args, problem", [
+    (("calib", "--dataset", "nuscenes"), "calib: Missing option '--root'."),
+    (("synth", "--format", "waymo", "--out", "/tmp/x"), "synth: Invalid value for '--format': "),
+    (("masks", "--sam-model", "m"), "masks: No such option: --sam-model"),
+    (("rays", "--resume", "--overwrite", "--dataset", "nuscenes", "--store", "s"), "rays: Invalid value: use either"),
+    (("frobnicate",), "No such command 'frobnicate'."),
+])
+def test_usage_error_is_one_line_exit_2(args, problem):
+    """Bad options or arguments are bad input like any other: one stderr line naming the command, exit 2."""
+    r = run(*args)
+    assert r.returncode == 2 and r.stdout == ""
+    [line] = r.stderr.splitlines()
+    assert line.startswith("error: ") and problem in line and line.endswith(" --help`)"), line
 
 
-def test_unknown_format_is_exit_2():
-    r = run("synth", "--format", "waymo", "--out", "/tmp/x")
-    assert r.returncode == 2 and "Traceback" not in r.stderr
+@pytest.mark.parametrize("args", [(), ("viz",)])
+def test_no_arguments_prints_the_help(args):
+    r = run(*args)
+    assert r.returncode == 2 and "Usage" in r.stdout and r.stderr == ""
 
 
 def test_missing_store_is_one_line_exit_2(tmp_path):
