@@ -800,6 +800,37 @@ def _(ctx):
                   r"view 3 .*: T_lidar_cam_lidar_time is not a rigid transform", [store])
 
 
+# ---- figures --------------------------------------------------------------------------------------------
+
+def viz_masks_args(ctx, out):
+    return ("viz", "masks", "--dataset", "nuscenes", "--root", ctx.data.n, "--store", ctx.data.masks_store,
+            "--view", 0, "--out", out)
+
+
+@case("viz masks", "a file in the output's path")
+def _(ctx):
+    blocker = ctx.tmp / "out"
+    blocker.write_text("mine\n")
+    out = blocker / "v.png"
+    return Expect(viz_masks_args(ctx, out), 2, out, r"cannot write the figure \(File exists: .*out\)", [blocker])
+
+
+@case("viz masks", "read-only output directory")
+def _(ctx):
+    (ctx.tmp / "out").mkdir()
+    out = ctx.tmp / "out" / "v.png"
+    return Expect(viz_masks_args(ctx, out), 2, out, "Permission denied", [ctx.tmp / "out"],
+                  read_only=[ctx.tmp / "out"])
+
+
+@case("viz masks", "full disk")
+def _(ctx):
+    """No partial figure and no temporary file are left."""
+    (ctx.tmp / "out").mkdir()
+    out = ctx.tmp / "out" / "v.png"
+    return Expect(viz_masks_args(ctx, out), 1, out, r"File too large|No space", [ctx.tmp / "out"], fsize=2_000)
+
+
 # ---- train / eval / predict ----------------------------------------------------------------------------
 
 def train_args(store, root, out):

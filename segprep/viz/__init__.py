@@ -19,6 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
+from segprep.errors import write_error
+
 __all__ = ["default_view", "write_figures"]
 
 
@@ -58,7 +60,10 @@ def write_figures(out_dir, *, dataset: str, root, store, runs: list, version: st
     from segprep.viz.source import open_viz_store, resolve_scan, resolve_view
 
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise write_error(out_dir, e, "cannot create the figures directory") from None
     runs = [Path(r) for r in runs]
     top = open_viz_store(store, dataset)
     groups = {n for n, _ in top.groups()}

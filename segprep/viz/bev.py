@@ -16,6 +16,7 @@ import numpy as np
 from segprep.errors import InputError
 from segprep.labels import CLASSES, IGNORE
 from segprep.viz.colors import BEV_IGNORE_COLOR, CORRECT_COLOR, INCORRECT_COLOR, class_palette, colorize_labels
+from segprep.viz.image import write_figure
 from segprep.viz.source import load_scan, open_viz_store, resolve_scan, resolve_view, view_info
 
 __all__ = ["bev_axes", "bev_figure", "bev_raster", "default_bev_scan", "error_colors", "predict_scan",
@@ -145,11 +146,10 @@ def bev_figure(out: str | Path, runs: list, *, store: str | Path, root: str | Pa
         lax.legend(handles=leg, loc="upper center", ncol=3, fontsize=7, frameon=False)
     fig.suptitle(f"scan {k} ({s.info.id}), bird's eye view, ego at the centre", fontsize=10)
     fig.tight_layout()
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=dpi)
-    plt.close(fig)
-    return out
+    try:
+        return write_figure(out, lambda tmp: fig.savefig(tmp, dpi=dpi, format="png"))
+    finally:
+        plt.close(fig)
 
 
 def default_bev_scan(top, store) -> int:

@@ -7,13 +7,17 @@ or matplotlib.
 
 from __future__ import annotations
 
+import contextlib
 import os
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 
+from segprep.errors import write_error
+
 __all__ = ["blend", "boundaries", "caption", "draw_dots", "legend_strip", "read_image", "save_png", "tile",
-           "upsample_grid"]
+           "upsample_grid", "write_figure"]
 
 
 def read_image(path: str | Path, hw: tuple[int, int] | None = None) -> np.ndarray:
@@ -33,16 +37,28 @@ def read_image(path: str | Path, hw: tuple[int, int] | None = None) -> np.ndarra
     return arr
 
 
+def write_figure(path: str | Path, write: Callable[[Path], None]) -> Path:
+    """`write(tmp)` a PNG beside `path`, then rename it to `path` (a failed write leaves no partial figure and
+    no temporary file; the error names `path`, segprep.errors.write_error). Returns the path."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}.png")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        write(tmp)
+        os.replace(tmp, path)
+    except OSError as e:
+        with contextlib.suppress(OSError):  # absent, or its directory is what failed
+            tmp.unlink()
+        raise write_error(path, e, "cannot write the figure") from None
+    return path
+
+
 def save_png(path: str | Path, image: np.ndarray) -> Path:
-    """Write an (H, W, 3) uint8 array as PNG (atomically: written beside, then renamed). Returns the path."""
+    """Write an (H, W, 3) uint8 array as PNG (write_figure). Returns the path."""
     from PIL import Image
 
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}.png")
-    Image.fromarray(np.ascontiguousarray(image, dtype=np.uint8)).save(tmp, format="PNG")
-    os.replace(tmp, path)
-    return path
+    pil = Image.fromarray(np.ascontiguousarray(image, dtype=np.uint8))
+    return write_figure(path, lambda tmp: pil.save(tmp, format="PNG"))
 
 
 def boundaries(labels: np.ndarray, width: int = 1) -> np.ndarray:

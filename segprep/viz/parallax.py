@@ -6,6 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
+from segprep.viz.image import write_figure
+
 __all__ = ["parallax_figure", "parallax_plot"]
 
 
@@ -54,11 +56,10 @@ def parallax_plot(report: dict, out: str | Path, dpi: int = 100) -> Path:
     fig.suptitle(f"{len(report['camera'])} views; shift = median over points seen under both poses, distance in "
                  f"[{report['near']}, {report['far']}] m", fontsize=9)
     fig.tight_layout()
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=dpi)
-    plt.close(fig)
-    return out
+    try:
+        return write_figure(out, lambda tmp: fig.savefig(tmp, dpi=dpi, format="png"))
+    finally:
+        plt.close(fig)
 
 
 def parallax_figure(out: str | Path, *, store: str | Path, root: str | Path, dataset: str | None = None,
