@@ -1,7 +1,7 @@
 """`segprep` entry point. Command modules register themselves on the shared Typer app.
 
 Exit codes: 0 success, 1 failure (also an environment failure such as a full disk), 2 bad input or usage
-(also an output location the user cannot write).
+(also an output location the user cannot write), 130 interrupted (Ctrl-C).
 """
 
 from __future__ import annotations
@@ -30,8 +30,8 @@ __all__ = ["app", "main"]
 def main() -> None:
     """Console entry point: bad input is one line on stderr and exit code 2, never a traceback.
 
-    Typer handles --help, --version and Ctrl-C; a usage error (click's, vendored by Typer) and everything
-    the library raises are turned into one line here.
+    Typer handles --help and --version. A usage error (click's, vendored by Typer), Ctrl-C (exit 130) and
+    everything the library raises are turned into one line here.
     """
     # zarr reads through asyncio: a failed read leaves sibling coroutines that are collected unawaited,
     # and Python would print a RuntimeWarning after the error line (segprep itself has no coroutines)
@@ -59,7 +59,24 @@ def main() -> None:
             traceback.print_exc()
         typer.echo(f"error: {type(e).__name__}: {e} (set SEGPREP_DEBUG=1 for a traceback)", err=True)
         _exit(1)
-    sys.exit(code if isinstance(code, int) else 0)  # --help, --version: 0; Ctrl-C: 130
+    if code == INTERRUPTED:  # Typer's exit code for Ctrl-C, after which it prints nothing
+        typer.echo(interrupted_line(sys.argv[1:]), err=True)
+        _exit(INTERRUPTED)
+    sys.exit(code if isinstance(code, int) else 0)  # --help, --version: 0
+
+
+INTERRUPTED = 130
+RESUMABLE = {"masks", "rays", "train"}  # finished views / the last epoch's checkpoint are kept: --resume continues
+
+
+def interrupted_line(argv: list[str]) -> str:
+    """The one line for Ctrl-C: what the user can do next."""
+    command = next((a for a in argv if not a.startswith("-")), "")
+    if command in RESUMABLE:
+        return "error: interrupted; what is finished is kept: rerun with --resume to continue"
+    if command == "demo":
+        return "error: interrupted; rerun the same command to continue the demo"
+    return "error: interrupted"
 
 
 def usage_error_line(e: TyperException) -> str:

@@ -167,6 +167,47 @@ def test_resume_continues_to_the_same_weights(data, tmp_path):
 
 # ---- the inference model -------------------------------------------------------------------------
 
+def test_ctrl_c_is_one_line_and_the_run_resumes(data, tmp_path):
+    """SIGINT (Ctrl-C) during `segprep train`: exit 130 and one stderr line saying how to continue; the
+    checkpoint of the last finished epoch is kept and `--resume` continues from it."""
+    import signal
+    import time
+
+    run = tmp_path / "run"
+    p = cli_process.start(["train", "--dataset", "nuscenes", "--root", data["n_root"], "--store", data["n_store"],
+                           "--mode", "sup-only", "--width", 4, "--max-points", 1500, "--threads", 1, "--epochs", 500,
+                           "--max-steps", 1000, "--out", run], env=dict(os.environ, OMP_NUM_THREADS="1"))
+    metrics, deadline = run / "metrics.jsonl", time.monotonic() + 120
+    while p.poll() is None and time.monotonic() < deadline and (
+            not metrics.exists() or len(metrics.read_text().splitlines()) < 2):
+        time.sleep(0.05)
+    p.send_signal(signal.SIGINT)
+    out, err = p.communicate(timeout=120)
+    assert p.returncode == 130, (out, err)
+    assert err.splitlines() == ["error: interrupted; what is finished is kept: rerun with --resume to continue"]
+    step = torch.load(run / "checkpoint.pt", weights_only=False)["step"]
+    assert step >= 1  # one step per epoch here: every finished step is checkpointed
+    r = _check(segprep_cli("train", "--out", run, "--resume", "--max-steps", step + 1))
+    assert f"step {step + 1} (1 this run" in r.stdout
+
+
+def test_deferred_interrupts_finish_the_block_then_raise():
+    import signal
+
+    from segprep.interrupts import deferred_interrupts
+
+    done = []
+    with pytest.raises(KeyboardInterrupt):
+        with deferred_interrupts():
+            with deferred_interrupts():  # nested: the outer block ends first too
+                os.kill(os.getpid(), signal.SIGINT)
+                done.append("inner")
+            done.append("outer")
+    assert done == ["inner", "outer"] and signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    with deferred_interrupts():  # no signal: nothing raised
+        done.append("quiet")
+
+
 def test_inference_model_has_no_nerf_parameters(data, tmp_path):
     from segprep.model import Cylinder3D
     from segprep.train.engine import Trainer

@@ -62,12 +62,13 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
-from segprep.errors import CarriedInputError, InputError, os_error_in, write_error
+from segprep.errors import CarriedInputError, InputError, write_error
+from segprep.interrupts import deferred_interrupts
 from segprep.labels import CLASSES, IGNORE, num_classes
 from segprep.train.config import CONFIG_NAME, TrainConfig
 from segprep.train.data import MixedBatchSampler, ScanDataset, build_index, make_loader
 from segprep.train.losses import combined_loss, semantic_loss
-from segprep.train.model import MODEL_NAME, SegmentationModel, save_inference_model
+from segprep.train.model import MODEL_NAME, SegmentationModel, atomic_torch_save, save_inference_model
 from segprep.train.pseudo_labels import confidence_sampler, no_sam_pseudo_labels, perspective_pseudo_labels
 
 __all__ = ["CHECKPOINT_NAME", "METRICS_NAME", "Trainer", "resolve_device", "train", "voxel_majority"]
@@ -147,22 +148,6 @@ def _autocast_dtype(cfg: TrainConfig, device: torch.device) -> torch.dtype | Non
     if cfg.amp == "bf16" or (cfg.amp == "auto" and torch.cuda.is_bf16_supported()):
         return torch.bfloat16
     return torch.float16
-
-
-def _atomic_torch_save(obj, path: Path) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        with open(tmp, "wb") as f:
-            torch.save(obj, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException as e:
-        tmp.unlink(missing_ok=True)
-        ose = os_error_in(e)  # torch.save reports a failed write (disk full) as a RuntimeError
-        if ose is not None and isinstance(e, Exception):
-            raise write_error(path, ose) from None
-        raise
 
 
 @dataclass
@@ -331,8 +316,9 @@ class Trainer:
 
     def save_checkpoint(self) -> None:
         if self.dist.main:
-            _atomic_torch_save(self.checkpoint_state(), self.run_dir / CHECKPOINT_NAME)
-            save_inference_model(self.model, self.run_dir / MODEL_NAME, self.model_meta())
+            with deferred_interrupts():  # Ctrl-C: both files of this step, or neither
+                atomic_torch_save(self.checkpoint_state(), self.run_dir / CHECKPOINT_NAME)
+                save_inference_model(self.model, self.run_dir / MODEL_NAME, self.model_meta())
         self._barrier()
 
     def model_meta(self) -> dict:

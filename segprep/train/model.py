@@ -21,11 +21,13 @@ import torch
 from torch import nn
 
 from segprep.errors import InputError, os_error_in, write_error
+from segprep.interrupts import deferred_interrupts
 from segprep.model.cylinder3d import Cylinder3D
 from segprep.nerf import NeRFField, VoxelHash, predict_points, render_rays
 from segprep.voxel_grid import VoxelGrid
 
-__all__ = ["MODEL_FORMAT", "MODEL_NAME", "SegmentationModel", "load_inference_model", "save_inference_model"]
+__all__ = ["MODEL_FORMAT", "MODEL_NAME", "SegmentationModel", "atomic_torch_save", "load_inference_model",
+           "save_inference_model"]
 
 MODEL_NAME = "model.pt"
 MODEL_FORMAT = "segprep-inference-model-1"
@@ -83,15 +85,23 @@ def save_inference_model(model: SegmentationModel, path: str | Path, meta: dict)
     sd = model.inference_state_dict()
     assert all(k.startswith("net.") for k in sd) and not any(k.startswith("nerf.") for k in sd), \
         "the inference model must hold the backbone and vox head only"
-    path = Path(path)
+    atomic_torch_save({"format": MODEL_FORMAT, "state_dict": sd, "meta": meta}, Path(path))
+
+
+def atomic_torch_save(obj, path: Path) -> None:
+    """torch.save to a temporary file beside `path`, fsync, then rename: `path` is the old file or the new one,
+    never a partial one. A failed write (disk full) is `write_error(path)`; Ctrl-C waits for the write to end."""
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     try:
-        with open(tmp, "wb") as f:  # a file object: a failed write (disk full) surfaces as its OSError
-            torch.save({"format": MODEL_FORMAT, "state_dict": sd, "meta": meta}, f)
-        os.replace(tmp, path)
+        with deferred_interrupts():
+            with open(tmp, "wb") as f:  # a file object: a failed write surfaces as its OSError
+                torch.save(obj, f)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, path)
     except BaseException as e:
         tmp.unlink(missing_ok=True)
-        ose = os_error_in(e)
+        ose = os_error_in(e)  # torch.save reports a failed write as a RuntimeError raised from the OSError
         if ose is not None and isinstance(e, Exception):
             raise write_error(path, ose) from None
         raise
