@@ -495,7 +495,7 @@ def _(ctx):
     blocker.write_text("mine\n")
     store = blocker / "s.zarr"
     return Expect(("calib", "--dataset", "nuscenes", "--root", ctx.data.n, "--store", store), 2, store,
-                  r"\(File exists: .*out\)|Not a directory", [blocker])
+                  r"\(File exists: .*out\)", [blocker])
 
 
 @case("calib", "full disk (new store)")
@@ -573,7 +573,7 @@ def _(ctx):
     blocker = ctx.tmp / "out"
     blocker.write_text("mine\n")
     out = blocker / "m"
-    return Expect((*EXPORT, "--out", out), 2, out, r"\(File exists: .*out\)|Not a directory", [blocker])
+    return Expect((*EXPORT, "--out", out), 2, out, r"\(File exists: .*out\)", [blocker])
 
 
 @case("export-sam", "full disk")
