@@ -1,7 +1,8 @@
 """`segprep` entry point. Command modules register themselves on the shared Typer app.
 
 Exit codes: 0 success, 1 failure (also an environment failure such as a full disk), 2 bad input or usage
-(also an output location the user cannot write), 130 interrupted (Ctrl-C).
+(also an output location the user cannot write), 130 interrupted (Ctrl-C), 128 + signal: `train` stopped by
+SIGTERM / SIGUSR1 after its checkpoint (cli/train.py).
 """
 
 from __future__ import annotations

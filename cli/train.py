@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import signal
 import sys
 from pathlib import Path
 from typing import Optional
@@ -102,6 +103,11 @@ def train(
                    f"{s['unlabeled']} unlabeled scans, {s['world_size']} process(es) on {s['device']} "
                    f"({s['backend']} backend), {s['seconds']:.1f} s, data wait {100 * s['data_wait_fraction']:.1f} %")
         typer.echo(f"  run {out}: config.json, metrics.jsonl, checkpoint.pt, model.pt (inference: backbone + vox head)")
+    if s["stopped"]:  # SIGTERM / SIGUSR1: the step finished, the checkpoint is written; 128 + signal, as a kill
+        if rank0:
+            typer.echo(f"error: stopped by {s['stopped']} after step {s['steps']}; the checkpoint is saved: rerun "
+                       "with --resume to continue", err=True)
+        raise typer.Exit(128 + (s["stop_signal"] or signal.SIGTERM))
 
 
 @app.command("eval")

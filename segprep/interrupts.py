@@ -1,4 +1,5 @@
-"""Ctrl-C held back over a write that an interrupt would corrupt rather than stop."""
+"""Signals: Ctrl-C held back over a write that an interrupt would corrupt rather than stop, and the stop
+request (SIGTERM, SIGUSR1) of a cluster's scheduler turned into a flag a loop can act on."""
 
 from __future__ import annotations
 
@@ -7,8 +8,13 @@ import signal
 import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
+from dataclasses import dataclass
 
-__all__ = ["deferred_interrupts"]
+__all__ = ["STOP_SIGNALS", "StopRequest", "deferred_interrupts", "stop_requests"]
+
+# SLURM sends SIGTERM before killing a preempted or timed-out job (and SIGUSR1 with --signal=USR1@SECONDS);
+# torchrun forwards SIGTERM to its workers.
+STOP_SIGNALS = tuple(getattr(signal, name) for name in ("SIGTERM", "SIGUSR1") if hasattr(signal, name))
 
 
 @contextmanager
@@ -37,3 +43,36 @@ def deferred_interrupts() -> Iterator[None]:
             previous(signal.SIGINT, held[0])  # default_int_handler: KeyboardInterrupt
         elif previous == signal.SIG_DFL:
             os.kill(os.getpid(), signal.SIGINT)
+
+
+@dataclass
+class StopRequest:
+    """The first stop signal received while `stop_requests` was active (None: none)."""
+
+    signal: int | None = None
+
+    @property
+    def name(self) -> str | None:
+        return None if self.signal is None else signal.Signals(self.signal).name
+
+
+@contextmanager
+def stop_requests(signums: tuple[int, ...] = STOP_SIGNALS) -> Iterator[StopRequest]:
+    """Within the block, `signums` do not kill the process: the first one received is recorded in the yielded
+    StopRequest, for the caller to finish what it is doing and stop cleanly. The previous handlers are
+    restored when the block ends. Outside the main thread (no handler can be set) nothing is caught."""
+    request = StopRequest()
+    if threading.current_thread() is not threading.main_thread():
+        yield request
+        return
+
+    def record(signum, frame):
+        if request.signal is None:
+            request.signal = signum
+
+    previous = {s: signal.signal(s, record) for s in signums}
+    try:
+        yield request
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler if handler is not None else signal.SIG_DFL)

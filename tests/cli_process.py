@@ -73,7 +73,8 @@ def _text(data: bytes) -> str:
 class ForkedProcess:
     """The part of subprocess.Popen (text mode, stdout and stderr piped) that the tests use."""
 
-    def __init__(self, args: list[str], env: dict, cwd: str, fsize: int | None, drop_dac: bool):
+    def __init__(self, args: list[str], env: dict, cwd: str, fsize: int | None, drop_dac: bool,
+                 new_session: bool = False):
         self.args = [sys.executable, "-m", "segprep", *args]
         self.returncode: int | None = None
         out_r, out_w = os.pipe()
@@ -82,7 +83,7 @@ class ForkedProcess:
         try:
             self._conn.connect(_server())
             req = json.dumps({"argv": list(args), "env": env, "cwd": cwd, "fsize": fsize,
-                              "drop_dac": drop_dac}).encode()
+                              "drop_dac": drop_dac, "new_session": new_session}).encode()
             socket.send_fds(self._conn, [struct.pack("!I", len(req))], [out_w, err_w])
             self._conn.sendall(req)
         finally:
@@ -182,18 +183,21 @@ def _server() -> str:
     return _state["path"]
 
 
-def start(args, *, env: dict | None = None, cwd=None, fsize: int | None = None, drop_dac: bool = False):
+def start(args, *, env: dict | None = None, cwd=None, fsize: int | None = None, drop_dac: bool = False,
+          new_session: bool = False):
     """`python -m segprep ARGS`, started (stdout and stderr piped, text mode, stdin /dev/null): a fork of this
     worker's server, or a subprocess.Popen with SEGPREP_TEST_FRESH_PROCESS=1. `fsize`: RLIMIT_FSIZE in the
-    child (a full disk); `drop_dac`: as root, the child obeys permission bits."""
+    child (a full disk); `drop_dac`: as root, the child obeys permission bits; `new_session`: the child leads
+    its own process group (os.killpg(p.pid, sig) signals it and its children, as a cluster scheduler does)."""
     args = [str(a) for a in args]
     env = dict(os.environ if env is None else env)
     cwd = os.path.abspath(cwd if cwd is not None else os.getcwd())
     if os.environ.get(FRESH_ENV) == "1":
         return subprocess.Popen([sys.executable, "-m", "segprep", *args], stdin=subprocess.DEVNULL,
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=cwd,
-                                preexec_fn=(lambda: _limits(fsize, drop_dac)) if fsize or drop_dac else None)
-    return ForkedProcess(args, env, cwd, fsize, drop_dac)
+                                preexec_fn=(lambda: _limits(fsize, drop_dac)) if fsize or drop_dac else None,
+                                start_new_session=new_session)
+    return ForkedProcess(args, env, cwd, fsize, drop_dac, new_session)
 
 
 def run(args, *, timeout: float | None = 600, **kw) -> subprocess.CompletedProcess:
@@ -299,6 +303,8 @@ def _run_command(req: dict) -> None:
     os.chdir(req["cwd"])
     sys.path[0] = req["cwd"]  # as `python -m` sets it
     _limits(req["fsize"], req["drop_dac"])
+    if req["new_session"]:
+        os.setsid()
     sys.argv = ["-m", *req["argv"]]
     code = 0
     try:

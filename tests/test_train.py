@@ -130,13 +130,25 @@ def test_ablation_modes_train_and_log_their_terms(data, tmp_path, mode):
 # ---- exact resume ---------------------------------------------------------------------------------
 
 def test_resume_continues_to_the_same_weights(data, tmp_path):
-    """3 steps straight == 1 step (2 DataLoader workers), stop, `segprep train --resume` to 3 (1 worker).
-    2 steps per epoch, so the resumed run crosses an epoch boundary (gamma 1 -> 0, a new permutation)."""
+    """3 steps straight == 1 step (2 DataLoader workers), stopped by SIGTERM mid-epoch, `segprep train
+    --resume` to 3 (1 worker). 2 steps per epoch, so the resumed run crosses an epoch boundary (gamma 1 -> 0,
+    a new permutation)."""
+    import signal
+
     from segprep.train.engine import train
 
     cfg = tiny(data, max_steps=3, max_points=1500, rays_per_view=60)
     train(cfg, tmp_path / "a")
-    train(dataclasses.replace(cfg, max_steps=1, workers=2), tmp_path / "b")  # items do not depend on workers
+
+    def preempt(m):  # the scheduler's signal arrives during step 1's bookkeeping
+        if m["step"] == 1:
+            os.kill(os.getpid(), signal.SIGTERM)
+
+    handler = signal.getsignal(signal.SIGTERM)
+    s = train(dataclasses.replace(cfg, workers=2), tmp_path / "b", progress=preempt)  # items do not depend on workers
+    assert (s["stopped"], s["stop_signal"], s["steps"]) == ("SIGTERM", signal.SIGTERM, 1)
+    assert signal.getsignal(signal.SIGTERM) is handler
+    assert torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=False)["step_in_epoch"] == 1
     assert len((tmp_path / "b" / "metrics.jsonl").read_text().splitlines()) == 1
     with open(tmp_path / "b" / "metrics.jsonl", "a") as f:  # a step logged after the checkpoint (killed run)
         f.write(json.dumps({"step": 2, "loss": -1.0}) + "\n" + '{"step": 3, "lo')  # and a torn line
@@ -189,6 +201,51 @@ def test_ctrl_c_is_one_line_and_the_run_resumes(data, tmp_path):
     assert step >= 1  # one step per epoch here: every finished step is checkpointed
     r = _check(segprep_cli("train", "--out", run, "--resume", "--max-steps", step + 1))
     assert f"step {step + 1} (1 this run" in r.stdout
+
+
+def test_sigterm_to_the_process_group_stops_after_the_step_with_a_checkpoint(data, tmp_path):
+    """A scheduler's SIGTERM to the whole process group (main process and DataLoader worker): the step
+    finishes, its checkpoint is written, exit 143 (128 + SIGTERM) and one stderr line; the run resumes."""
+    import signal
+    import time
+
+    run = tmp_path / "run"
+    p = cli_process.start(["train", "--dataset", "nuscenes", "--root", data["n_root"], "--store", data["n_store"],
+                           "--width", 4, "--max-points", 1500, "--rays-per-view", 60, "--threads", 1, "--workers", 1,
+                           "--epochs", 500, "--max-steps", 1000, "--out", run],
+                          env=dict(os.environ, OMP_NUM_THREADS="1"), new_session=True)
+    metrics, deadline = run / "metrics.jsonl", time.monotonic() + 120
+    while p.poll() is None and time.monotonic() < deadline and (not metrics.exists() or not metrics.read_text()):
+        time.sleep(0.05)
+    os.killpg(p.pid, signal.SIGTERM)
+    out, err = p.communicate(timeout=120)
+    assert p.returncode == 128 + signal.SIGTERM, (out, err)
+    step = json.loads(metrics.read_text().splitlines()[-1])["step"]
+    assert err.splitlines() == [f"error: stopped by SIGTERM after step {step}; the checkpoint is saved: rerun with "
+                                "--resume to continue"]
+    assert torch.load(run / "checkpoint.pt", weights_only=False)["step"] == step  # mid-epoch too (2 per epoch)
+    assert sorted(f.name for f in run.iterdir()) == ["checkpoint.pt", "config.json", "metrics.jsonl", "model.pt"]
+    # what a SIGKILL during a save leaves: the resumed run deletes it; a live process's file is kept
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    (run / f".checkpoint.pt.tmp-{int(dead.stdout)}").write_bytes(b"partial")
+    (run / f".model.pt.tmp-{os.getpid()}").write_bytes(b"being written")
+    r = _check(segprep_cli("train", "--out", run, "--resume", "--max-steps", step + 1))
+    assert f"step {step + 1} (1 this run" in r.stdout
+    assert sorted(f.name for f in run.iterdir() if f.name.startswith(".")) == [f".model.pt.tmp-{os.getpid()}"]
+
+
+def test_stop_requests_record_the_first_signal_and_restore_the_handlers():
+    import signal
+
+    from segprep.interrupts import stop_requests
+
+    before = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGUSR1)}
+    with stop_requests() as request:
+        assert request.signal is None
+        os.kill(os.getpid(), signal.SIGUSR1)
+        os.kill(os.getpid(), signal.SIGTERM)
+        assert (request.signal, request.name) == (signal.SIGUSR1, "SIGUSR1")  # still running: nothing killed
+    assert {s: signal.getsignal(s) for s in before} == before
 
 
 def test_deferred_interrupts_finish_the_block_then_raise():
@@ -253,6 +310,40 @@ def test_two_process_gloo_ddp(data, tmp_path):
     assert ck["world_size"] == 2 and ck["step"] == 2 and (tmp_path / "run" / "model.pt").is_file()
     # with 2 processes an epoch is 1 step (2 labeled scans / (1 per batch x 2 processes))
     assert ck["epoch"] == 2 and lines[1]["epoch"] == 1
+
+
+def test_ddp_ranks_stop_together_when_one_is_signalled(data, tmp_path):
+    """SIGTERM to rank 1 only: both processes stop after the same step (they agree after every step), and
+    rank 0 writes the checkpoint of that step and says so."""
+    import signal
+    import time
+
+    exe = shutil.which("torchrun")
+    launcher = [exe] if exe else [sys.executable, "-m", "torch.distributed.run"]
+    cfg = tiny(data, deterministic=False, max_points=1000, rays_per_view=50, epochs=500)
+    conf = tmp_path / "tiny.json"
+    conf.write_text(json.dumps(cfg.to_dict()))
+    run = tmp_path / "run"
+    p = subprocess.Popen(launcher + ["--nproc_per_node", "2", "--master_port", str(30500 + os.getpid() % 1000),
+                                     "-m", "segprep", "train", "--config", str(conf), "--out", str(run),
+                                     "--device", "cpu"],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         env=dict(os.environ, OMP_NUM_THREADS="1"))
+    metrics, deadline = run / "metrics.jsonl", time.monotonic() + 200
+    while p.poll() is None and time.monotonic() < deadline and (not metrics.exists() or not metrics.read_text()):
+        time.sleep(0.05)
+
+    def rank_of(pid):
+        env = Path(f"/proc/{pid}/environ").read_bytes().split(b"\0")
+        return next((int(e[5:]) for e in env if e.startswith(b"RANK=")), None)
+
+    workers = Path(f"/proc/{p.pid}/task/{p.pid}/children").read_text().split()
+    os.kill(next(int(w) for w in workers if rank_of(w) == 1), signal.SIGTERM)
+    out, err = p.communicate(timeout=200)
+    step = json.loads(metrics.read_text().splitlines()[-1])["step"]
+    assert f"error: stopped by a stop signal to another process after step {step}; the checkpoint is saved" in err, err
+    ck = torch.load(run / "checkpoint.pt", weights_only=False)
+    assert ck["step"] == step and ck["world_size"] == 2
 
 
 # ---- the data layer -----------------------------------------------------------------------------

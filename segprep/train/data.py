@@ -38,6 +38,7 @@ first, rays and projections concatenated with the batch index of their scan.
 from __future__ import annotations
 
 import math
+import signal
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -45,6 +46,7 @@ import numpy as np
 import torch
 
 from segprep.errors import CarriedInputError, InputError
+from segprep.interrupts import STOP_SIGNALS
 from segprep.labels import IGNORE
 from segprep.train.config import TrainConfig
 
@@ -545,6 +547,8 @@ class MixedBatchSampler:
 
 def _worker_init(_):
     torch.set_num_threads(1)
+    for signum in STOP_SIGNALS:  # a scheduler signals the whole process group: the main process decides
+        signal.signal(signum, signal.SIG_IGN)
 
 
 class _CarryInputErrors(torch.utils.data.Dataset):

@@ -38,6 +38,12 @@ pseudo-label statistics), checkpoint.pt (model, optimizer, scheduler, scaler, sa
 states, epoch / step; written atomically at the end of every epoch, every `checkpoint_every` steps and
 when the run stops), model.pt (the inference model: backbone + vox head, no NeRF parameter).
 
+Stopping: SIGTERM or SIGUSR1 (a scheduler's preemption or time limit; SLURM `--signal=USR1@120`) does not
+kill a run: the step in progress finishes, the checkpoint is written and `run()` returns with
+summary["stopped"] naming the signal; `--resume` continues exactly. Under DDP the processes agree
+after every step (one all-reduce of a flag), so all stop after the same step. DataLoader workers ignore
+these signals (a scheduler signals the whole process group) and are shut down by the main process.
+
 Exact resume: `train(cfg, run_dir, resume=True)` restores everything above and continues with the
 batch it would have drawn next: items depend only on (seed, epoch, slot), so N steps in one go and k
 steps + resume to N give identical weights (bitwise on the CPU with the torch backend; run with
@@ -63,12 +69,18 @@ import torch
 import torch.distributed as dist
 
 from segprep.errors import CarriedInputError, InputError, write_error
-from segprep.interrupts import deferred_interrupts
+from segprep.interrupts import StopRequest, deferred_interrupts, stop_requests
 from segprep.labels import CLASSES, IGNORE, num_classes
 from segprep.train.config import CONFIG_NAME, TrainConfig
 from segprep.train.data import MixedBatchSampler, ScanDataset, build_index, make_loader
 from segprep.train.losses import combined_loss, semantic_loss
-from segprep.train.model import MODEL_NAME, SegmentationModel, atomic_torch_save, save_inference_model
+from segprep.train.model import (
+    MODEL_NAME,
+    SegmentationModel,
+    atomic_torch_save,
+    remove_stale_temporaries,
+    save_inference_model,
+)
 from segprep.train.pseudo_labels import confidence_sampler, no_sam_pseudo_labels, perspective_pseudo_labels
 
 __all__ = ["CHECKPOINT_NAME", "METRICS_NAME", "Trainer", "resolve_device", "train", "voxel_majority"]
@@ -288,6 +300,7 @@ class Trainer:
                 self.cfg.save(self.run_dir / CONFIG_NAME)
                 if self._restart:  # steps logged before the failure were never checkpointed: they are redone
                     (self.run_dir / METRICS_NAME).unlink(missing_ok=True)
+                remove_stale_temporaries(self.run_dir)  # of a run killed while it saved
             except OSError as e:
                 raise write_error(self.run_dir / CONFIG_NAME, e) from None
         self._barrier()
@@ -517,16 +530,32 @@ class Trainer:
             return True
         return self.epoch >= self.cfg.epochs
 
+    def _stop_agreed(self, request: StopRequest) -> bool:
+        """Whether any process has received a stop signal; every process gets the same answer."""
+        if self.dist.world_size == 1:
+            return request.signal is not None
+        flag = torch.tensor([float(request.signal is not None)])
+        if dist.get_backend() == "nccl":
+            flag = flag.to(self.device)
+        dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+        return bool(flag.item())
+
     def run(self) -> dict:
-        """Train until the last epoch or max_steps; checkpoint and model written. Returns a summary."""
+        """Train until the last epoch, max_steps or a stop signal; checkpoint and model written. Returns a
+        summary."""
+        with stop_requests() as request:
+            return self._run(request)
+
+    def _run(self, request: StopRequest) -> dict:
         cfg = self.cfg
         self._t_start = time.perf_counter()
         first_step = self.step
         wait_total = step_total = 0.0
         metrics_file = open(self.run_dir / METRICS_NAME, "a") if self.dist.main else None
         last_saved = None
+        stopped = False
         try:
-            while not self.done():
+            while not self.done() and not stopped:
                 if self.step_in_epoch >= self.steps_per_epoch:
                     self.epoch, self.step_in_epoch = self.epoch + 1, 0
                     continue
@@ -561,6 +590,9 @@ class Trainer:
                         if cfg.checkpoint_every is not None and self.step % cfg.checkpoint_every == 0:
                             self.save_checkpoint()
                             last_saved = self.step
+                        if not self.done() and self._stop_agreed(request):  # a run that just ended ended
+                            stopped = True
+                            break
                 finally:
                     del it
                 if self.step_in_epoch >= self.steps_per_epoch:
@@ -578,7 +610,10 @@ class Trainer:
                 "seconds": time.perf_counter() - self._t_start,
                 "data_wait_fraction": wait_total / step_total if step_total else 0.0,
                 "world_size": self.dist.world_size, "device": str(self.device), "backend": self.backend,
-                "labeled": len(self.index.labeled), "unlabeled": len(self.index.unlabeled)}
+                "labeled": len(self.index.labeled), "unlabeled": len(self.index.unlabeled),
+                # the signal, or None; a process told by another to stop names no signal of its own
+                "stopped": (request.name or "a stop signal to another process") if stopped else None,
+                "stop_signal": request.signal if stopped else None}
 
     def close(self) -> None:
         if self.dist.initialized_here and dist.is_initialized():

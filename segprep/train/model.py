@@ -27,7 +27,7 @@ from segprep.nerf import NeRFField, VoxelHash, predict_points, render_rays
 from segprep.voxel_grid import VoxelGrid
 
 __all__ = ["MODEL_FORMAT", "MODEL_NAME", "SegmentationModel", "atomic_torch_save", "load_inference_model",
-           "save_inference_model"]
+           "remove_stale_temporaries", "save_inference_model"]
 
 MODEL_NAME = "model.pt"
 MODEL_FORMAT = "segprep-inference-model-1"
@@ -80,6 +80,9 @@ class SegmentationModel(nn.Module):
         return {f"net.{k}": v.detach().cpu().clone() for k, v in self.net.state_dict().items()}
 
 
+TMP_INFIX = ".tmp-"  # .checkpoint.pt.tmp-PID: the temporary file of an atomic write by process PID
+
+
 def save_inference_model(model: SegmentationModel, path: str | Path, meta: dict) -> None:
     """RUN_DIR/model.pt, atomically; refuses (AssertionError) to write any NeRF parameter."""
     sd = model.inference_state_dict()
@@ -91,7 +94,7 @@ def save_inference_model(model: SegmentationModel, path: str | Path, meta: dict)
 def atomic_torch_save(obj, path: Path) -> None:
     """torch.save to a temporary file beside `path`, fsync, then rename: `path` is the old file or the new one,
     never a partial one. A failed write (disk full) is `write_error(path)`; Ctrl-C waits for the write to end."""
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp = path.with_name(f".{path.name}{TMP_INFIX}{os.getpid()}")
     try:
         with deferred_interrupts():
             with open(tmp, "wb") as f:  # a file object: a failed write surfaces as its OSError
@@ -105,6 +108,30 @@ def atomic_torch_save(obj, path: Path) -> None:
         if ose is not None and isinstance(e, Exception):
             raise write_error(path, ose) from None
         raise
+
+
+def remove_stale_temporaries(directory: Path) -> list[Path]:
+    """Delete the temporary files of atomic_torch_save left in `directory` by a process that no longer runs
+    (killed with SIGKILL mid-write: each may be as large as a checkpoint). A file whose writer's pid is alive
+    on this machine is kept: it may be writing now. Returns what was deleted."""
+    gone = []
+    for tmp in directory.glob(f".*{TMP_INFIX}*"):
+        pid = tmp.name.rpartition(TMP_INFIX)[2]
+        if not pid.isdigit() or _alive(int(pid)):
+            continue
+        tmp.unlink(missing_ok=True)
+        gone.append(tmp)
+    return gone
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
 
 
 def load_inference_model(run_dir: str | Path, device: str | torch.device = "cpu",
