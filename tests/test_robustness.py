@@ -1088,7 +1088,8 @@ def test_sigkill_at_a_random_point_then_resume_is_byte_identical(command, seed, 
 HOLD = """
 import sys
 from pathlib import Path
-from segprep.store.sharded import FileLock, _lock_dir
+from segprep.file_lock import FileLock
+from segprep.store.sharded import _lock_dir
 lock = FileLock(_lock_dir(Path(sys.argv[1])) / sys.argv[2])
 assert lock.acquire(exclusive=True, blocking=False)
 print("held", flush=True)

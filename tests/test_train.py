@@ -205,8 +205,10 @@ def test_ctrl_c_is_one_line_and_the_run_resumes(data, tmp_path):
 
 def test_sigterm_to_the_process_group_stops_after_the_step_with_a_checkpoint(data, tmp_path):
     """A scheduler's SIGTERM to the whole process group (main process and DataLoader worker): the step
-    finishes, its checkpoint is written, exit 143 (128 + SIGTERM) and one stderr line; the run resumes."""
+    finishes, its checkpoint is written, exit 143 (128 + SIGTERM) and one stderr line. A second train on the
+    directory while its lock is held is refused; the run resumes and deletes a killed save's temporary file."""
     import signal
+    import socket
     import time
 
     run = tmp_path / "run"
@@ -224,14 +226,27 @@ def test_sigterm_to_the_process_group_stops_after_the_step_with_a_checkpoint(dat
     assert err.splitlines() == [f"error: stopped by SIGTERM after step {step}; the checkpoint is saved: rerun with "
                                 "--resume to continue"]
     assert torch.load(run / "checkpoint.pt", weights_only=False)["step"] == step  # mid-epoch too (2 per epoch)
-    assert sorted(f.name for f in run.iterdir()) == ["checkpoint.pt", "config.json", "metrics.jsonl", "model.pt"]
+    assert sorted(f.name for f in run.iterdir()) == [".segprep-train.lock", "checkpoint.pt", "config.json",
+                                                     "metrics.jsonl", "model.pt"]
+    # a second train on the directory while one runs (a requeued job): refused, nothing touched
+    from segprep.file_lock import FileLock
+
+    before = {f.name: f.read_bytes() for f in run.iterdir() if not f.name.startswith(".")}
+    held = FileLock(run / ".segprep-train.lock")
+    assert held.acquire(blocking=False)
+    r = segprep_cli("train", "--out", run, "--resume")
+    held.release()
+    assert r.returncode == 2 and r.stderr.splitlines() == [
+        f"error: {run}: another segprep train is using this run directory (pid {os.getpid()} on "
+        f"{socket.gethostname()})"], r.stderr
+    assert {f.name: f.read_bytes() for f in run.iterdir() if not f.name.startswith(".")} == before
     # what a SIGKILL during a save leaves: the resumed run deletes it; a live process's file is kept
     dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
     (run / f".checkpoint.pt.tmp-{int(dead.stdout)}").write_bytes(b"partial")
     (run / f".model.pt.tmp-{os.getpid()}").write_bytes(b"being written")
     r = _check(segprep_cli("train", "--out", run, "--resume", "--max-steps", step + 1))
     assert f"step {step + 1} (1 this run" in r.stdout
-    assert sorted(f.name for f in run.iterdir() if f.name.startswith(".")) == [f".model.pt.tmp-{os.getpid()}"]
+    assert sorted(f.name for f in run.iterdir() if ".tmp-" in f.name) == [f".model.pt.tmp-{os.getpid()}"]
 
 
 def test_stop_requests_record_the_first_signal_and_restore_the_handlers():

@@ -44,6 +44,10 @@ summary["stopped"] naming the signal; `--resume` continues exactly. Under DDP th
 after every step (one all-reduce of a flag), so all stop after the same step. DataLoader workers ignore
 these signals (a scheduler signals the whole process group) and are shut down by the main process.
 
+One run at a time per directory: rank 0 holds a flock on RUN_DIR/.segprep-train.lock from start to
+close(); a second `segprep train` on the directory (a requeued job while the old one still runs) is
+refused with the holder's pid and host.
+
 Exact resume: `train(cfg, run_dir, resume=True)` restores everything above and continues with the
 batch it would have drawn next: items depend only on (seed, epoch, slot), so N steps in one go and k
 steps + resume to N give identical weights (bitwise on the CPU with the torch backend; run with
@@ -69,6 +73,7 @@ import torch
 import torch.distributed as dist
 
 from segprep.errors import CarriedInputError, InputError, write_error
+from segprep.file_lock import FileLock
 from segprep.interrupts import StopRequest, deferred_interrupts, stop_requests
 from segprep.labels import CLASSES, IGNORE, num_classes
 from segprep.train.config import CONFIG_NAME, TrainConfig
@@ -86,6 +91,7 @@ from segprep.train.pseudo_labels import confidence_sampler, no_sam_pseudo_labels
 __all__ = ["CHECKPOINT_NAME", "METRICS_NAME", "Trainer", "resolve_device", "train", "voxel_majority"]
 
 CHECKPOINT_NAME = "checkpoint.pt"
+LOCK_NAME = ".segprep-train.lock"  # flock'ed by the run's rank 0 (a second train on the directory is refused)
 METRICS_NAME = "metrics.jsonl"
 CHECKPOINT_FORMAT = "segprep-train-checkpoint-1"
 
@@ -214,6 +220,7 @@ class Trainer:
         self.run_dir = Path(run_dir)
         self.progress = progress
         self.dist, self.device = _dist_setup(cfg.device)
+        self._lock: FileLock | None = None
         if cfg.threads is not None:
             torch.set_num_threads(int(cfg.threads))
         if cfg.deterministic:
@@ -296,6 +303,10 @@ class Trainer:
                 self.run_dir.mkdir(parents=True, exist_ok=True)
             except OSError as e:
                 raise write_error(self.run_dir, e, "cannot create the run directory") from None
+            self._lock = FileLock(self.run_dir / LOCK_NAME)  # held until close(): one writer per run directory
+            if not self._lock.acquire(blocking=False):
+                raise InputError(self.run_dir, f"another segprep train is using this run directory "
+                                               f"({self._lock.holder()})")
             try:
                 self.cfg.save(self.run_dir / CONFIG_NAME)
                 if self._restart:  # steps logged before the failure were never checkpointed: they are redone
@@ -616,6 +627,8 @@ class Trainer:
                 "stop_signal": request.signal if stopped else None}
 
     def close(self) -> None:
+        if self._lock is not None:
+            self._lock.release()
         if self.dist.initialized_here and dist.is_initialized():
             dist.destroy_process_group()
 

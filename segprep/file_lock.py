@@ -1,0 +1,53 @@
+"""An advisory lock between processes, on any machine that shares the file system: fcntl.flock on a file."""
+
+from __future__ import annotations
+
+import errno
+import fcntl
+import os
+import socket
+from pathlib import Path
+
+from segprep.errors import InputError, write_error
+
+__all__ = ["FileLock"]
+
+
+class FileLock:
+    """An fcntl.flock on a lock file; the file records who holds it, for error messages."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.fd: int | None = None
+
+    def acquire(self, exclusive: bool = True, blocking: bool = True) -> bool:
+        if self.fd is None:
+            try:
+                self.fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o666)
+            except OSError as e:
+                raise write_error(self.path, e, "cannot open the lock file") from None
+        flags = (fcntl.LOCK_EX if exclusive else fcntl.LOCK_SH) | (0 if blocking else fcntl.LOCK_NB)
+        try:
+            fcntl.flock(self.fd, flags)
+        except OSError as e:
+            if e.errno in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
+                return False
+            raise InputError(self.path, f"cannot lock ({e.strerror}): the file system must support flock between all "
+                                        "writers (e.g. mount Lustre with -o flock)") from None
+        if exclusive:
+            os.ftruncate(self.fd, 0)
+            os.pwrite(self.fd, f"pid {os.getpid()} on {socket.gethostname()}\n".encode(), 0)
+        return True
+
+    def holder(self) -> str:
+        try:
+            return self.path.read_text().strip() or "another process"
+        except OSError:
+            return "another process"
+
+    def release(self) -> None:
+        if self.fd is not None:
+            os.close(self.fd)  # closing the descriptor releases the flock
+            self.fd = None
+
+    __del__ = release  # a lock nobody holds any more is released
