@@ -1,6 +1,6 @@
 """`python -m segprep` (and `torchrun -m segprep`) runs the command-line front end."""
 
-from segprep.cli.main import main
+from segprep.cli import entry_point
 
 if __name__ == "__main__":
-    main()
+    entry_point()

@@ -49,6 +49,22 @@ def test_no_arguments_prints_the_help(args):
     assert r.returncode == 2 and "Usage" in r.stdout and r.stderr == ""
 
 
+def test_ctrl_c_while_the_front_end_loads_is_one_line():
+    """The console script's entry point imports Typer and the commands inside itself: a KeyboardInterrupt
+    raised by that import (here from an import hook, as Ctrl-C in the first ~0.1 s) is one line, exit 130."""
+    code = ("import sys\n"
+            "class CtrlC:\n"
+            "    def find_spec(self, name, path=None, target=None):\n"
+            "        if name == 'typer':\n"
+            "            raise KeyboardInterrupt\n"
+            "sys.meta_path.insert(0, CtrlC())\n"
+            "from importlib.metadata import entry_points\n"
+            "[ep] = [e for e in entry_points(group='console_scripts') if e.name == 'segprep']\n"
+            "ep.load()()\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert (r.returncode, r.stdout, r.stderr) == (130, "", "error: interrupted\n")
+
+
 def test_missing_store_is_one_line_exit_2(tmp_path):
     r = run("inspect", str(tmp_path / "nope.zarr"))
     assert r.returncode == 2
