@@ -240,13 +240,12 @@ def test_sigterm_to_the_process_group_stops_after_the_step_with_a_checkpoint(dat
         f"error: {run}: another segprep train is using this run directory (pid {os.getpid()} on "
         f"{socket.gethostname()})"], r.stderr
     assert {f.name: f.read_bytes() for f in run.iterdir() if not f.name.startswith(".")} == before
-    # what a SIGKILL during a save leaves: the resumed run deletes it; a live process's file is kept
-    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
-    (run / f".checkpoint.pt.tmp-{int(dead.stdout)}").write_bytes(b"partial")
-    (run / f".model.pt.tmp-{os.getpid()}").write_bytes(b"being written")
+    # what a SIGKILL during a save leaves: the resumed run (holding the lock) deletes it
+    (run / ".checkpoint.pt.tmp-123").write_bytes(b"partial")
+    (run / ".model.pt.tmp-456").write_bytes(b"partial")
     r = _check(segprep_cli("train", "--out", run, "--resume", "--max-steps", step + 1))
     assert f"step {step + 1} (1 this run" in r.stdout
-    assert sorted(f.name for f in run.iterdir() if ".tmp-" in f.name) == [f".model.pt.tmp-{os.getpid()}"]
+    assert not [f for f in run.iterdir() if ".tmp-" in f.name]
 
 
 def test_stop_requests_record_the_first_signal_and_restore_the_handlers():

@@ -311,7 +311,7 @@ class Trainer:
                 self.cfg.save(self.run_dir / CONFIG_NAME)
                 if self._restart:  # steps logged before the failure were never checkpointed: they are redone
                     (self.run_dir / METRICS_NAME).unlink(missing_ok=True)
-                remove_stale_temporaries(self.run_dir)  # of a run killed while it saved
+                remove_stale_temporaries(self.run_dir)  # of a run killed while it saved (we hold the lock)
             except OSError as e:
                 raise write_error(self.run_dir / CONFIG_NAME, e) from None
         self._barrier()

@@ -111,27 +111,13 @@ def atomic_torch_save(obj, path: Path) -> None:
 
 
 def remove_stale_temporaries(directory: Path) -> list[Path]:
-    """Delete the temporary files of atomic_torch_save left in `directory` by a process that no longer runs
-    (killed with SIGKILL mid-write: each may be as large as a checkpoint). A file whose writer's pid is alive
-    on this machine is kept: it may be writing now. Returns what was deleted."""
-    gone = []
-    for tmp in directory.glob(f".*{TMP_INFIX}*"):
-        pid = tmp.name.rpartition(TMP_INFIX)[2]
-        if not pid.isdigit() or _alive(int(pid)):
-            continue
+    """Delete the temporary files of atomic_torch_save in `directory` (each as large as a checkpoint, left by
+    a process killed mid-write). Only for a directory this process holds the lock of: then no other process
+    can be writing one. Returns what was deleted."""
+    gone = sorted(directory.glob(f".*{TMP_INFIX}*"))
+    for tmp in gone:
         tmp.unlink(missing_ok=True)
-        gone.append(tmp)
     return gone
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # another user's process
-        return True
-    return True
 
 
 def load_inference_model(run_dir: str | Path, device: str | torch.device = "cpu",
