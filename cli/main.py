@@ -23,7 +23,7 @@ from segprep.cli import rays  # noqa: F401  (registers rays, parallax)
 from segprep.cli import train  # noqa: F401  (registers train, eval, predict)
 from segprep.cli import viz  # noqa: F401  (registers viz masks|rays|render|bev|parallax|all)
 from segprep.cli.app import app
-from segprep.errors import InputError
+from segprep.errors import InputError, SegprepWarning
 
 __all__ = ["app", "main"]
 
@@ -37,6 +37,7 @@ def main() -> None:
     # zarr reads through asyncio: a failed read leaves sibling coroutines that are collected unawaited,
     # and Python would print a RuntimeWarning after the error line (segprep itself has no coroutines)
     warnings.filterwarnings("ignore", message="coroutine .* was never awaited", category=RuntimeWarning)
+    warnings.formatwarning = one_line_warnings(warnings.formatwarning)
     try:
         code = app(standalone_mode=False)
     except TyperException as e:  # bad options or arguments: one line, as for any other bad input
@@ -80,6 +81,15 @@ def interrupted_line(argv: list[str]) -> str:
     return "error: interrupted"
 
 
+def one_line_warnings(format_warning):
+    """warnings.formatwarning that prints segprep's own warnings as `warning: <message>` (others unchanged)."""
+    def formatted(message, category, filename, lineno, line=None):
+        if issubclass(category, SegprepWarning):
+            return f"warning: {message}\n"
+        return format_warning(message, category, filename, lineno, line)
+    return formatted
+
+
 def usage_error_line(e: TyperException) -> str:
     """`error: COMMAND: MESSAGE (see `COMMAND --help`)` on one line, instead of click's usage box."""
     ctx = getattr(e, "ctx", None)
@@ -99,7 +109,7 @@ def _exit(code: int) -> None:
     if mp is not None:
         children = mp.active_children()
         for p in children:
-            p.terminate()
+            p.kill()  # DataLoader workers ignore SIGTERM (segprep.train.data); they hold nothing to flush
         for p in children:
             p.join(timeout=5)
     os._exit(code)

@@ -93,7 +93,7 @@ def train(
         bar.set_postfix(post, refresh=False)
 
     try:
-        s = run_train(cfg, out, resume=resume, progress=on_step)
+        s = run_train(cfg, out, resume=resume, progress=on_step, stop_on_signals=True)
     finally:
         if bar is not None:
             bar.close()

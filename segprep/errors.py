@@ -23,6 +23,10 @@ class InputError(Exception):
         return self.problem if self.path is None else f"{self.path}: {self.problem}"
 
 
+class SegprepWarning(UserWarning):
+    """Something the user should know that does not stop the command; the CLI prints it as one line."""
+
+
 class CarriedInputError:
     """An InputError as data, for a DataLoader worker to return instead of raising: torch re-raises a
     worker's exception as its type called with the formatted traceback, which InputError cannot take (the

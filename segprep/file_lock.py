@@ -10,7 +10,11 @@ from pathlib import Path
 
 from segprep.errors import InputError, write_error
 
-__all__ = ["FileLock"]
+__all__ = ["FileLock", "LockingUnsupported"]
+
+
+class LockingUnsupported(InputError):
+    """The file system refuses flock (NFS mounted nolock, Lustre without -o flock)."""
 
 
 class FileLock:
@@ -19,6 +23,7 @@ class FileLock:
     def __init__(self, path: Path):
         self.path = path
         self.fd: int | None = None
+        self._owner: int | None = None  # the pid that locked: a forked child's copy must not unlock it
 
     def acquire(self, exclusive: bool = True, blocking: bool = True) -> bool:
         if self.fd is None:
@@ -32,8 +37,9 @@ class FileLock:
         except OSError as e:
             if e.errno in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
                 return False
-            raise InputError(self.path, f"cannot lock ({e.strerror}): the file system must support flock between all "
-                                        "writers (e.g. mount Lustre with -o flock)") from None
+            raise LockingUnsupported(self.path, f"cannot lock ({e.strerror}): the file system must support flock "
+                                                "between all writers (e.g. mount Lustre with -o flock)") from None
+        self._owner = os.getpid()
         if exclusive:
             os.ftruncate(self.fd, 0)
             os.pwrite(self.fd, f"pid {os.getpid()} on {socket.gethostname()}\n".encode(), 0)
@@ -47,7 +53,9 @@ class FileLock:
 
     def release(self) -> None:
         if self.fd is not None:
-            os.close(self.fd)  # closing the descriptor releases the flock
-            self.fd = None
+            if self._owner == os.getpid():  # unlock explicitly: forked children (DataLoader workers) share the
+                fcntl.flock(self.fd, fcntl.LOCK_UN)  # open file description, whose flock closing alone keeps
+            os.close(self.fd)
+            self.fd = self._owner = None
 
     __del__ = release  # a lock nobody holds any more is released

@@ -145,7 +145,8 @@ def test_resume_continues_to_the_same_weights(data, tmp_path):
             os.kill(os.getpid(), signal.SIGTERM)
 
     handler = signal.getsignal(signal.SIGTERM)
-    s = train(dataclasses.replace(cfg, workers=2), tmp_path / "b", progress=preempt)  # items do not depend on workers
+    s = train(dataclasses.replace(cfg, workers=2), tmp_path / "b", progress=preempt,
+              stop_on_signals=True)  # items do not depend on workers
     assert (s["stopped"], s["stop_signal"], s["steps"]) == ("SIGTERM", signal.SIGTERM, 1)
     assert signal.getsignal(signal.SIGTERM) is handler
     assert torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=False)["step_in_epoch"] == 1
@@ -246,6 +247,70 @@ def test_sigterm_to_the_process_group_stops_after_the_step_with_a_checkpoint(dat
     r = _check(segprep_cli("train", "--out", run, "--resume", "--max-steps", step + 1))
     assert f"step {step + 1} (1 this run" in r.stdout
     assert not [f for f in run.iterdir() if ".tmp-" in f.name]
+
+
+def test_stop_signal_timing_and_close(data, tmp_path):
+    """A stop signal during the epoch-boundary checkpoint stops there, not a step later; one during the last
+    step is no stop (the run is complete); close() ends the persistent DataLoader worker and releases the
+    run directory, although the worker shares the lock's file description."""
+    import multiprocessing
+    import signal
+
+    from segprep.file_lock import FileLock
+    from segprep.train.engine import Trainer, train
+
+    tr = Trainer(tiny(data, epochs=2, workers=1, max_points=1000, rays_per_view=30), tmp_path / "a")
+    save = tr.save_checkpoint
+
+    def save_then_signal():
+        save()
+        if tr.step == 2:  # the end of epoch 0 (2 steps per epoch)
+            os.kill(os.getpid(), signal.SIGTERM)
+
+    tr.save_checkpoint = save_then_signal
+    s = tr.run(stop_on_signals=True)
+    assert (s["stopped"], s["steps"], s["epoch"]) == ("SIGTERM", 2, 1)
+    assert multiprocessing.active_children()  # the worker is still there
+    assert not FileLock(tmp_path / "a" / ".segprep-train.lock").acquire(blocking=False)
+    tr.close()
+    assert not multiprocessing.active_children()
+    assert FileLock(tmp_path / "a" / ".segprep-train.lock").acquire(blocking=False)
+
+    def last_step(m):
+        if m["step"] == 2:
+            os.kill(os.getpid(), signal.SIGTERM)
+
+    s = train(tiny(data, epochs=1, max_points=1000, rays_per_view=30), tmp_path / "b", progress=last_step,
+              stop_on_signals=True)
+    assert (s["stopped"], s["steps"], s["epoch"]) == (None, 2, 1)
+
+
+def test_a_run_directory_without_flock_trains_with_a_warning(data, tmp_path, monkeypatch):
+    """NFS mounted nolock, Lustre without -o flock: training goes on without the lock (and leaves
+    temporaries alone, since it cannot know no other run writes them), saying so in one warning."""
+    import errno
+    import warnings
+
+    import segprep.file_lock
+    from segprep.errors import SegprepWarning
+    from segprep.train.engine import train
+
+    def no_flock(fd, op):
+        raise OSError(errno.ENOLCK, os.strerror(errno.ENOLCK))
+
+    monkeypatch.setattr(segprep.file_lock.fcntl, "flock", no_flock)
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / ".checkpoint.pt.tmp-99").write_bytes(b"?")
+    with pytest.warns(SegprepWarning, match="training without the run-directory lock") as got:
+        assert train(tiny(data, max_steps=1, max_points=1000, rays_per_view=30), run)["steps"] == 1
+    [ours] = [w for w in got if issubclass(w.category, SegprepWarning)]  # pytest.warns records torch's too
+    assert (run / ".checkpoint.pt.tmp-99").exists()
+    from segprep.cli.main import one_line_warnings
+
+    fmt = one_line_warnings(warnings.formatwarning)
+    assert fmt(ours.message, SegprepWarning, "x.py", 1) == f"warning: {ours.message}\n"
+    assert fmt("other", UserWarning, "x.py", 1, "") == warnings.formatwarning("other", UserWarning, "x.py", 1, "")
 
 
 def test_stop_requests_record_the_first_signal_and_restore_the_handlers():

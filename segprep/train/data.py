@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import math
 import signal
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -578,7 +579,9 @@ def make_loader(dataset: ScanDataset, sampler: MixedBatchSampler, workers: int, 
     if workers <= 0:
         return torch.utils.data.DataLoader(dataset, batch_sampler=sampler, collate_fn=collate,
                                            pin_memory=pin_memory)
+    # fork on Linux (Python 3.14 defaults to forkserver, whose server process a group SIGTERM would kill)
+    context = "fork" if sys.platform.startswith("linux") else None
     return torch.utils.data.DataLoader(_CarryInputErrors(dataset), batch_sampler=sampler,
                                        collate_fn=_collate_or_carry, num_workers=int(workers), pin_memory=pin_memory,
                                        persistent_workers=True, prefetch_factor=int(prefetch_factor),
-                                       worker_init_fn=_worker_init)
+                                       worker_init_fn=_worker_init, multiprocessing_context=context)

@@ -38,8 +38,8 @@ pseudo-label statistics), checkpoint.pt (model, optimizer, scheduler, scaler, sa
 states, epoch / step; written atomically at the end of every epoch, every `checkpoint_every` steps and
 when the run stops), model.pt (the inference model: backbone + vox head, no NeRF parameter).
 
-Stopping: SIGTERM or SIGUSR1 (a scheduler's preemption or time limit; SLURM `--signal=USR1@120`) does not
-kill a run: the step in progress finishes, the checkpoint is written and `run()` returns with
+Stopping (`run(stop_on_signals=True)`, as `segprep train` runs it): SIGTERM or SIGUSR1 (a scheduler's
+preemption or time limit; SLURM `--signal=USR1@120`) does not kill a run: the step in progress finishes, the checkpoint is written and `run()` returns with
 summary["stopped"] naming the signal; `--resume` continues exactly. Under DDP the processes agree
 after every step (one all-reduce of a flag), so all stop after the same step. DataLoader workers ignore
 these signals (a scheduler signals the whole process group) and are shut down by the main process.
@@ -64,6 +64,7 @@ import json
 import os
 import random
 import time
+import warnings
 from contextlib import nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -72,9 +73,9 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
-from segprep.errors import CarriedInputError, InputError, write_error
-from segprep.file_lock import FileLock
-from segprep.interrupts import StopRequest, deferred_interrupts, stop_requests
+from segprep.errors import CarriedInputError, InputError, SegprepWarning, write_error
+from segprep.file_lock import FileLock, LockingUnsupported
+from segprep.interrupts import STOP_SIGNALS, StopRequest, deferred_interrupts, stop_requests
 from segprep.labels import CLASSES, IGNORE, num_classes
 from segprep.train.config import CONFIG_NAME, TrainConfig
 from segprep.train.data import MixedBatchSampler, ScanDataset, build_index, make_loader
@@ -227,7 +228,9 @@ class Trainer:
             torch.use_deterministic_algorithms(True, warn_only=True)
             torch.backends.cudnn.deterministic = True
             torch.backends.cudnn.benchmark = False
+        self._resume_asked = resume
         resume = self._check_run_dir(resume)  # False: a run stopped before its first checkpoint starts over
+        self._resuming = resume
         self.index = build_index(cfg)  # all input checks before anything is written
         self._prepare_run_dir()
         self.num_classes = num_classes(cfg.dataset)
@@ -303,18 +306,31 @@ class Trainer:
                 self.run_dir.mkdir(parents=True, exist_ok=True)
             except OSError as e:
                 raise write_error(self.run_dir, e, "cannot create the run directory") from None
-            self._lock = FileLock(self.run_dir / LOCK_NAME)  # held until close(): one writer per run directory
-            if not self._lock.acquire(blocking=False):
-                raise InputError(self.run_dir, f"another segprep train is using this run directory "
-                                               f"({self._lock.holder()})")
+            locked = self._lock_run_dir()
             try:
                 self.cfg.save(self.run_dir / CONFIG_NAME)
                 if self._restart:  # steps logged before the failure were never checkpointed: they are redone
                     (self.run_dir / METRICS_NAME).unlink(missing_ok=True)
-                remove_stale_temporaries(self.run_dir)  # of a run killed while it saved (we hold the lock)
+                if locked:  # no other process can be writing: a temporary is what a killed save left
+                    remove_stale_temporaries(self.run_dir, (CHECKPOINT_NAME, MODEL_NAME))
             except OSError as e:
                 raise write_error(self.run_dir / CONFIG_NAME, e) from None
         self._barrier()
+
+    def _lock_run_dir(self) -> bool:
+        """Hold RUN_DIR's lock until close(); whether it is held (False: the file system has no flock)."""
+        lock = FileLock(self.run_dir / LOCK_NAME)
+        try:
+            if not lock.acquire(blocking=False):
+                raise InputError(self.run_dir, f"another segprep train is using this run directory ({lock.holder()})")
+        except LockingUnsupported as e:
+            warnings.warn(SegprepWarning(f"{e.message}; training without the run-directory lock: start one train "
+                                         "per run directory only"), stacklevel=2)
+            return False
+        self._lock = lock
+        if self._check_run_dir(self._resume_asked) != self._resuming:  # a run ended in it while we started
+            raise InputError(self.run_dir, "changed while this run was starting: rerun the command")
+        return True
 
     def checkpoint_state(self) -> dict:
         rng = {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}
@@ -551,10 +567,11 @@ class Trainer:
         dist.all_reduce(flag, op=dist.ReduceOp.MAX)
         return bool(flag.item())
 
-    def run(self) -> dict:
-        """Train until the last epoch, max_steps or a stop signal; checkpoint and model written. Returns a
-        summary."""
-        with stop_requests() as request:
+    def run(self, stop_on_signals: bool = False) -> dict:
+        """Train until the last epoch or max_steps; checkpoint and model written. Returns a summary. With
+        stop_on_signals (the CLI), SIGTERM / SIGUSR1 stop the run after the step in progress, checkpointed
+        (summary["stopped"]); without, they act as they would have (by default: kill the process)."""
+        with stop_requests(STOP_SIGNALS if stop_on_signals else ()) as request:
             return self._run(request)
 
     def _run(self, request: StopRequest) -> dict:
@@ -601,7 +618,7 @@ class Trainer:
                         if cfg.checkpoint_every is not None and self.step % cfg.checkpoint_every == 0:
                             self.save_checkpoint()
                             last_saved = self.step
-                        if not self.done() and self._stop_agreed(request):  # a run that just ended ended
+                        if self.step < self.planned_steps and self._stop_agreed(request):
                             stopped = True
                             break
                 finally:
@@ -610,6 +627,8 @@ class Trainer:
                     self.epoch, self.step_in_epoch = self.epoch + 1, 0
                     self.save_checkpoint()  # every epoch
                     last_saved = self.step
+                    if not stopped and self.step < self.planned_steps and self._stop_agreed(request):
+                        stopped = True  # arrived during that save
             if last_saved != self.step:
                 self.save_checkpoint()
         finally:
@@ -627,16 +646,24 @@ class Trainer:
                 "stop_signal": request.signal if stopped else None}
 
     def close(self) -> None:
+        """Stop the DataLoader workers (they ignore SIGTERM, so nothing else would end them promptly on an
+        error), release the run directory, leave the process group."""
+        workers = getattr(self.loader, "_iterator", None)  # persistent workers' iterator (torch's attribute)
+        if workers is not None and hasattr(workers, "_shutdown_workers"):
+            workers._shutdown_workers()
+            self.loader._iterator = None
         if self._lock is not None:
             self._lock.release()
+            self._lock = None
         if self.dist.initialized_here and dist.is_initialized():
             dist.destroy_process_group()
 
 
-def train(cfg: TrainConfig, run_dir: str | Path, resume: bool = False, progress=None) -> dict:
+def train(cfg: TrainConfig, run_dir: str | Path, resume: bool = False, progress=None,
+          stop_on_signals: bool = False) -> dict:
     """Train (or resume) a run in `run_dir`; returns the summary of `Trainer.run`."""
     trainer = Trainer(cfg, run_dir, resume=resume, progress=progress)
     try:
-        return trainer.run()
+        return trainer.run(stop_on_signals=stop_on_signals)
     finally:
         trainer.close()

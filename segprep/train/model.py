@@ -110,11 +110,11 @@ def atomic_torch_save(obj, path: Path) -> None:
         raise
 
 
-def remove_stale_temporaries(directory: Path) -> list[Path]:
-    """Delete the temporary files of atomic_torch_save in `directory` (each as large as a checkpoint, left by
-    a process killed mid-write). Only for a directory this process holds the lock of: then no other process
-    can be writing one. Returns what was deleted."""
-    gone = sorted(directory.glob(f".*{TMP_INFIX}*"))
+def remove_stale_temporaries(directory: Path, names: tuple[str, ...]) -> list[Path]:
+    """Delete the temporary files atomic_torch_save leaves beside `directory / name` when killed mid-write
+    (each as large as a checkpoint). Only for a directory this process holds the lock of: then no other
+    process can be writing one. Returns what was deleted."""
+    gone = sorted(t for name in names for t in directory.glob(f".{name}{TMP_INFIX}*") if t.is_file())
     for tmp in gone:
         tmp.unlink(missing_ok=True)
     return gone
