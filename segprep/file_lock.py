@@ -53,9 +53,11 @@ class FileLock:
 
     def release(self) -> None:
         if self.fd is not None:
-            if self._owner == os.getpid():  # unlock explicitly: forked children (DataLoader workers) share the
-                fcntl.flock(self.fd, fcntl.LOCK_UN)  # open file description, whose flock closing alone keeps
-            os.close(self.fd)
-            self.fd = self._owner = None
+            fd, owner, self.fd, self._owner = self.fd, self._owner, None, None
+            try:
+                if owner == os.getpid():  # unlock explicitly: forked children (DataLoader workers) share the
+                    fcntl.flock(fd, fcntl.LOCK_UN)  # open file description, whose flock closing alone keeps
+            finally:
+                os.close(fd)
 
     __del__ = release  # a lock nobody holds any more is released

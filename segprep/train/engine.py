@@ -233,6 +233,7 @@ class Trainer:
         self._resuming = resume
         self.index = build_index(cfg)  # all input checks before anything is written
         self._prepare_run_dir()
+        resume = self._resuming  # rank 0's decision, made under the lock
         self.num_classes = num_classes(cfg.dataset)
         self.loss_cfg = cfg.loss_config()
         torch.manual_seed(cfg.seed)
@@ -315,7 +316,10 @@ class Trainer:
                     remove_stale_temporaries(self.run_dir, (CHECKPOINT_NAME, MODEL_NAME))
             except OSError as e:
                 raise write_error(self.run_dir / CONFIG_NAME, e) from None
-        self._barrier()
+        if self.dist.world_size > 1:  # every rank follows rank 0's look at the directory (also the barrier)
+            decided = [self._resuming, self._restart]
+            dist.broadcast_object_list(decided, src=0)
+            self._resuming, self._restart = decided
 
     def _lock_run_dir(self) -> bool:
         """Hold RUN_DIR's lock until close(); whether it is held (False: the file system has no flock)."""
@@ -648,15 +652,19 @@ class Trainer:
     def close(self) -> None:
         """Stop the DataLoader workers (they ignore SIGTERM, so nothing else would end them promptly on an
         error), release the run directory, leave the process group."""
-        workers = getattr(self.loader, "_iterator", None)  # persistent workers' iterator (torch's attribute)
-        if workers is not None and hasattr(workers, "_shutdown_workers"):
-            workers._shutdown_workers()
-            self.loader._iterator = None
-        if self._lock is not None:
-            self._lock.release()
-            self._lock = None
-        if self.dist.initialized_here and dist.is_initialized():
-            dist.destroy_process_group()
+        try:
+            workers = getattr(self.loader, "_iterator", None)  # persistent workers' iterator (torch's attribute)
+            if workers is not None and hasattr(workers, "_shutdown_workers"):
+                self.loader._iterator = None
+                workers._shutdown_workers()
+        finally:
+            try:
+                if self._lock is not None:
+                    lock, self._lock = self._lock, None
+                    lock.release()
+            finally:
+                if self.dist.initialized_here and dist.is_initialized():
+                    dist.destroy_process_group()
 
 
 def train(cfg: TrainConfig, run_dir: str | Path, resume: bool = False, progress=None,
