@@ -55,8 +55,10 @@ class FileLock:
         if self.fd is not None:
             fd, owner, self.fd, self._owner = self.fd, self._owner, None, None
             try:
-                if owner == os.getpid():  # unlock explicitly: forked children (DataLoader workers) share the
-                    fcntl.flock(fd, fcntl.LOCK_UN)  # open file description, whose flock closing alone keeps
+                # forked children (DataLoader workers) share this open file description: closing our
+                # descriptor alone would leave it locked while they live
+                if owner == os.getpid():
+                    fcntl.flock(fd, fcntl.LOCK_UN)
             finally:
                 os.close(fd)
 

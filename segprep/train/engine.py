@@ -39,10 +39,11 @@ states, epoch / step; written atomically at the end of every epoch, every `check
 when the run stops), model.pt (the inference model: backbone + vox head, no NeRF parameter).
 
 Stopping (`run(stop_on_signals=True)`, as `segprep train` runs it): SIGTERM or SIGUSR1 (a scheduler's
-preemption or time limit; SLURM `--signal=USR1@120`) does not kill a run: the step in progress finishes, the checkpoint is written and `run()` returns with
-summary["stopped"] naming the signal; `--resume` continues exactly. Under DDP the processes agree
-after every step (one all-reduce of a flag), so all stop after the same step. DataLoader workers ignore
-these signals (a scheduler signals the whole process group) and are shut down by the main process.
+preemption or time limit; SLURM `--signal=USR1@120`) does not kill a run: the step in progress
+finishes, the checkpoint is written and `run()` returns with summary["stopped"] naming the signal;
+`--resume` continues exactly. Under DDP the processes agree after every step (one all-reduce of a
+flag), so all stop after the same step. DataLoader workers ignore these signals (a scheduler signals
+the whole process group) and are shut down by the main process (close()).
 
 One run at a time per directory: rank 0 holds a flock on RUN_DIR/.segprep-train.lock from start to
 close(); a second `segprep train` on the directory (a requeued job while the old one still runs) is
