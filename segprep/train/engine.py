@@ -563,7 +563,10 @@ class Trainer:
         return self.epoch >= self.cfg.epochs
 
     def _stop_agreed(self, request: StopRequest) -> bool:
-        """Whether any process has received a stop signal; every process gets the same answer."""
+        """Whether to stop before the run's last step: any process has received a stop signal. Every process
+        gets the same answer (after the last step there is nothing to stop, and nothing is all-reduced)."""
+        if self.step >= self.planned_steps:
+            return False
         if self.dist.world_size == 1:
             return request.signal is not None
         flag = torch.tensor([float(request.signal is not None)])
@@ -623,7 +626,7 @@ class Trainer:
                         if cfg.checkpoint_every is not None and self.step % cfg.checkpoint_every == 0:
                             self.save_checkpoint()
                             last_saved = self.step
-                        if self.step < self.planned_steps and self._stop_agreed(request):
+                        if self._stop_agreed(request):
                             stopped = True
                             break
                 finally:
@@ -632,7 +635,7 @@ class Trainer:
                     self.epoch, self.step_in_epoch = self.epoch + 1, 0
                     self.save_checkpoint()  # every epoch
                     last_saved = self.step
-                    if not stopped and self.step < self.planned_steps and self._stop_agreed(request):
+                    if not stopped and self._stop_agreed(request):
                         stopped = True  # arrived during that save
             if last_saved != self.step:
                 self.save_checkpoint()
