@@ -23,7 +23,7 @@ from segprep.cli import rays  # noqa: F401  (registers rays, parallax)
 from segprep.cli import train  # noqa: F401  (registers train, eval, predict)
 from segprep.cli import viz  # noqa: F401  (registers viz masks|rays|render|bev|parallax|all)
 from segprep.cli.app import app
-from segprep.errors import InputError, SegprepWarning
+from segprep.errors import InputError, PeerFailure, SegprepWarning
 
 __all__ = ["app", "main"]
 
@@ -50,6 +50,10 @@ def main() -> None:
     except InputError as e:
         typer.echo(f"error: {e.message}", err=True)
         _exit(2)
+    except PeerFailure as e:  # another process of a DDP run failed and printed its line; rank 0 says which
+        if e.this_rank == 0:
+            typer.echo(f"error: {e}", err=True)
+        _exit(e.exit_code)
     except OSError as e:  # the environment failed (disk full, file size limit, I/O error): one line naming the file
         if os.environ.get("SEGPREP_DEBUG"):
             traceback.print_exc()

@@ -23,6 +23,17 @@ class InputError(Exception):
         return self.problem if self.path is None else f"{self.path}: {self.problem}"
 
 
+class PeerFailure(Exception):
+    """Another process of a distributed run failed where every process checks its input; this one stops
+    with it instead of waiting for it in the next collective. `rank` failed with `message`; the CLI exits
+    `exit_code` (that process's own: 2 for bad input) and prints the line only on rank 0 (`this_rank`),
+    since the failing process prints its own."""
+
+    def __init__(self, rank: int, message: str, exit_code: int, this_rank: int):
+        self.rank, self.message, self.exit_code, self.this_rank = rank, message, exit_code, this_rank
+        super().__init__(f"rank {rank}: {message}")
+
+
 class SegprepWarning(UserWarning):
     """Something the user should know that does not stop the command; the CLI prints it as one line."""
 

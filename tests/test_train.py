@@ -371,15 +371,19 @@ def test_inference_model_has_no_nerf_parameters(data, tmp_path):
 
 # ---- DDP --------------------------------------------------------------------------------------
 
-def test_two_process_gloo_ddp(data, tmp_path):
+def torchrun_2(port_base: int) -> list[str]:
+    """A torchrun command line for 2 local processes, up to `-m`; each test its own port range."""
     exe = shutil.which("torchrun")
     launcher = [exe] if exe else [sys.executable, "-m", "torch.distributed.run"]
+    return launcher + ["--nproc_per_node", "2", "--master_port", str(port_base + os.getpid() % 1000)]
+
+
+def test_two_process_gloo_ddp(data, tmp_path):
     cfg = tiny(data, max_steps=2, deterministic=False, max_points=1000, rays_per_view=50)
     conf = tmp_path / "tiny.json"
     conf.write_text(json.dumps({k: v for k, v in cfg.to_dict().items() if k != "max_steps"}))
-    r = subprocess.run(launcher + ["--nproc_per_node", "2", "--master_port", str(29500 + os.getpid() % 1000),
-                                   "-m", "segprep", "train", "--config", str(conf), "--out", str(tmp_path / "run"),
-                                   "--max-steps", "2", "--device", "cpu"],
+    r = subprocess.run(torchrun_2(29500) + ["-m", "segprep", "train", "--config", str(conf),
+                                            "--out", str(tmp_path / "run"), "--max-steps", "2", "--device", "cpu"],
                        capture_output=True, text=True, env=dict(os.environ, OMP_NUM_THREADS="1"), timeout=300)
     assert r.returncode == 0, r.stdout + r.stderr
     assert "2 process(es) on cpu" in r.stdout
@@ -391,21 +395,99 @@ def test_two_process_gloo_ddp(data, tmp_path):
     assert ck["epoch"] == 2 and lines[1]["epoch"] == 1
 
 
+def _agree_in_a_process(store_path, rank, fails, results):
+    import torch.distributed as dist
+
+    from segprep.errors import PeerFailure
+    from segprep.train.distributed import DistInfo, failing_together
+
+    dist.init_process_group("gloo", store=dist.FileStore(store_path, 2), rank=rank, world_size=2)
+    try:
+        for case, failing in enumerate(fails):  # one agreement per case, in the same order on both ranks
+            try:
+                with failing_together(DistInfo(rank, 2)):
+                    if rank in failing:
+                        raise InputError(f"file{rank}", "bad") if case != 2 else OSError(28, "disk full", "ckpt")
+                results.put((rank, case, None))
+            except PeerFailure as e:
+                results.put((rank, case, ("peer", e.rank, e.message, e.exit_code, e.this_rank)))
+            except (InputError, OSError) as e:
+                results.put((rank, case, ("own", str(e))))
+    finally:
+        dist.destroy_process_group()
+
+
+def test_failing_together_stops_every_process_and_names_the_first_failure(tmp_path):
+    """Two gloo processes: nobody fails -> both go on; rank 1 alone fails -> it raises its own error, rank 0
+    a PeerFailure naming rank 1 (exit code 2 for bad input); an OSError (disk full) carries exit code 1; both
+    fail -> rank 0's own error, rank 1 a PeerFailure naming rank 0 (so an error everyone meets is said once)."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("fork")
+    results = ctx.Queue()
+    fails = [(), (1,), (0,), (0, 1)]
+    procs = [ctx.Process(target=_agree_in_a_process, args=(str(tmp_path / "store"), r, fails, results))
+             for r in (0, 1)]
+    for p in procs:
+        p.start()
+    got = {}
+    for _ in range(2 * len(fails)):
+        rank, case, outcome = results.get(timeout=60)
+        got[rank, case] = outcome
+    for p in procs:
+        p.join(timeout=30)
+        assert p.exitcode == 0
+    assert got[0, 0] is None and got[1, 0] is None
+    assert got[1, 1] == ("own", "file1: bad") and got[0, 1] == ("peer", 1, "file1: bad", 2, 0)
+    assert got[0, 2][0] == "own" and got[1, 2] == ("peer", 0, "ckpt: disk full", 1, 1)
+    assert got[0, 3] == ("own", "file0: bad") and got[1, 3] == ("peer", 0, "file0: bad", 2, 1)
+
+
+def test_ddp_input_errors_are_one_line_and_every_rank_stops(data, tmp_path):
+    """Under torchrun, an error every rank meets (an --out that holds a run) and one only rank 0 meets (the
+    run directory's lock is held) each give one error line, and the job ends (no rank waits for a peer)."""
+    from segprep.file_lock import FileLock
+    from segprep.train.engine import LOCK_NAME
+
+    cfg = tiny(data, deterministic=False, max_points=1000, rays_per_view=50)
+    conf = tmp_path / "tiny.json"
+    conf.write_text(json.dumps(cfg.to_dict()))
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.json").write_text(conf.read_text())  # a run killed before its first checkpoint
+
+    def torchrun(*args):
+        r = subprocess.run(torchrun_2(31500) + ["-m", "segprep", "train", "--out", str(run), "--device", "cpu",
+                                                *args],
+                           capture_output=True, text=True, env=dict(os.environ, OMP_NUM_THREADS="1"), timeout=120)
+        return r.returncode, [ln for ln in r.stderr.splitlines() if ln.startswith("error:")]
+
+    code, errors = torchrun("--config", str(conf))  # every rank: "already holds a run"
+    assert code != 0 and errors == [f"error: {run}: already holds a run (use --resume to continue it, or "
+                                    "another --out)"], errors
+    lock = FileLock(run / LOCK_NAME)
+    assert lock.acquire(blocking=False)
+    try:
+        code, errors = torchrun("--resume")  # rank 0 only: the lock
+    finally:
+        lock.release()
+    assert code != 0 and len(errors) == 1, errors
+    assert errors[0].startswith(f"error: {run}: another segprep train is using this run directory (pid {os.getpid()}")
+    assert sorted(p.name for p in run.iterdir()) == sorted(["config.json", LOCK_NAME])  # nothing written
+
+
 def test_ddp_ranks_stop_together_when_one_is_signalled(data, tmp_path):
     """SIGTERM to rank 1 only: both processes stop after the same step (they agree after every step), and
     rank 0 writes the checkpoint of that step and says so."""
     import signal
     import time
 
-    exe = shutil.which("torchrun")
-    launcher = [exe] if exe else [sys.executable, "-m", "torch.distributed.run"]
     cfg = tiny(data, deterministic=False, max_points=1000, rays_per_view=50, epochs=500)
     conf = tmp_path / "tiny.json"
     conf.write_text(json.dumps(cfg.to_dict()))
     run = tmp_path / "run"
-    p = subprocess.Popen(launcher + ["--nproc_per_node", "2", "--master_port", str(30500 + os.getpid() % 1000),
-                                     "-m", "segprep", "train", "--config", str(conf), "--out", str(run),
-                                     "--device", "cpu"],
+    p = subprocess.Popen(torchrun_2(30500) + ["-m", "segprep", "train", "--config", str(conf), "--out", str(run),
+                                              "--device", "cpu"],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                          env=dict(os.environ, OMP_NUM_THREADS="1"))
     metrics, deadline = run / "metrics.jsonl", time.monotonic() + 200

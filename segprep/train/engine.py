@@ -56,7 +56,9 @@ steps + resume to N give identical weights (bitwise on the CPU with the torch ba
 
 Distributed: under `torchrun --nproc_per_node N -m segprep train ...` (WORLD_SIZE > 1) the model is
 wrapped in DistributedDataParallel (NCCL on GPUs, gloo on the CPU), each process draws its own shard
-of both samplers, and rank 0 writes checkpoints, metrics and the model.
+of both samplers, and rank 0 writes checkpoints, metrics and the model. Where the processes check their
+input (the run directory, the store, the checkpoint) they fail together (segprep.train.distributed): an
+error on one stops all, instead of leaving the others in the next collective.
 """
 
 from __future__ import annotations
@@ -80,6 +82,7 @@ from segprep.interrupts import STOP_SIGNALS, StopRequest, deferred_interrupts, s
 from segprep.labels import CLASSES, IGNORE, num_classes
 from segprep.train.config import CONFIG_NAME, TrainConfig
 from segprep.train.data import MixedBatchSampler, ScanDataset, build_index, make_loader
+from segprep.train.distributed import DistInfo, failing_together
 from segprep.train.losses import combined_loss, semantic_loss
 from segprep.train.model import (
     MODEL_NAME,
@@ -170,25 +173,10 @@ def _autocast_dtype(cfg: TrainConfig, device: torch.device) -> torch.dtype | Non
     return torch.float16
 
 
-@dataclass
-class DistInfo:
-    rank: int = 0
-    world_size: int = 1
-    local_rank: int = 0
-    initialized_here: bool = False
-
-    @property
-    def main(self) -> bool:
-        return self.rank == 0
-
-
 def _dist_setup(device_name: str) -> tuple[DistInfo, torch.device]:
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    rank = int(os.environ.get("RANK", "0"))
-    local = int(os.environ.get("LOCAL_RANK", "0"))
-    info = DistInfo(rank, world, local)
-    device = resolve_device(device_name, local)
-    if world > 1 and not dist.is_initialized():
+    info = DistInfo.from_env()
+    device = resolve_device(device_name, info.local_rank)
+    if info.world_size > 1 and not dist.is_initialized():
         if device.type == "cuda":
             torch.cuda.set_device(device)
         dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
@@ -223,6 +211,14 @@ class Trainer:
         self.progress = progress
         self.dist, self.device = _dist_setup(cfg.device)
         self._lock: FileLock | None = None
+        try:
+            self._build(resume)
+        except BaseException:
+            self.close()  # the lock, the process group: a caller that keeps the traceback would keep them
+            raise
+
+    def _build(self, resume: bool) -> None:
+        cfg = self.cfg
         if cfg.threads is not None:
             torch.set_num_threads(int(cfg.threads))
         if cfg.deterministic:
@@ -230,9 +226,10 @@ class Trainer:
             torch.backends.cudnn.deterministic = True
             torch.backends.cudnn.benchmark = False
         self._resume_asked = resume
-        resume = self._check_run_dir(resume)  # False: a run stopped before its first checkpoint starts over
-        self._resuming = resume
-        self.index = build_index(cfg)  # all input checks before anything is written
+        with failing_together(self.dist):  # all input checks, on every process, before anything is written
+            # False also when a run stopped before its first checkpoint: it starts over
+            self._resuming = self._check_run_dir(resume)
+            self.index = build_index(cfg)
         self._prepare_run_dir()
         resume = self._resuming  # rank 0's decision, made under the lock
         self.num_classes = num_classes(cfg.dataset)
@@ -302,25 +299,29 @@ class Trainer:
         return False
 
     def _prepare_run_dir(self) -> None:
-        self._barrier()  # every process has checked before rank 0 writes
-        if self.dist.main:
-            try:
-                self.run_dir.mkdir(parents=True, exist_ok=True)
-            except OSError as e:
-                raise write_error(self.run_dir, e, "cannot create the run directory") from None
-            locked = self._lock_run_dir()
-            try:
-                self.cfg.save(self.run_dir / CONFIG_NAME)
-                if self._restart:  # steps logged before the failure were never checkpointed: they are redone
-                    (self.run_dir / METRICS_NAME).unlink(missing_ok=True)
-                if locked:  # no other process can be writing: a temporary is what a killed save left
-                    remove_stale_temporaries(self.run_dir, (CHECKPOINT_NAME, MODEL_NAME))
-            except OSError as e:
-                raise write_error(self.run_dir / CONFIG_NAME, e) from None
-        if self.dist.world_size > 1:  # every rank follows rank 0's look at the directory (also the barrier)
+        with failing_together(self.dist):  # rank 0's refusal (the lock) or write error stops every process
+            if self.dist.main:
+                self._write_run_dir()
+        if self.dist.world_size > 1:  # every rank follows rank 0's look at the directory, taken under the lock
             decided = [self._resuming, self._restart]
             dist.broadcast_object_list(decided, src=0)
             self._resuming, self._restart = decided
+
+    def _write_run_dir(self) -> None:
+        """Rank 0: create and lock the run directory, write config.json, clear what a failed run left."""
+        try:
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise write_error(self.run_dir, e, "cannot create the run directory") from None
+        locked = self._lock_run_dir()
+        try:
+            self.cfg.save(self.run_dir / CONFIG_NAME)
+            if self._restart:  # steps logged before the failure were never checkpointed: they are redone
+                (self.run_dir / METRICS_NAME).unlink(missing_ok=True)
+            if locked:  # no other process can be writing: a temporary is what a killed save left
+                remove_stale_temporaries(self.run_dir, (CHECKPOINT_NAME, MODEL_NAME))
+        except OSError as e:
+            raise write_error(self.run_dir / CONFIG_NAME, e) from None
 
     def _lock_run_dir(self) -> bool:
         """Hold RUN_DIR's lock until close(); whether it is held (False: the file system has no flock)."""
@@ -372,7 +373,10 @@ class Trainer:
                 "mode": self.cfg.mode, "step": self.step, "epoch": self.epoch, "seed": self.cfg.seed}
 
     def _load_checkpoint(self) -> None:
-        state = read_checkpoint(self.run_dir / CHECKPOINT_NAME)
+        with failing_together(self.dist):  # a bad checkpoint, or rank 0 failing to rewrite the metrics
+            self._restore(read_checkpoint(self.run_dir / CHECKPOINT_NAME))
+
+    def _restore(self, state: dict) -> None:
         self.sampler.check_state(state["sampler"])
         self.model.load_state_dict(state["model"])
         self.optimizer.load_state_dict(state["optimizer"])
@@ -392,9 +396,11 @@ class Trainer:
             if mpath.is_file():
                 keep = [ln for ln in mpath.read_text().splitlines() if _logged_step(ln) <= self.step]
                 tmp = mpath.with_name(f".{mpath.name}.tmp")
-                tmp.write_text("".join(ln + "\n" for ln in keep))
-                os.replace(tmp, mpath)
-        self._barrier()
+                try:
+                    tmp.write_text("".join(ln + "\n" for ln in keep))
+                    os.replace(tmp, mpath)
+                except OSError as e:
+                    raise write_error(mpath, e) from None
 
     def _elapsed(self) -> float:
         return self._elapsed_before + (time.perf_counter() - self._t_start if hasattr(self, "_t_start") else 0.0)
@@ -657,9 +663,10 @@ class Trainer:
         """Stop the DataLoader workers (they ignore SIGTERM, so nothing else would end them promptly on an
         error), release the run directory, leave the process group."""
         try:
-            workers = getattr(self.loader, "_iterator", None)  # persistent workers' iterator (torch's attribute)
+            loader = getattr(self, "loader", None)  # None when __init__ failed before making it
+            workers = getattr(loader, "_iterator", None)  # persistent workers' iterator (torch's attribute)
             if workers is not None and hasattr(workers, "_shutdown_workers"):
-                self.loader._iterator = None
+                loader._iterator = None
                 workers._shutdown_workers()
         finally:
             try:

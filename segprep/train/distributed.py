@@ -1,0 +1,72 @@
+"""The processes of a DDP run: who is who, and failing together where each one checks its input.
+
+A process that raises while the others go on to a collective (a barrier, DDP's first broadcast) leaves
+them waiting until the process group times out (30 min for gloo), or, under torchrun, until the agent
+kills them, each then printing its own "Connection closed by peer" error. `failing_together` puts one
+all-gather at the end of such a block, so every process learns whether any failed and all stop there.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+
+import torch.distributed as dist
+
+from segprep.errors import InputError, PeerFailure
+
+__all__ = ["DistInfo", "failing_together"]
+
+
+@dataclass
+class DistInfo:
+    rank: int = 0
+    world_size: int = 1
+    local_rank: int = 0
+    initialized_here: bool = False
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+    @classmethod
+    def from_env(cls) -> DistInfo:
+        """torchrun's RANK, WORLD_SIZE, LOCAL_RANK (a single process without them)."""
+        return cls(int(os.environ.get("RANK", "0")), int(os.environ.get("WORLD_SIZE", "1")),
+                   int(os.environ.get("LOCAL_RANK", "0")))
+
+
+def failure_line(e: BaseException) -> tuple[str, int]:
+    """How the CLI reports `e`: (the message after "error: ", the exit code)."""
+    if isinstance(e, InputError):
+        return e.message, 2
+    if isinstance(e, OSError):
+        return (f"{e.filename}: " if e.filename else "") + str(e.strerror or e), 1
+    return f"{type(e).__name__}: {e}", 1
+
+
+@contextmanager
+def failing_together(info: DistInfo) -> Iterator[None]:
+    """Run the block on every process, then agree: if it raised anywhere, it raises everywhere.
+
+    The lowest failing rank raises its own exception; every other process raises PeerFailure naming
+    that rank (so an error every process meets is reported once). The block must not hold a collective:
+    a process that failed before it would never join. Single process: the block runs as it is."""
+    if info.world_size == 1:
+        yield
+        return
+    failure = None
+    try:
+        yield
+    except Exception as e:  # noqa: BLE001 -- every kind of failure is agreed on, then raised again
+        failure = e
+    gathered: list = [None] * info.world_size
+    dist.all_gather_object(gathered, None if failure is None else failure_line(failure))
+    first = next((rank for rank, line in enumerate(gathered) if line is not None), None)
+    if first is None:
+        return
+    if first == info.rank:
+        raise failure
+    raise PeerFailure(first, *gathered[first], this_rank=info.rank)
