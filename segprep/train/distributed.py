@@ -1,9 +1,11 @@
 """The processes of a DDP run: who is who, and failing together where each one checks its input.
 
 A process that raises while the others go on to a collective (a barrier, DDP's first broadcast) leaves
-them waiting until the process group times out (30 min for gloo), or, under torchrun, until the agent
-kills them, each then printing its own "Connection closed by peer" error. `failing_together` puts one
-all-gather at the end of such a block, so every process learns whether any failed and all stop there.
+them there: with gloo they fail when its connection closes, each with a misleading line of its own
+("Connection closed by peer", exit 1); a collective waiting for a process that is still alive (a caller
+that caught the error) or, with NCCL, for one that has exited, waits for the timeout or for torchrun.
+`failing_together` puts one all-gather at the end of such a block, so every process learns whether any
+failed and all stop there with the first failure's error.
 """
 
 from __future__ import annotations
