@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 import sys
+import time
 import traceback
 import warnings
 
@@ -50,9 +51,11 @@ def main() -> None:
     except InputError as e:
         typer.echo(f"error: {e.message}", err=True)
         _exit(2)
-    except PeerFailure as e:  # another process of a DDP run failed and printed its line; rank 0 says which
+    except PeerFailure as e:  # another process of a DDP run failed and prints its line; rank 0 says which
         if e.this_rank == 0:
             typer.echo(f"error: {e}", err=True)
+        else:  # torchrun ends the job when the first process exits: leave the line's printer time to print it
+            time.sleep(PEER_EXIT_DELAY_S)
         _exit(e.exit_code)
     except OSError as e:  # the environment failed (disk full, file size limit, I/O error): one line naming the file
         if os.environ.get("SEGPREP_DEBUG"):
@@ -72,6 +75,7 @@ def main() -> None:
 
 
 INTERRUPTED = 130
+PEER_EXIT_DELAY_S = 1.0
 RESUMABLE = {"masks", "rays", "train"}  # finished views / the last epoch's checkpoint are kept: --resume continues
 
 

@@ -65,6 +65,27 @@ def test_ctrl_c_while_the_front_end_loads_is_one_line():
     assert (r.returncode, r.stdout, r.stderr) == (130, "", "error: interrupted\n")
 
 
+def test_a_peer_failure_is_said_by_rank_0_only_with_the_failing_rank_and_its_exit_code(tmp_path):
+    """A DDP process stopping for another's failure (segprep.train.distributed): rank 0 names the failing
+    rank and its error, another rank prints nothing; both exit with the failing process's code."""
+    def train_failing_on(this_rank, exit_code):
+        code = ("import segprep.train.engine as engine\n"
+                "from segprep.errors import PeerFailure\n"
+                "def train(*args, **kwargs):\n"
+                f"    raise PeerFailure(1, 'node3/store.zarr: cannot read', {exit_code}, this_rank={this_rank})\n"
+                "engine.train = train\n"
+                "from segprep.cli import entry_point\n"
+                "entry_point()\n")
+        return subprocess.run([sys.executable, "-c", code, "train", "--dataset", "nuscenes", "--root", str(tmp_path),
+                               "--store", str(tmp_path / "s.zarr"), "--out", str(tmp_path / "run")],
+                              capture_output=True, text=True, timeout=60)
+
+    r = train_failing_on(0, 2)
+    assert (r.returncode, r.stdout, r.stderr) == (2, "", "error: rank 1: node3/store.zarr: cannot read\n")
+    r = train_failing_on(2, 1)
+    assert (r.returncode, r.stdout, r.stderr) == (1, "", "")
+
+
 def test_missing_store_is_one_line_exit_2(tmp_path):
     r = run("inspect", str(tmp_path / "nope.zarr"))
     assert r.returncode == 2

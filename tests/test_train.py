@@ -473,7 +473,8 @@ def test_ddp_input_errors_are_one_line_and_every_rank_stops(data, tmp_path):
         lock.release()
     assert code != 0 and len(errors) == 1, errors
     assert errors[0].startswith(f"error: {run}: another segprep train is using this run directory (pid {os.getpid()}")
-    assert sorted(p.name for p in run.iterdir()) == sorted(["config.json", LOCK_NAME])  # nothing written
+    assert sorted(p.name for p in run.iterdir()) == sorted(["config.json", LOCK_NAME])  # nothing written:
+    assert (run / "config.json").read_text() == conf.read_text()  # (a saved config would be indented)
 
 
 def test_ddp_ranks_stop_together_when_one_is_signalled(data, tmp_path):

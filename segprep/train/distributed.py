@@ -63,9 +63,14 @@ def failing_together(info: DistInfo) -> Iterator[None]:
     try:
         yield
     except Exception as e:  # noqa: BLE001 -- every kind of failure is agreed on, then raised again
-        failure = e
+        failure = e  # (not Ctrl-C or SystemExit: they reach every process of a torchrun job anyway)
     gathered: list = [None] * info.world_size
-    dist.all_gather_object(gathered, None if failure is None else failure_line(failure))
+    try:
+        dist.all_gather_object(gathered, None if failure is None else failure_line(failure))
+    except Exception as e:  # a peer already gone: this process's own error, if any, is still the one to tell
+        if failure is not None:
+            raise failure from e
+        raise
     first = next((rank for rank, line in enumerate(gathered) if line is not None), None)
     if first is None:
         return

@@ -176,9 +176,9 @@ def _autocast_dtype(cfg: TrainConfig, device: torch.device) -> torch.dtype | Non
 def _dist_setup(device_name: str) -> tuple[DistInfo, torch.device]:
     info = DistInfo.from_env()
     device = resolve_device(device_name, info.local_rank)
+    if info.world_size > 1 and device.type == "cuda":
+        torch.cuda.set_device(device)  # the device of NCCL's collectives, also in a group made by the caller
     if info.world_size > 1 and not dist.is_initialized():
-        if device.type == "cuda":
-            torch.cuda.set_device(device)
         dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
         info.initialized_here = True
     return info, device
@@ -214,7 +214,10 @@ class Trainer:
         try:
             self._build(resume)
         except BaseException:
-            self.close()  # the lock, the process group: a caller that keeps the traceback would keep them
+            try:
+                self.close()  # the lock, the process group: a caller that keeps the traceback would keep them
+            except Exception:  # noqa: BLE001 -- the failure to report is the first one
+                pass
             raise
 
     def _build(self, resume: bool) -> None:
@@ -240,10 +243,11 @@ class Trainer:
             from segprep.rays.bundle import sample_distances
 
             t = torch.from_numpy(sample_distances(self.index.near, self.index.far, self.index.samples))
-        self.backend = resolve_backend(cfg.backend, self.device)
-        self.model = SegmentationModel(self.num_classes, width=cfg.width, grid=self.index.grid, backend=self.backend,
-                                       nerf=cfg.has_nerf_head, hidden=cfg.nerf_hidden, density_bias=cfg.density_bias,
-                                       t_samples=t).to(self.device)
+        with failing_together(self.dist):  # a backend or a GPU one process lacks: before DDP's first broadcast
+            self.backend = resolve_backend(cfg.backend, self.device)
+            self.model = SegmentationModel(self.num_classes, width=cfg.width, grid=self.index.grid,
+                                           backend=self.backend, nerf=cfg.has_nerf_head, hidden=cfg.nerf_hidden,
+                                           density_bias=cfg.density_bias, t_samples=t).to(self.device)
         self.ddp = None
         if self.dist.world_size > 1:
             from torch.nn.parallel import DistributedDataParallel as DDP
@@ -277,10 +281,6 @@ class Trainer:
             self._load_checkpoint()
 
     # ---- run dir and checkpoints --------------------------------------------------------------
-
-    def _barrier(self):
-        if self.dist.world_size > 1:
-            dist.barrier()
 
     def _check_run_dir(self, resume: bool) -> bool:
         """Refuse a run directory this run cannot use; returns whether there is a checkpoint to resume from."""
@@ -361,11 +361,11 @@ class Trainer:
         }
 
     def save_checkpoint(self) -> None:
-        if self.dist.main:
-            with deferred_interrupts():  # Ctrl-C: both files of this step, or neither
-                atomic_torch_save(self.checkpoint_state(), self.run_dir / CHECKPOINT_NAME)
-                save_inference_model(self.model, self.run_dir / MODEL_NAME, self.model_meta())
-        self._barrier()
+        with failing_together(self.dist):  # rank 0 failing to write (disk full) stops every process
+            if self.dist.main:
+                with deferred_interrupts():  # Ctrl-C: both files of this step, or neither
+                    atomic_torch_save(self.checkpoint_state(), self.run_dir / CHECKPOINT_NAME)
+                    save_inference_model(self.model, self.run_dir / MODEL_NAME, self.model_meta())
 
     def model_meta(self) -> dict:
         return {"dataset": self.cfg.dataset, "classes": list(CLASSES[self.cfg.dataset]),
