@@ -50,6 +50,10 @@ def train(
     deterministic: Optional[bool] = typer.Option(None, "--deterministic/--no-deterministic",
                                                  help="torch.use_deterministic_algorithms (for exact resume on CUDA)."),
     augment: Optional[bool] = typer.Option(None, "--augment/--no-augment", help="Cylinder3D augmentation (on)."),
+    val_every: Optional[int] = typer.Option(None, help="Validate every E epochs and after the last: mIoU on "
+                                                      "--val-split into val.jsonl, the best model as model_best.pt "
+                                                      "(default 0: never)."),
+    val_split: Optional[Split] = typer.Option(None, help="Split of the validations (default val)."),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out exactly where it stopped."),
 ) -> None:
     """Train Cylinder3D with NeRF self-supervision (or an ablation) on a store's labeled + unlabeled scans."""
@@ -63,7 +67,8 @@ def train(
         "batch_labeled": batch_labeled, "batch_unlabeled": batch_unlabeled, "workers": workers, "seed": seed,
         "device": device, "lr": lr, "amp": amp, "grad_clip": grad_clip, "max_points": max_points,
         "rays_per_view": rays_per_view, "entropy_threshold": entropy_threshold, "threads": threads,
-        "deterministic": deterministic, "augment": augment,
+        "deterministic": deterministic, "augment": augment, "val_every": val_every,
+        "val_split": None if val_split is None else val_split.value,
     }
     if resume:
         from segprep.errors import InputError
@@ -92,8 +97,13 @@ def train(
         post["lr"] = f"{m['lr']:.1e}"
         bar.set_postfix(post, refresh=False)
 
+    def on_validation(v):  # rank 0 only, as on_step
+        miou = "n/a" if v["miou"] is None else f"{v['miou']:.2f}"
+        best = f" (best: {out / 'model_best.pt'})" if v["best"] else ""
+        bar.write(f"epoch {v['epoch']} (step {v['step']}): {v['split']} mIoU {miou} over {v['scans']} scans{best}")
+
     try:
-        s = run_train(cfg, out, resume=resume, progress=on_step, stop_on_signals=True)
+        s = run_train(cfg, out, resume=resume, progress=on_step, stop_on_signals=True, on_validation=on_validation)
     finally:
         if bar is not None:
             bar.close()
@@ -102,7 +112,12 @@ def train(
                    f"{s['steps_per_epoch']} per epoch, epoch {s['epoch']}/{s['epochs']}), {s['labeled']} labeled + "
                    f"{s['unlabeled']} unlabeled scans, {s['world_size']} process(es) on {s['device']} "
                    f"({s['backend']} backend), {s['seconds']:.1f} s, data wait {100 * s['data_wait_fraction']:.1f} %")
-        typer.echo(f"  run {out}: config.json, metrics.jsonl, checkpoint.pt, model.pt (inference: backbone + vox head)")
+        typer.echo(f"  run {out}: config.json, metrics.jsonl, checkpoint.pt, model.pt (inference: backbone + vox head)"
+                   + (", val.jsonl, model_best.pt" if s["best_val"] is not None else ""))
+        if s["best_val"] is not None:
+            b = s["best_val"]
+            typer.echo(f"  best {b['split']} mIoU {b['miou']:.2f} at epoch {b['epoch']} (step {b['step']}): "
+                       f"{out / 'model_best.pt'}")
     if s["stopped"]:  # SIGTERM / SIGUSR1: the step finished, the checkpoint is written; 128 + signal, as a kill
         if rank0:
             typer.echo(f"error: stopped by {s['stopped']} after step {s['steps']}; the checkpoint is saved: rerun "

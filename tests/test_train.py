@@ -178,6 +178,67 @@ def test_resume_continues_to_the_same_weights(data, tmp_path):
         train(cfg, tmp_path / "b")
 
 
+# ---- validation during training --------------------------------------------------------------------
+
+def test_validation_logs_every_epoch_keeps_the_best_and_leaves_training_alone(data, tmp_path):
+    """val_every 1 over 2 epochs: a val.jsonl line per epoch whose numbers are `evaluate`'s for that model;
+    model_best.pt is the best line's model; the weights are those of the same run without validation,
+    bitwise. A SIGTERM during the first validation stops the run there (its checkpoint written, no line);
+    --resume redoes that validation first and ends with the uninterrupted run's lines and weights."""
+    import signal
+
+    from segprep.train.engine import Trainer, train
+    from segprep.train.evaluate import evaluate
+
+    cfg = tiny(data, max_points=1000, rays_per_view=40)
+    train(cfg, tmp_path / "plain")
+    val_cfg = dataclasses.replace(cfg, val_every=1)
+    seen = []
+    s = train(val_cfg, tmp_path / "a", on_validation=seen.append)
+    lines = [json.loads(x) for x in (tmp_path / "a" / "val.jsonl").read_text().splitlines()]
+    assert [(v["epoch"], v["step"], v["split"], v["scans"]) for v in lines] == [(1, 2, "val", 4), (2, 4, "val", 4)]
+    assert seen == lines and s["val"] == lines[-1]
+    final = evaluate(tmp_path / "a", "nuscenes", data["n_root"], split="val", write=False)
+    assert (final["miou"], final["iou"], final["points_evaluated"]) == (lines[-1]["miou"], lines[-1]["iou"],
+                                                                        lines[-1]["points_evaluated"])
+    best = max(lines, key=lambda v: v["miou"])  # the first of equals
+    assert [v["best"] for v in lines] == [True, lines[1]["miou"] > lines[0]["miou"]] and s["best_val"] == best
+    assert evaluate(tmp_path / "a" / "model_best.pt", "nuscenes", data["n_root"], split="val",
+                    write=False)["miou"] == best["miou"]
+    assert torch.load(tmp_path / "a" / "model_best.pt", weights_only=True)["meta"]["val_miou"] == best["miou"]
+
+    def weights(run):
+        return torch.load(run / "checkpoint.pt", weights_only=False)["model"]
+
+    plain, a = weights(tmp_path / "plain"), weights(tmp_path / "a")
+    assert all(torch.equal(plain[k], a[k]) for k in plain)
+
+    tr = Trainer(val_cfg, tmp_path / "b")
+    confusion = tr.val_set.confusion
+
+    def preempted(*args, **kwargs):  # the scheduler's signal arrives as the first validation starts
+        os.kill(os.getpid(), signal.SIGTERM)
+        return confusion(*args, **kwargs)
+
+    tr.val_set.confusion = preempted
+    try:
+        s = tr.run(stop_on_signals=True)
+    finally:
+        tr.close()
+    assert (s["stopped"], s["steps"], s["epoch"], s["val"]) == ("SIGTERM", 2, 1, None)
+    assert not (tmp_path / "b" / "val.jsonl").exists()
+    s = train(val_cfg, tmp_path / "b", resume=True)
+    resumed = [json.loads(x) for x in (tmp_path / "b" / "val.jsonl").read_text().splitlines()]
+    assert [{k: v for k, v in x.items() if k != "seconds"} for x in resumed] == \
+        [{k: v for k, v in x.items() if k != "seconds"} for x in lines]
+    b = weights(tmp_path / "b")
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    # a finished run resumed again validates nothing; a split without labeled scans is refused
+    assert train(val_cfg, tmp_path / "b", resume=True)["val"] is None
+    with pytest.raises(InputError, match="split 'test'"):
+        train(dataclasses.replace(val_cfg, val_split="test"), tmp_path / "never")
+
+
 # ---- the inference model -------------------------------------------------------------------------
 
 def test_ctrl_c_is_one_line_and_the_run_resumes(data, tmp_path):
@@ -383,10 +444,19 @@ def test_two_process_gloo_ddp(data, tmp_path):
     conf = tmp_path / "tiny.json"
     conf.write_text(json.dumps({k: v for k, v in cfg.to_dict().items() if k != "max_steps"}))
     r = subprocess.run(torchrun_2(29500) + ["-m", "segprep", "train", "--config", str(conf),
-                                            "--out", str(tmp_path / "run"), "--max-steps", "2", "--device", "cpu"],
+                                            "--out", str(tmp_path / "run"), "--max-steps", "2", "--device", "cpu",
+                                            "--val-every", "1"],
                        capture_output=True, text=True, env=dict(os.environ, OMP_NUM_THREADS="1"), timeout=300)
     assert r.returncode == 0, r.stdout + r.stderr
     assert "2 process(es) on cpu" in r.stdout
+    # validation: each process predicts half of the 4 val scans; the sum is what `evaluate` gives for model.pt
+    from segprep.train.evaluate import evaluate
+
+    val = [json.loads(x) for x in (tmp_path / "run" / "val.jsonl").read_text().splitlines()]
+    assert [(v["epoch"], v["scans"]) for v in val] == [(1, 4), (2, 4)]
+    final = evaluate(tmp_path / "run", "nuscenes", data["n_root"], split="val", write=False)
+    assert (final["miou"], final["points_evaluated"]) == (val[-1]["miou"], val[-1]["points_evaluated"])
+    assert f"epoch 2 (step 2): val mIoU {val[-1]['miou']:.2f} over 4 scans" in r.stdout
     lines = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
     assert [m["step"] for m in lines] == [1, 2]  # rank 0 writes, once per step
     ck = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)

@@ -31,7 +31,7 @@ HAS_NERF_HEAD = ("nerf", "no-sam")
 CONFIG_NAME = "config.json"
 
 # settings a resumed run may change (everything else must equal the saved config)
-RESUME_MUTABLE = ("max_steps", "workers", "device", "root", "store", "threads", "prefetch_factor")
+RESUME_MUTABLE = ("max_steps", "workers", "device", "root", "store", "threads", "prefetch_factor", "val_every")
 
 
 @dataclass
@@ -99,6 +99,8 @@ class TrainConfig:
     threads: int | None = None  # torch.set_num_threads in the main process (None = leave)
     log_every: int = 1  # metrics line every N steps
     checkpoint_every: int | None = None  # also checkpoint every N steps (always: every epoch and at the end)
+    val_every: int = 0  # validate (mIoU on val_split, model_best.pt) every N epochs and after the last; 0 = never
+    val_split: str = "val"
     near: float | None = None  # sample range and count along rays: None = the store's rays parameters
     far: float | None = None
     samples: int | None = None
@@ -200,6 +202,8 @@ class TrainConfig:
             bad("lidar_rays and lidar_ray_weight must be >= 0")
         if self.lidar_rays and not self.has_nerf_head:
             bad(f"lidar_rays needs a NeRF head (modes nerf, no-sam), not mode {self.mode}")
+        if self.val_every < 0:
+            bad("--val-every must be >= 0 (0: no validation)")
         for name in ("max_points", "rays_per_view", "log_every", "checkpoint_every", "samples"):
             v = getattr(self, name)
             if v is not None and int(v) < 1:

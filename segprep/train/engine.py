@@ -36,7 +36,8 @@ Run directory: config.json (every setting), metrics.jsonl (one JSON line per log
 epoch, every loss term and its CE / Lovasz parts, gamma, lr, step time, data-wait fraction,
 pseudo-label statistics), checkpoint.pt (model, optimizer, scheduler, scaler, sampler state, RNG
 states, epoch / step; written atomically at the end of every epoch, every `checkpoint_every` steps and
-when the run stops), model.pt (the inference model: backbone + vox head, no NeRF parameter).
+when the run stops), model.pt (the inference model: backbone + vox head, no NeRF parameter); with
+val_every, val.jsonl and model_best.pt (segprep.train.validation: after an epoch's checkpoint).
 
 Stopping (`run(stop_on_signals=True)`, as `segprep train` runs it): SIGTERM or SIGUSR1 (a scheduler's
 preemption or time limit; SLURM `--signal=USR1@120`) does not kill a run: the step in progress
@@ -92,6 +93,7 @@ from segprep.train.model import (
     save_inference_model,
 )
 from segprep.train.pseudo_labels import confidence_sampler, no_sam_pseudo_labels, perspective_pseudo_labels
+from segprep.train.validation import BEST_MODEL_NAME, VAL_NAME, ValidationSet, append_line, validation_due
 
 __all__ = ["CHECKPOINT_NAME", "METRICS_NAME", "Trainer", "resolve_device", "train", "voxel_majority"]
 
@@ -192,6 +194,23 @@ def _logged_step(line: str) -> float:
         return float("inf")
 
 
+def _lines_up_to(path: Path, step: int) -> list[str]:
+    """The lines of a JSON-lines log (metrics, validations) logged at or before `step`."""
+    if not path.is_file():
+        return []
+    return [ln for ln in path.read_text().splitlines() if _logged_step(ln) <= step]
+
+
+def _keep_lines_up_to(path: Path, step: int) -> None:
+    if path.is_file():
+        tmp = path.with_name(f".{path.name}.tmp")
+        try:
+            tmp.write_text("".join(ln + "\n" for ln in _lines_up_to(path, step)))
+            os.replace(tmp, path)
+        except OSError as e:
+            raise write_error(path, e) from None
+
+
 # ---- the trainer ------------------------------------------------------------------------------
 
 @dataclass
@@ -203,12 +222,15 @@ class StepResult:
 class Trainer:
     """Builds data, model and optimiser from a TrainConfig; `run()` trains. See the module doc.
 
-    `progress(metrics)` is called on rank 0 after every step with that step's metrics dict."""
+    `progress(metrics)` is called on rank 0 after every step with that step's metrics dict, and
+    `on_validation(result)` after every validation (segprep.train.validation) with its val.jsonl record."""
 
-    def __init__(self, cfg: TrainConfig, run_dir: str | Path, resume: bool = False, progress=None):
+    def __init__(self, cfg: TrainConfig, run_dir: str | Path, resume: bool = False, progress=None,
+                 on_validation=None):
         self.cfg = cfg
         self.run_dir = Path(run_dir)
         self.progress = progress
+        self.on_validation = on_validation
         self.dist, self.device = _dist_setup(cfg.device)
         self._lock: FileLock | None = None
         try:
@@ -233,6 +255,9 @@ class Trainer:
             # False also when a run stopped before its first checkpoint: it starts over
             self._resuming = self._check_run_dir(resume)
             self.index = build_index(cfg)
+            self.val_set = None
+            if cfg.val_every:
+                self.val_set = ValidationSet(cfg.dataset, cfg.root, self.index.version, cfg.val_split, cfg.workers)
         self._prepare_run_dir()
         resume = self._resuming  # rank 0's decision, made under the lock
         self.num_classes = num_classes(cfg.dataset)
@@ -277,6 +302,9 @@ class Trainer:
         self.epoch = 0
         self.step_in_epoch = 0
         self._elapsed_before = 0.0
+        self._validated: set[int] = set()  # epochs whose model has a line in val.jsonl
+        self._best_val: dict | None = None  # the line of the best validation so far
+        self._last_val: dict | None = None
         if resume:
             self._load_checkpoint()
 
@@ -317,7 +345,8 @@ class Trainer:
         try:
             self.cfg.save(self.run_dir / CONFIG_NAME)
             if self._restart:  # steps logged before the failure were never checkpointed: they are redone
-                (self.run_dir / METRICS_NAME).unlink(missing_ok=True)
+                for name in (METRICS_NAME, VAL_NAME):
+                    (self.run_dir / name).unlink(missing_ok=True)
             if locked:  # no other process can be writing: a temporary is what a killed save left
                 remove_stale_temporaries(self.run_dir, (CHECKPOINT_NAME, MODEL_NAME))
         except OSError as e:
@@ -391,16 +420,14 @@ class Trainer:
             torch.cuda.set_rng_state(rng["cuda"], self.device)
         self.epoch, self.step_in_epoch, self.step = int(state["epoch"]), int(state["step_in_epoch"]), int(state["step"])
         self._elapsed_before = float(state.get("elapsed_s", 0.0))
-        if self.dist.main:  # drop metrics logged after the checkpoint (a run killed between checkpoints)
-            mpath = self.run_dir / METRICS_NAME
-            if mpath.is_file():
-                keep = [ln for ln in mpath.read_text().splitlines() if _logged_step(ln) <= self.step]
-                tmp = mpath.with_name(f".{mpath.name}.tmp")
-                try:
-                    tmp.write_text("".join(ln + "\n" for ln in keep))
-                    os.replace(tmp, mpath)
-                except OSError as e:
-                    raise write_error(mpath, e) from None
+        # lines logged after the checkpoint (a run killed between checkpoints) are dropped: their steps are redone
+        validations = [json.loads(ln) for ln in _lines_up_to(self.run_dir / VAL_NAME, self.step)]
+        self._validated = {v["epoch"] for v in validations}
+        self._best_val = max((v for v in validations if v.get("miou") is not None), key=lambda v: v["miou"],
+                             default=None)  # the first of equals: a later one must be better to replace it
+        if self.dist.main:
+            for name in (METRICS_NAME, VAL_NAME):
+                _keep_lines_up_to(self.run_dir / name, self.step)
 
     def _elapsed(self) -> float:
         return self._elapsed_before + (time.perf_counter() - self._t_start if hasattr(self, "_t_start") else 0.0)
@@ -573,6 +600,10 @@ class Trainer:
         gets the same answer (after the last step there is nothing to stop, and nothing is all-reduced)."""
         if self.step >= self.planned_steps:
             return False
+        return self._stop_anywhere(request)
+
+    def _stop_anywhere(self, request: StopRequest) -> bool:
+        """Whether any process has received a stop signal (the same answer on every process)."""
         if self.dist.world_size == 1:
             return request.signal is not None
         flag = torch.tensor([float(request.signal is not None)])
@@ -594,12 +625,13 @@ class Trainer:
         first_step = self.step
         wait_total = step_total = 0.0
         metrics_file = open(self.run_dir / METRICS_NAME, "a") if self.dist.main else None
-        last_saved = None
-        stopped = False
+        last_saved = self.step if self._resuming else None  # the checkpoint resumed from
         try:
+            stopped = not self._validate(request)  # resumed where a validation was stopped (or newly asked for)
             while not self.done() and not stopped:
-                if self.step_in_epoch >= self.steps_per_epoch:
+                if self.step_in_epoch >= self.steps_per_epoch:  # resumed from a checkpoint_every at an epoch's end
                     self.epoch, self.step_in_epoch = self.epoch + 1, 0
+                    stopped = not self._validate(request)
                     continue
                 self.sampler.set_epoch(self.epoch, self.step_in_epoch)
                 it = iter(self.loader)
@@ -643,6 +675,8 @@ class Trainer:
                     last_saved = self.step
                     if not stopped and self._stop_agreed(request):
                         stopped = True  # arrived during that save
+                    if not stopped:
+                        stopped = not self._validate(request)
             if last_saved != self.step:
                 self.save_checkpoint()
         finally:
@@ -657,7 +691,48 @@ class Trainer:
                 "labeled": len(self.index.labeled), "unlabeled": len(self.index.unlabeled),
                 # the signal, or None; a process told by another to stop names no signal of its own
                 "stopped": (request.name or "a stop signal to another process") if stopped else None,
-                "stop_signal": request.signal if stopped else None}
+                "stop_signal": request.signal if stopped else None,
+                "val": self._last_val, "best_val": self._best_val}
+
+    def _validate(self, request: StopRequest) -> bool:
+        """Validate the model of the epoch just ended when it is due and not done yet (segprep.train.validation);
+        False when a stop request ended the validation (--resume redoes it)."""
+        epochs_done = self.epoch
+        if (self.val_set is None or self.step_in_epoch != 0 or epochs_done in self._validated
+                or not validation_due(epochs_done, self.cfg.val_every, self.cfg.epochs)):
+            return True
+        t0 = time.perf_counter()
+        net = self.model.net  # the inference model: backbone + vox head, as in model.pt
+        if self.dist.world_size > 1:  # each process's BatchNorm statistics are its own: take model.pt's
+            for buffer in net.buffers():
+                dist.broadcast(buffer, src=0)
+        net.eval()
+        try:
+            cm = self.val_set.confusion(net, self.device, self.dist, lambda: self._stop_anywhere(request),
+                                        self.amp_dtype)
+        finally:
+            net.train()
+        if cm is None:
+            return False
+        result = {"step": self.step, "epoch": epochs_done, **self.val_set.result(cm),
+                  "seconds": time.perf_counter() - t0}
+        result["best"] = result["miou"] is not None and (self._best_val is None
+                                                         or result["miou"] > self._best_val["miou"])
+        with failing_together(self.dist):  # model_best.pt first: a line without its model cannot be left
+            if self.dist.main:
+                if result["best"]:
+                    with deferred_interrupts():
+                        save_inference_model(self.model, self.run_dir / BEST_MODEL_NAME,
+                                             {**self.model_meta(), "val_split": result["split"],
+                                              "val_miou": result["miou"]})
+                append_line(self.run_dir / VAL_NAME, result)
+        self._validated.add(epochs_done)
+        self._last_val = result
+        if result["best"]:
+            self._best_val = result
+        if self.dist.main and self.on_validation is not None:
+            self.on_validation(result)
+        return True
 
     def close(self) -> None:
         """Stop the DataLoader workers (they ignore SIGTERM, so nothing else would end them promptly on an
@@ -679,9 +754,9 @@ class Trainer:
 
 
 def train(cfg: TrainConfig, run_dir: str | Path, resume: bool = False, progress=None,
-          stop_on_signals: bool = False) -> dict:
+          stop_on_signals: bool = False, on_validation=None) -> dict:
     """Train (or resume) a run in `run_dir`; returns the summary of `Trainer.run`."""
-    trainer = Trainer(cfg, run_dir, resume=resume, progress=progress)
+    trainer = Trainer(cfg, run_dir, resume=resume, progress=progress, on_validation=on_validation)
     try:
         return trainer.run(stop_on_signals=stop_on_signals)
     finally:

@@ -26,7 +26,8 @@ import torch
 from segprep.errors import CarriedInputError, InputError, write_error
 from segprep.labels import CLASSES, IGNORE
 
-__all__ = ["confusion_matrix", "evaluate", "format_table", "iou_from_confusion", "predict_points"]
+__all__ = ["confusion_matrix", "evaluate", "format_table", "iou_from_confusion", "iou_summary", "labeled_split",
+           "predict_points", "scan_loader"]
 
 
 def confusion_matrix(gt: np.ndarray, pred: np.ndarray, num_classes: int, ignore_index: int = IGNORE) -> np.ndarray:
@@ -52,6 +53,28 @@ def iou_from_confusion(cm: np.ndarray) -> tuple[np.ndarray, float]:
     valid = ~np.isnan(iou)
     miou = float(100.0 * iou[valid].mean()) if valid.any() else float("nan")
     return iou, miou
+
+
+def iou_summary(cm: np.ndarray, dataset: str) -> dict:
+    """The metrics of a confusion matrix as `eval` reports them: points evaluated, mIoU, accuracy and IoU per
+    class in % (None where NaN), and how many classes the mean is over."""
+    iou, miou = iou_from_confusion(cm)
+    total = int(cm.sum())
+    return {"points_evaluated": total, "miou": None if math.isnan(miou) else miou,
+            "accuracy": float(100.0 * np.trace(cm) / total) if total else None,
+            "iou": {c: (None if math.isnan(v) else float(100.0 * v)) for c, v in zip(CLASSES[dataset], iou)},
+            "classes_in_mean": int((~np.isnan(iou)).sum())}
+
+
+def labeled_split(dataset: str, root, version: str | None, split: str):
+    """(reader, the split's scans with labels) for LiDAR-only inference; InputError when there are none."""
+    from segprep.datasets import open_dataset
+
+    reader = open_dataset(dataset, root, version=version, split=split, cameras=False)
+    scans = [s for s in reader.scans if s.label is not None]
+    if not scans:
+        raise InputError(root, f"split {split!r} has no labeled scans to evaluate on")
+    return reader, scans
 
 
 @torch.no_grad()
@@ -87,8 +110,9 @@ def inference_setup(run_dir, dataset: str, device: str = "auto", backend: str = 
     return model, meta, dev
 
 
-def scan_loader(reader, scans, workers: int = 0):
-    """Iterate (info, Scan) over `scans`, loaded in `workers` DataLoader workers (0: inline)."""
+def scan_loader(reader, scans, workers: int = 0, **loader_options):
+    """Iterate (info, Scan) over `scans`, loaded in `workers` DataLoader workers (0: inline); loader_options go
+    to the DataLoader (training passes its workers' signal handling)."""
     if workers <= 0:
         for info in scans:
             yield info, reader.load(info)
@@ -104,7 +128,9 @@ def scan_loader(reader, scans, workers: int = 0):
             except InputError as e:  # raised again below, in this process (CarriedInputError)
                 return i, CarriedInputError(e)
 
-    loader = torch.utils.data.DataLoader(_Scans(), batch_size=None, num_workers=workers)
+    # a generator of its own: the workers' seeds are not drawn from (and do not advance) torch's global RNG
+    loader = torch.utils.data.DataLoader(_Scans(), batch_size=None, num_workers=workers,
+                                         generator=torch.Generator().manual_seed(0), **loader_options)
     for i, scan in loader:
         if isinstance(scan, CarriedInputError):
             raise scan.error()
@@ -117,14 +143,9 @@ def evaluate(run_dir, dataset: str, root, version: str | None = None, split: str
     """Evaluate RUN_DIR's model on a split; writes eval_<split>.json / .npy into the run dir.
 
     predictor(scan) -> (N,) class indices replaces the model's predictions (tests, other models)."""
-    from segprep.datasets import open_dataset
-
     run_dir = Path(run_dir)
     model, meta, dev = inference_setup(run_dir, dataset, device, backend)
-    reader = open_dataset(dataset, root, version=version, split=split, cameras=False)  # LiDAR-only inference
-    scans = [s for s in reader.scans if s.label is not None]
-    if not scans:
-        raise InputError(root, f"split {split!r} has no labeled scans to evaluate on")
+    reader, scans = labeled_split(dataset, root, version, split)
     C = len(CLASSES[dataset])
     cm = np.zeros((C, C), dtype=np.int64)
     points = ignored = 0
@@ -134,15 +155,9 @@ def evaluate(run_dir, dataset: str, root, version: str | None = None, split: str
         cm += confusion_matrix(scan.labels, pred, C)
         points += len(pred)
         ignored += int(np.sum(scan.labels == IGNORE))
-    iou, miou = iou_from_confusion(cm)
-    classes = list(CLASSES[dataset])
     result = {
         "dataset": dataset, "split": split, "version": reader.version, "scans": len(scans), "points": points,
-        "points_ignored": ignored, "points_evaluated": int(cm.sum()),
-        "miou": None if math.isnan(miou) else miou,
-        "accuracy": float(100.0 * np.trace(cm) / cm.sum()) if cm.sum() else None,
-        "iou": {c: (None if math.isnan(v) else float(100.0 * v)) for c, v in zip(classes, iou)},
-        "classes_in_mean": int((~np.isnan(iou)).sum()),
+        "points_ignored": ignored, **iou_summary(cm, dataset),
         "note": "IoU in %; a class absent from both ground truth and predictions is null and excluded from the mean",
         "model": {k: meta.get(k) for k in ("dataset", "mode", "step", "epoch", "width")},
         "seconds": time.perf_counter() - t0,

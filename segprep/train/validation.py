@@ -1,0 +1,83 @@
+"""Validation during training: after every `val_every` epochs and after the last, the current model's IoU on
+a split (`val_split`), one line per validation in RUN_DIR/val.jsonl, and the best model so far (highest mIoU)
+kept as RUN_DIR/model_best.pt, an inference model like model.pt.
+
+Inference and metric are `segprep eval`'s (segprep.train.evaluate): LiDAR only, the model in eval mode, so a
+line's numbers are those `segprep eval` gives for the epoch's model. Under DDP each process predicts every
+world_size-th scan and the confusion matrices are summed.
+
+A validation belongs to the checkpoint of its epoch: it runs after that checkpoint is written and reads only
+its weights. So a stop request (SIGTERM, SIGUSR1) may end it between two scans, and --resume redoes it before
+training on, with the same result. It draws no random number: training goes on as it would have without it.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+
+from segprep.errors import write_error
+from segprep.labels import CLASSES
+from segprep.train.data import worker_options
+from segprep.train.distributed import DistInfo, failing_together
+from segprep.train.evaluate import confusion_matrix, iou_summary, labeled_split, predict_points, scan_loader
+
+__all__ = ["BEST_MODEL_NAME", "VAL_NAME", "ValidationSet", "append_line", "validation_due"]
+
+VAL_NAME = "val.jsonl"
+BEST_MODEL_NAME = "model_best.pt"
+
+
+def validation_due(epochs_done: int, val_every: int, epochs: int) -> bool:
+    """Whether the model after `epochs_done` epochs is validated: every `val_every` epochs, and the last."""
+    return val_every > 0 and epochs_done > 0 and (epochs_done % val_every == 0 or epochs_done == epochs)
+
+
+class ValidationSet:
+    """The labeled scans of one split, read as `segprep eval` reads them (InputError when there are none)."""
+
+    def __init__(self, dataset: str, root, version: str | None, split: str, workers: int = 0):
+        self.dataset, self.split, self.workers = dataset, split, int(workers)
+        self.reader, self.scans = labeled_split(dataset, root, version, split)
+
+    def confusion(self, model, device: torch.device, info: DistInfo, stop: Callable[[], bool],
+                  amp_dtype: torch.dtype | None = None) -> np.ndarray | None:
+        """(C, C) confusion matrix of `model` (in eval mode) over all the scans, summed over the processes;
+        None when `stop()` (asked once per scan, on every process alike) says to stop."""
+        C = len(CLASSES[self.dataset])
+        mine = self.scans[info.rank::info.world_size]
+        rounds = -(-len(self.scans) // info.world_size)  # the same number of agreements on every process
+        cm = np.zeros((C, C), dtype=np.int64)
+        scans = scan_loader(self.reader, mine, self.workers, **(worker_options() if self.workers > 0 else {}))
+        try:
+            for i in range(rounds):
+                if stop():
+                    return None
+                with failing_together(info):  # a bad scan on one process stops all, not just that one
+                    if i < len(mine):
+                        _, scan = next(scans)
+                        cm += confusion_matrix(scan.labels, predict_points(model, scan.points, device, amp_dtype), C)
+        finally:
+            scans.close()  # its DataLoader workers end with it
+        if info.world_size > 1:
+            total = torch.from_numpy(cm).to(device if dist.get_backend() == "nccl" else "cpu")
+            dist.all_reduce(total)
+            cm = total.cpu().numpy()
+        return cm
+
+    def result(self, cm: np.ndarray) -> dict:
+        return {"split": self.split, "scans": len(self.scans), **iou_summary(cm, self.dataset)}
+
+
+def append_line(path: Path, record: dict) -> None:
+    """One JSON line appended to `path` (a torn last line is dropped on resume)."""
+    try:
+        with open(path, "a") as f:
+            f.write(json.dumps(record, sort_keys=True) + "\n")
+    except OSError as e:
+        raise write_error(path, e) from None
