@@ -515,7 +515,9 @@ def test_failing_together_stops_every_process_and_names_the_first_failure(tmp_pa
 
 def test_ddp_input_errors_are_one_line_and_every_rank_stops(data, tmp_path):
     """Under torchrun, an error every rank meets (an --out that holds a run) and one only rank 0 meets (the
-    run directory's lock is held) each give one error line, and the job ends (no rank waits for a peer)."""
+    run directory's lock is held) each give one error line, and the job ends (no rank waits for a peer). A
+    corrupt rays shard read in a batch: one process's own error line names it (rank 0 may add `rank K: ...`),
+    no "Connection closed by peer" from the other."""
     from segprep.file_lock import FileLock
     from segprep.train.engine import LOCK_NAME
 
@@ -526,8 +528,8 @@ def test_ddp_input_errors_are_one_line_and_every_rank_stops(data, tmp_path):
     run.mkdir()
     (run / "config.json").write_text(conf.read_text())  # a run killed before its first checkpoint
 
-    def torchrun(*args):
-        r = subprocess.run(torchrun_2(31500) + ["-m", "segprep", "train", "--out", str(run), "--device", "cpu",
+    def torchrun(*args, out=run):
+        r = subprocess.run(torchrun_2(31500) + ["-m", "segprep", "train", "--out", str(out), "--device", "cpu",
                                                 *args],
                            capture_output=True, text=True, env=dict(os.environ, OMP_NUM_THREADS="1"), timeout=120)
         return r.returncode, [ln for ln in r.stderr.splitlines() if ln.startswith("error:")]
@@ -545,6 +547,15 @@ def test_ddp_input_errors_are_one_line_and_every_rank_stops(data, tmp_path):
     assert errors[0].startswith(f"error: {run}: another segprep train is using this run directory (pid {os.getpid()}")
     assert sorted(p.name for p in run.iterdir()) == sorted(["config.json", LOCK_NAME])  # nothing written:
     assert (run / "config.json").read_text() == conf.read_text()  # (a saved config would be indented)
+
+    store = tmp_path / "corrupt.zarr"
+    shutil.copytree(data["n_store"], store)
+    shard = store / "rays" / "direction" / "c" / "0" / "0" / "0"  # the rays of the first views
+    shard.write_bytes(b"\x00garbage" * 64)
+    code, errors = torchrun("--config", str(conf), "--store", str(store), out=tmp_path / "run2")
+    assert code != 0 and all("corrupt chunk" in e and f"{store}" in e for e in errors), errors
+    own = [e for e in errors if not e.startswith("error: rank ")]  # (here both ranks read views of that shard)
+    assert len(own) == 1, errors
 
 
 def test_ddp_ranks_stop_together_when_one_is_signalled(data, tmp_path):

@@ -4,8 +4,9 @@ A process that raises while the others go on to a collective (a barrier, DDP's f
 them there: with gloo they fail when its connection closes, each with a misleading line of its own
 ("Connection closed by peer", exit 1); a collective waiting for a process that is still alive (a caller
 that caught the error) or, with NCCL, for one that has exited, waits for the timeout or for torchrun.
-`failing_together` puts one all-gather at the end of such a block, so every process learns whether any
-failed and all stop there with the first failure's error.
+`failing_together` puts an agreement at the end of such a block (one all-reduce of a flag; the errors are
+gathered only when one failed), so every process learns whether any failed and all stop there with the
+first failure's error.
 """
 
 from __future__ import annotations
@@ -15,11 +16,12 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 
+import torch
 import torch.distributed as dist
 
 from segprep.errors import InputError, PeerFailure
 
-__all__ = ["DistInfo", "failing_together"]
+__all__ = ["DistInfo", "any_process", "failing_together"]
 
 
 @dataclass
@@ -66,14 +68,25 @@ def failing_together(info: DistInfo) -> Iterator[None]:
         failure = e  # (not Ctrl-C or SystemExit: they reach every process of a torchrun job anyway)
     gathered: list = [None] * info.world_size
     try:
+        if not any_process(failure is not None, info):  # the usual answer, in one small all-reduce
+            return
         dist.all_gather_object(gathered, None if failure is None else failure_line(failure))
     except Exception as e:  # a peer already gone: this process's own error, if any, is still the one to tell
         if failure is not None:
             raise failure from e
         raise
-    first = next((rank for rank, line in enumerate(gathered) if line is not None), None)
-    if first is None:
-        return
+    first = next(rank for rank, line in enumerate(gathered) if line is not None)
     if first == info.rank:
         raise failure
     raise PeerFailure(first, *gathered[first], this_rank=info.rank)
+
+
+def any_process(flag: bool, info: DistInfo) -> bool:
+    """Whether `flag` is true on any process: the same answer on every one (NCCL reduces on this process's
+    current CUDA device)."""
+    if info.world_size == 1:
+        return flag
+    device = f"cuda:{torch.cuda.current_device()}" if dist.get_backend() == "nccl" else "cpu"
+    t = torch.tensor([float(flag)], device=device)
+    dist.all_reduce(t, op=dist.ReduceOp.MAX)
+    return bool(t.item())

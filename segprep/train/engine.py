@@ -83,7 +83,7 @@ from segprep.interrupts import STOP_SIGNALS, StopRequest, deferred_interrupts, s
 from segprep.labels import CLASSES, IGNORE, num_classes
 from segprep.train.config import CONFIG_NAME, TrainConfig
 from segprep.train.data import MixedBatchSampler, ScanDataset, build_index, make_loader
-from segprep.train.distributed import DistInfo, failing_together
+from segprep.train.distributed import DistInfo, any_process, failing_together
 from segprep.train.losses import combined_loss, semantic_loss
 from segprep.train.model import (
     MODEL_NAME,
@@ -604,13 +604,7 @@ class Trainer:
 
     def _stop_anywhere(self, request: StopRequest) -> bool:
         """Whether any process has received a stop signal (the same answer on every process)."""
-        if self.dist.world_size == 1:
-            return request.signal is not None
-        flag = torch.tensor([float(request.signal is not None)])
-        if dist.get_backend() == "nccl":
-            flag = flag.to(self.device)
-        dist.all_reduce(flag, op=dist.ReduceOp.MAX)
-        return bool(flag.item())
+        return any_process(request.signal is not None, self.dist)
 
     def run(self, stop_on_signals: bool = False) -> dict:
         """Train until the last epoch or max_steps; checkpoint and model written. Returns a summary. With
@@ -638,9 +632,10 @@ class Trainer:
                 try:
                     while self.step_in_epoch < self.steps_per_epoch and not self.done():
                         t0 = time.perf_counter()
-                        batch = next(it)
-                        if isinstance(batch, CarriedInputError):
-                            raise batch.error()
+                        with failing_together(self.dist):  # a bad scan or chunk one process reads stops all
+                            batch = next(it)
+                            if isinstance(batch, CarriedInputError):
+                                raise batch.error()
                         t1 = time.perf_counter()
                         values = self.train_step(batch)
                         if self.device.type == "cuda":
