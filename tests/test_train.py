@@ -239,6 +239,42 @@ def test_validation_logs_every_epoch_keeps_the_best_and_leaves_training_alone(da
         train(dataclasses.replace(val_cfg, val_split="test"), tmp_path / "never")
 
 
+def test_model_best_follows_the_best_line_across_resumes(data, tmp_path):
+    """The best val.jsonl line decides model_best.pt (mIoU made up here): 50 then 40 keeps epoch 1's model; a
+    resume with 45 keeps it (the best is read back from val.jsonl); 60 replaces it. A run killed between
+    the best line and model_best.pt gets it back from the checkpoint when resumed."""
+    from segprep.train.engine import Trainer
+
+    cfg = tiny(data, max_points=500, rays_per_view=20, epochs=4, val_every=1)
+    run_dir, best = tmp_path / "r", tmp_path / "r" / "model_best.pt"
+
+    def run(made_up, max_steps, resume):
+        tr = Trainer(dataclasses.replace(cfg, max_steps=max_steps), run_dir, resume=resume)
+        result = tr.val_set.result
+        tr.val_set.result = lambda cm: {**result(cm), "miou": made_up.pop(0)}
+        try:
+            return tr.run()
+        finally:
+            tr.close()
+
+    def lines():
+        return [(v["epoch"], v["step"], v["miou"], v["best"])
+                for v in map(json.loads, (run_dir / "val.jsonl").read_text().splitlines())]
+
+    def best_meta():
+        meta = torch.load(best, weights_only=True)["meta"]
+        return meta["step"], meta["val_miou"]
+
+    run([50.0, 40.0], 4, False)  # 2 steps per epoch
+    assert lines() == [(1, 2, 50.0, True), (2, 4, 40.0, False)] and best_meta() == (2, 50.0)
+    run([45.0], 6, True)
+    assert lines()[2:] == [(3, 6, 45.0, False)] and best_meta() == (2, 50.0)
+    s = run([60.0], 8, True)
+    assert lines()[3:] == [(4, 8, 60.0, True)] and best_meta() == (8, 60.0) and s["best_val"]["epoch"] == 4
+    best.unlink()  # as if killed after the line
+    assert run([], 8, True)["steps_this_run"] == 0 and best_meta() == (8, 60.0)
+
+
 # ---- the inference model -------------------------------------------------------------------------
 
 def test_ctrl_c_is_one_line_and_the_run_resumes(data, tmp_path):

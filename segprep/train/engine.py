@@ -194,6 +194,14 @@ def _logged_step(line: str) -> float:
         return float("inf")
 
 
+def _model_step(path: Path) -> int | None:
+    """The training step of an inference model file (its meta); None if it is missing or unreadable."""
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)["meta"]["step"]
+    except Exception:  # noqa: BLE001 -- absent, torn or foreign: in any case not the model asked for
+        return None
+
+
 def _lines_up_to(path: Path, step: int) -> list[str]:
     """The lines of a JSON-lines log (metrics, validations) logged at or before `step`."""
     if not path.is_file():
@@ -348,7 +356,7 @@ class Trainer:
                 for name in (METRICS_NAME, VAL_NAME):
                     (self.run_dir / name).unlink(missing_ok=True)
             if locked:  # no other process can be writing: a temporary is what a killed save left
-                remove_stale_temporaries(self.run_dir, (CHECKPOINT_NAME, MODEL_NAME))
+                remove_stale_temporaries(self.run_dir, (CHECKPOINT_NAME, MODEL_NAME, BEST_MODEL_NAME))
         except OSError as e:
             raise write_error(self.run_dir / CONFIG_NAME, e) from None
 
@@ -428,6 +436,9 @@ class Trainer:
         if self.dist.main:
             for name in (METRICS_NAME, VAL_NAME):
                 _keep_lines_up_to(self.run_dir / name, self.step)
+            if self._best_val is not None and self._best_val["step"] == self.step and \
+                    _model_step(self.run_dir / BEST_MODEL_NAME) != self.step:  # killed before it was written
+                self._save_best_model(self._best_val)
 
     def _elapsed(self) -> float:
         return self._elapsed_before + (time.perf_counter() - self._t_start if hasattr(self, "_t_start") else 0.0)
@@ -625,6 +636,7 @@ class Trainer:
             while not self.done() and not stopped:
                 if self.step_in_epoch >= self.steps_per_epoch:  # resumed from a checkpoint_every at an epoch's end
                     self.epoch, self.step_in_epoch = self.epoch + 1, 0
+                    last_saved = None  # that checkpoint says the epoch is still running
                     stopped = not self._validate(request)
                     continue
                 self.sampler.set_epoch(self.epoch, self.step_in_epoch)
@@ -703,8 +715,7 @@ class Trainer:
                 dist.broadcast(buffer, src=0)
         net.eval()
         try:
-            cm = self.val_set.confusion(net, self.device, self.dist, lambda: self._stop_anywhere(request),
-                                        self.amp_dtype)
+            cm = self.val_set.confusion(net, self.device, self.dist, lambda: self._stop_anywhere(request))
         finally:
             net.train()
         if cm is None:
@@ -713,21 +724,23 @@ class Trainer:
                   "seconds": time.perf_counter() - t0}
         result["best"] = result["miou"] is not None and (self._best_val is None
                                                          or result["miou"] > self._best_val["miou"])
-        with failing_together(self.dist):  # model_best.pt first: a line without its model cannot be left
+        with failing_together(self.dist):  # the line first: it is the record (see _save_best_model)
             if self.dist.main:
-                if result["best"]:
-                    with deferred_interrupts():
-                        save_inference_model(self.model, self.run_dir / BEST_MODEL_NAME,
-                                             {**self.model_meta(), "val_split": result["split"],
-                                              "val_miou": result["miou"]})
                 append_line(self.run_dir / VAL_NAME, result)
+                if result["best"]:
+                    self._save_best_model(result)
         self._validated.add(epochs_done)
         self._last_val = result
         if result["best"]:
             self._best_val = result
         if self.dist.main and self.on_validation is not None:
             self.on_validation(result)
-        return True
+        return not self._stop_agreed(request)  # a signal during the validation's last scan or its writes
+
+    def _save_best_model(self, line: dict) -> None:
+        with deferred_interrupts():
+            save_inference_model(self.model, self.run_dir / BEST_MODEL_NAME,
+                                 {**self.model_meta(), "val_split": line["split"], "val_miou": line["miou"]})
 
     def close(self) -> None:
         """Stop the DataLoader workers (they ignore SIGTERM, so nothing else would end them promptly on an

@@ -7,8 +7,11 @@ line's numbers are those `segprep eval` gives for the epoch's model. Under DDP e
 world_size-th scan and the confusion matrices are summed.
 
 A validation belongs to the checkpoint of its epoch: it runs after that checkpoint is written and reads only
-its weights. So a stop request (SIGTERM, SIGUSR1) may end it between two scans, and --resume redoes it before
-training on, with the same result. It draws no random number: training goes on as it would have without it.
+its weights. So a stop request (SIGTERM, SIGUSR1) before it ends stops the run (between two scans, or right
+after the validation), and --resume redoes a validation that has no line yet before training on. The line is
+written before model_best.pt, and a resume at the best line's step rewrites model_best.pt from the checkpoint
+when it holds another step (killed between the two). It draws no random number: training goes on as it
+would have without it.
 """
 
 from __future__ import annotations
@@ -45,10 +48,10 @@ class ValidationSet:
         self.dataset, self.split, self.workers = dataset, split, int(workers)
         self.reader, self.scans = labeled_split(dataset, root, version, split)
 
-    def confusion(self, model, device: torch.device, info: DistInfo, stop: Callable[[], bool],
-                  amp_dtype: torch.dtype | None = None) -> np.ndarray | None:
-        """(C, C) confusion matrix of `model` (in eval mode) over all the scans, summed over the processes;
-        None when `stop()` (asked once per scan, on every process alike) says to stop."""
+    def confusion(self, model, device: torch.device, info: DistInfo, stop: Callable[[], bool]) -> np.ndarray | None:
+        """(C, C) confusion matrix of `model` (in eval mode; float32 like `segprep eval`, not the training's
+        AMP) over all the scans, summed over the processes; None when `stop()` (asked before each scan, on
+        every process alike) says to stop."""
         C = len(CLASSES[self.dataset])
         mine = self.scans[info.rank::info.world_size]
         rounds = -(-len(self.scans) // info.world_size)  # the same number of agreements on every process
@@ -61,7 +64,7 @@ class ValidationSet:
                 with failing_together(info):  # a bad scan on one process stops all, not just that one
                     if i < len(mine):
                         _, scan = next(scans)
-                        cm += confusion_matrix(scan.labels, predict_points(model, scan.points, device, amp_dtype), C)
+                        cm += confusion_matrix(scan.labels, predict_points(model, scan.points, device), C)
         finally:
             scans.close()  # its DataLoader workers end with it
         if info.world_size > 1:
