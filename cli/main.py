@@ -24,7 +24,7 @@ from segprep.cli import rays  # noqa: F401  (registers rays, parallax)
 from segprep.cli import train  # noqa: F401  (registers train, eval, predict)
 from segprep.cli import viz  # noqa: F401  (registers viz masks|rays|render|bev|parallax|all)
 from segprep.cli.app import app
-from segprep.errors import InputError, PeerFailure, SegprepWarning
+from segprep.errors import InputError, PeerFailure, SegprepWarning, TrainingDiverged
 
 __all__ = ["app", "main"]
 
@@ -51,6 +51,9 @@ def main() -> None:
     except InputError as e:
         typer.echo(f"error: {e.message}", err=True)
         _exit(2)
+    except TrainingDiverged as e:
+        typer.echo(f"error: {e}", err=True)
+        _exit(1)
     except PeerFailure as e:  # another process of a DDP run failed and prints its line; rank 0 says which
         if e.this_rank == 0:
             typer.echo(f"error: {e}", err=True)

@@ -23,6 +23,10 @@ class InputError(Exception):
         return self.problem if self.path is None else f"{self.path}: {self.problem}"
 
 
+class TrainingDiverged(Exception):
+    """Training produced a non-finite loss or weights; the run stops before saving them (one line, exit 1)."""
+
+
 class PeerFailure(Exception):
     """Another process of a distributed run failed where every process checks its input; this one stops
     with it instead of waiting for it in the next collective. `rank` failed with `message`; the CLI exits

@@ -67,12 +67,14 @@ def test_ctrl_c_while_the_front_end_loads_is_one_line():
 
 def test_a_peer_failure_is_said_by_rank_0_only_with_the_failing_rank_and_its_exit_code(tmp_path):
     """A DDP process stopping for another's failure (segprep.train.distributed): rank 0 names the failing
-    rank and its error, another rank prints nothing; both exit with the failing process's code."""
-    def train_failing_on(this_rank, exit_code):
+    rank and its error, another rank prints nothing; both exit with the failing process's code. A diverged
+    run is one line too, exit 1."""
+    def train_failing_on(this_rank, exit_code, error=None):
+        error = error or f"PeerFailure(1, 'node3/store.zarr: cannot read', {exit_code}, this_rank={this_rank})"
         code = ("import segprep.train.engine as engine\n"
-                "from segprep.errors import PeerFailure\n"
+                "from segprep.errors import PeerFailure, TrainingDiverged\n"
                 "def train(*args, **kwargs):\n"
-                f"    raise PeerFailure(1, 'node3/store.zarr: cannot read', {exit_code}, this_rank={this_rank})\n"
+                f"    raise {error}\n"
                 "engine.train = train\n"
                 "from segprep.cli import entry_point\n"
                 "entry_point()\n")
@@ -84,6 +86,8 @@ def test_a_peer_failure_is_said_by_rank_0_only_with_the_failing_rank_and_its_exi
     assert (r.returncode, r.stdout, r.stderr) == (2, "", "error: rank 1: node3/store.zarr: cannot read\n")
     r = train_failing_on(2, 1)
     assert (r.returncode, r.stdout, r.stderr) == (1, "", "")
+    r = train_failing_on(0, 1, "TrainingDiverged('runs/x: the loss is not finite at step 3 (nan)')")
+    assert (r.returncode, r.stdout, r.stderr) == (1, "", "error: runs/x: the loss is not finite at step 3 (nan)\n")
 
 
 def test_missing_store_is_one_line_exit_2(tmp_path):

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import shutil
 import subprocess
@@ -273,6 +274,56 @@ def test_model_best_follows_the_best_line_across_resumes(data, tmp_path):
     assert lines()[3:] == [(4, 8, 60.0, True)] and best_meta() == (8, 60.0) and s["best_val"]["epoch"] == 4
     best.unlink()  # as if killed after the line
     assert run([], 8, True)["steps_this_run"] == 0 and best_meta() == (8, 60.0)
+
+
+# ---- a run gone non-finite ------------------------------------------------------------------------
+
+def test_a_non_finite_run_stops_before_anything_of_it_is_saved(data, tmp_path):
+    """A NaN loss at step 3 (made so here) stops the run right there: checkpoint.pt and model.pt keep epoch 1's
+    step 2, and metrics.jsonl shows step 3's terms. Non-finite weights are never written either."""
+    from segprep.errors import TrainingDiverged
+    from segprep.train.engine import Trainer
+
+    cfg = tiny(data, max_points=500, rays_per_view=20, epochs=3)
+    tr = Trainer(cfg, tmp_path / "a")
+    compute = tr.compute_loss
+
+    def nan_at_step_3(batch, gamma):
+        res = compute(batch, gamma)
+        if tr.step == 2:
+            res.loss = res.loss * float("nan")
+            res.values["loss"] = res.loss.detach()
+        return res
+
+    tr.compute_loss = nan_at_step_3
+    with pytest.raises(TrainingDiverged, match=r"loss is not finite at step 3 \(nan\): stopped without saving it "
+                                               r"\(checkpoint.pt keeps step 2;"):
+        try:
+            tr.run()
+        finally:
+            tr.close()
+    ck = torch.load(tmp_path / "a" / "checkpoint.pt", weights_only=False)
+    assert ck["step"] == 2 and all(torch.isfinite(v).all() for v in ck["model"].values() if v.is_floating_point())
+    assert torch.load(tmp_path / "a" / "model.pt", weights_only=True)["meta"]["step"] == 2
+    logged = [json.loads(x) for x in (tmp_path / "a" / "metrics.jsonl").read_text().splitlines()]
+    assert [m["step"] for m in logged] == [1, 2, 3] and math.isnan(logged[-1]["loss"])
+
+    tr = Trainer(cfg, tmp_path / "b")
+    save = tr.save_checkpoint
+
+    def poisoned_save():
+        with torch.no_grad():
+            next(tr.model.parameters()).view(-1)[0] = float("inf")
+        save()
+
+    tr.save_checkpoint = poisoned_save
+    with pytest.raises(TrainingDiverged, match="weights are not finite after step 2: stopped without saving it "
+                                               r"\(no checkpoint was written yet"):
+        try:
+            tr.run()
+        finally:
+            tr.close()
+    assert not (tmp_path / "b" / "checkpoint.pt").exists() and not (tmp_path / "b" / "model.pt").exists()
 
 
 # ---- the inference model -------------------------------------------------------------------------

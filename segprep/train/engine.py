@@ -65,6 +65,7 @@ error on one stops all, instead of leaving the others in the next collective.
 from __future__ import annotations
 
 import json
+import math
 import os
 import random
 import time
@@ -77,7 +78,7 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
-from segprep.errors import CarriedInputError, InputError, SegprepWarning, write_error
+from segprep.errors import CarriedInputError, InputError, PeerFailure, SegprepWarning, TrainingDiverged, write_error
 from segprep.file_lock import FileLock, LockingUnsupported
 from segprep.interrupts import STOP_SIGNALS, StopRequest, deferred_interrupts, stop_requests
 from segprep.labels import CLASSES, IGNORE, num_classes
@@ -310,6 +311,7 @@ class Trainer:
         self.epoch = 0
         self.step_in_epoch = 0
         self._elapsed_before = 0.0
+        self._checkpoint_step: int | None = None  # the step checkpoint.pt holds
         self._validated: set[int] = set()  # epochs whose model has a line in val.jsonl
         self._best_val: dict | None = None  # the line of the best validation so far
         self._last_val: dict | None = None
@@ -400,9 +402,21 @@ class Trainer:
     def save_checkpoint(self) -> None:
         with failing_together(self.dist):  # rank 0 failing to write (disk full) stops every process
             if self.dist.main:
+                if not all(bool(torch.isfinite(p).all()) for p in self.model.parameters()):
+                    self._diverged(f"the weights are not finite after step {self.step}")
                 with deferred_interrupts():  # Ctrl-C: both files of this step, or neither
                     atomic_torch_save(self.checkpoint_state(), self.run_dir / CHECKPOINT_NAME)
                     save_inference_model(self.model, self.run_dir / MODEL_NAME, self.model_meta())
+        self._checkpoint_step = self.step
+
+    def _diverged(self, what: str) -> None:
+        """Stop a run gone non-finite before anything of it is saved (every process calls this alike)."""
+        kept = ("no checkpoint was written yet" if self._checkpoint_step is None
+                else f"checkpoint.pt keeps step {self._checkpoint_step}")
+        message = f"{self.run_dir}: {what}: stopped without saving it ({kept}; metrics.jsonl shows the terms)"
+        if self.dist.main:
+            raise TrainingDiverged(message)
+        raise PeerFailure(0, message, 1, this_rank=self.dist.rank)  # rank 0 says it
 
     def model_meta(self) -> dict:
         return {"dataset": self.cfg.dataset, "classes": list(CLASSES[self.cfg.dataset]),
@@ -427,6 +441,7 @@ class Trainer:
         if "cuda" in rng and self.device.type == "cuda":
             torch.cuda.set_rng_state(rng["cuda"], self.device)
         self.epoch, self.step_in_epoch, self.step = int(state["epoch"]), int(state["step_in_epoch"]), int(state["step"])
+        self._checkpoint_step = self.step
         self._elapsed_before = float(state.get("elapsed_s", 0.0))
         # lines logged after the checkpoint (a run killed between checkpoints) are dropped: their steps are redone
         validations = [json.loads(ln) for ln in _lines_up_to(self.run_dir / VAL_NAME, self.step)]
@@ -668,6 +683,9 @@ class Trainer:
                                 raise write_error(self.run_dir / METRICS_NAME, e) from None
                         if self.dist.main and self.progress is not None:
                             self.progress(m)
+                        # a NaN / inf loss leaves NaN weights (except under fp16, whose scaler skips the step)
+                        if not math.isfinite(values["loss"]) and not self.scaler.is_enabled():
+                            self._diverged(f"the loss is not finite at step {self.step} ({values['loss']})")
                         if cfg.checkpoint_every is not None and self.step % cfg.checkpoint_every == 0:
                             self.save_checkpoint()
                             last_saved = self.step
