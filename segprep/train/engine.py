@@ -402,7 +402,7 @@ class Trainer:
     def save_checkpoint(self) -> None:
         with failing_together(self.dist):  # rank 0 failing to write (disk full) stops every process
             if self.dist.main:
-                if not all(bool(torch.isfinite(p).all()) for p in self.model.parameters()):
+                if not bool(torch.stack([torch.isfinite(p).all() for p in self.model.parameters()]).all()):
                     self._diverged(f"the weights are not finite after step {self.step}")
                 with deferred_interrupts():  # Ctrl-C: both files of this step, or neither
                     atomic_torch_save(self.checkpoint_state(), self.run_dir / CHECKPOINT_NAME)
