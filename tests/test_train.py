@@ -280,11 +280,12 @@ def test_model_best_follows_the_best_line_across_resumes(data, tmp_path):
 
 def test_a_non_finite_run_stops_before_anything_of_it_is_saved(data, tmp_path):
     """A NaN loss at step 3 (made so here) stops the run right there: checkpoint.pt and model.pt keep epoch 1's
-    step 2, and metrics.jsonl shows step 3's terms. Non-finite weights are never written either."""
+    step 2, and metrics.jsonl shows step 3's terms (logged every 2 steps otherwise). Non-finite weights or
+    BatchNorm statistics are never written either."""
     from segprep.errors import TrainingDiverged
     from segprep.train.engine import Trainer
 
-    cfg = tiny(data, max_points=500, rays_per_view=20, epochs=3)
+    cfg = tiny(data, max_points=500, rays_per_view=20, epochs=3, log_every=2)
     tr = Trainer(cfg, tmp_path / "a")
     compute = tr.compute_loss
 
@@ -306,14 +307,14 @@ def test_a_non_finite_run_stops_before_anything_of_it_is_saved(data, tmp_path):
     assert ck["step"] == 2 and all(torch.isfinite(v).all() for v in ck["model"].values() if v.is_floating_point())
     assert torch.load(tmp_path / "a" / "model.pt", weights_only=True)["meta"]["step"] == 2
     logged = [json.loads(x) for x in (tmp_path / "a" / "metrics.jsonl").read_text().splitlines()]
-    assert [m["step"] for m in logged] == [1, 2, 3] and math.isnan(logged[-1]["loss"])
+    assert [m["step"] for m in logged] == [2, 3] and math.isnan(logged[-1]["loss"])  # (log_every 2)
 
     tr = Trainer(cfg, tmp_path / "b")
     save = tr.save_checkpoint
 
-    def poisoned_save():
-        with torch.no_grad():
-            next(tr.model.parameters()).view(-1)[0] = float("inf")
+    def poisoned_save():  # as an fp16 overflow in the forward pass would leave BatchNorm's statistics
+        bn = next(m for m in tr.model.modules() if isinstance(m, torch.nn.BatchNorm1d))
+        bn.running_var[0] = float("inf")
         save()
 
     tr.save_checkpoint = poisoned_save
@@ -603,8 +604,7 @@ def test_failing_together_stops_every_process_and_names_the_first_failure(tmp_pa
 def test_ddp_input_errors_are_one_line_and_every_rank_stops(data, tmp_path):
     """Under torchrun, an error every rank meets (an --out that holds a run) and one only rank 0 meets (the
     run directory's lock is held) each give one error line, and the job ends (no rank waits for a peer). A
-    corrupt rays shard read in a batch: one process's own error line names it (rank 0 may add `rank K: ...`),
-    no "Connection closed by peer" from the other."""
+    bad scan that one rank reads in a batch: its own error line, no "Connection closed by peer" from the other."""
     from segprep.file_lock import FileLock
     from segprep.train.engine import LOCK_NAME
 
@@ -635,14 +635,23 @@ def test_ddp_input_errors_are_one_line_and_every_rank_stops(data, tmp_path):
     assert sorted(p.name for p in run.iterdir()) == sorted(["config.json", LOCK_NAME])  # nothing written:
     assert (run / "config.json").read_text() == conf.read_text()  # (a saved config would be indented)
 
-    store = tmp_path / "corrupt.zarr"
-    shutil.copytree(data["n_store"], store)
-    shard = store / "rays" / "direction" / "c" / "0" / "0" / "0"  # the rays of the first views
-    shard.write_bytes(b"\x00garbage" * 64)
-    code, errors = torchrun("--config", str(conf), "--store", str(store), out=tmp_path / "run2")
-    assert code != 0 and all("corrupt chunk" in e and f"{store}" in e for e in errors), errors
-    own = [e for e in errors if not e.startswith("error: rank ")]  # (here both ranks read views of that shard)
-    assert len(own) == 1, errors
+    # one labeled scan with NaN coordinates (same size: the start's checks pass): the one rank that reads it in
+    # step 1 fails while the other reaches the step's gradient all-reduce, which would have failed with
+    # "Connection closed by peer"
+    import numpy as np
+
+    from segprep.train.data import build_index
+
+    root = tmp_path / "root"
+    shutil.copytree(data["n_root"], root)
+    index = build_index(cfg)
+    scan = root / index.infos[index.labeled[0]].lidar
+    points = np.fromfile(scan, dtype=np.float32)
+    points[:5] = np.nan
+    points.tofile(scan)
+    code, errors = torchrun("--config", str(conf), "--root", str(root), out=tmp_path / "run2")
+    assert code != 0 and all("non-finite coordinates" in e and str(scan) in e for e in errors), errors
+    assert len([e for e in errors if not e.startswith("error: rank ")]) == 1, errors  # rank 0 may add `rank 1: …`
 
 
 def test_ddp_ranks_stop_together_when_one_is_signalled(data, tmp_path):

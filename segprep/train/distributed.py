@@ -69,6 +69,8 @@ def failing_together(info: DistInfo) -> Iterator[None]:
     gathered: list = [None] * info.world_size
     try:
         if not any_process(failure is not None, info):  # the usual answer, in one small all-reduce
+            if failure is not None:  # (cannot be: this process's own flag is in the maximum)
+                raise failure
             return
         dist.all_gather_object(gathered, None if failure is None else failure_line(failure))
     except Exception as e:  # a peer already gone: this process's own error, if any, is still the one to tell

@@ -402,7 +402,8 @@ class Trainer:
     def save_checkpoint(self) -> None:
         with failing_together(self.dist):  # rank 0 failing to write (disk full) stops every process
             if self.dist.main:
-                if not bool(torch.stack([torch.isfinite(p).all() for p in self.model.parameters()]).all()):
+                saved = [t for t in self.model.state_dict().values() if t.is_floating_point()]  # + BatchNorm stats
+                if not bool(torch.stack([torch.isfinite(t).all() for t in saved]).all()):
                     self._diverged(f"the weights are not finite after step {self.step}")
                 with deferred_interrupts():  # Ctrl-C: both files of this step, or neither
                     atomic_torch_save(self.checkpoint_state(), self.run_dir / CHECKPOINT_NAME)
@@ -675,7 +676,8 @@ class Trainer:
                         m = {"step": self.step, "epoch": self.epoch, "step_in_epoch": self.step_in_epoch, **values,
                              "time": t2 - t0, "data_wait": (t1 - t0) / max(t2 - t0, 1e-12),
                              "elapsed": self._elapsed(), "steps_total": self.planned_steps}
-                        if metrics_file is not None and (self.step % cfg.log_every == 0 or self.done()):
+                        finite = math.isfinite(values["loss"])
+                        if metrics_file is not None and (self.step % cfg.log_every == 0 or self.done() or not finite):
                             try:
                                 metrics_file.write(json.dumps(m, sort_keys=True) + "\n")
                                 metrics_file.flush()
@@ -684,7 +686,7 @@ class Trainer:
                         if self.dist.main and self.progress is not None:
                             self.progress(m)
                         # a NaN / inf loss leaves NaN weights (except under fp16, whose scaler skips the step)
-                        if not math.isfinite(values["loss"]) and not self.scaler.is_enabled():
+                        if not finite and not self.scaler.is_enabled():
                             self._diverged(f"the loss is not finite at step {self.step} ({values['loss']})")
                         if cfg.checkpoint_every is not None and self.step % cfg.checkpoint_every == 0:
                             self.save_checkpoint()
