@@ -237,7 +237,7 @@ class Expect:
     file: Path  # the file (or directory) the error line must name
     problem: str  # regex the error line must match
     watch: list[Path]  # every file under these must be unchanged ...
-    state: str = "unchanged"  # ... "unchanged" | "absent" (watch[0] must not exist) | "resumable"
+    state: str = "unchanged"  # ... "unchanged" | "resumable" | "nothing saved" (no temporaries; `after` checks)
     fsize: int | None = None
     read_only: list[Path] = field(default_factory=list)  # chmod a-w during the run
     after: Callable[[], None] | None = None  # the resumable check (fix the fault, resume, compare)
@@ -876,6 +876,22 @@ def _(ctx):
     args = (*train_args(store, ctx.data.n, ctx.tmp / "out" / "run"), "--mode", "no-sam", "--labeled-fraction", 0.5,
             "--workers", 2)
     return Expect(args, 2, store / "rays", "corrupt chunk", [store])
+
+
+@case("train", "learning rate so high that training diverges (`--lr 1e30`)")
+def _(ctx):
+    """The loss of step 2 is NaN: the run stops before saving anything of it (here: before any checkpoint)."""
+    run = ctx.tmp / "out" / "run"
+    args = (*train_args(ctx.data.n_store, ctx.data.n, run), "--max-steps", 3, "--epochs", 3, "--lr", "1e30")
+
+    def nothing_saved():
+        assert not (run / "checkpoint.pt").exists() and not (run / "model.pt").exists()
+        logged = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+        assert [m["step"] for m in logged] == [1, 2] and np.isnan(logged[-1]["loss"])
+
+    return Expect(args, 1, run, r"the loss is not finite at step 2 \(nan\): stopped without saving it \(no checkpoint "
+                                r"was written yet; metrics.jsonl shows the terms\)", [run], "nothing saved",
+                  after=nothing_saved)
 
 
 @case("train", "output holds a run")
