@@ -723,7 +723,7 @@ class Trainer:
 
     def _validate(self, request: StopRequest) -> bool:
         """Validate the model of the epoch just ended when it is due and not done yet (segprep.train.validation);
-        False when a stop request ended the validation (--resume redoes it)."""
+        False when a stop request ended the validation (--resume redoes it) or came while it ran."""
         epochs_done = self.epoch
         if (self.val_set is None or self.step_in_epoch != 0 or epochs_done in self._validated
                 or not validation_due(epochs_done, self.cfg.val_every, self.cfg.epochs)):
@@ -744,7 +744,7 @@ class Trainer:
                   "seconds": time.perf_counter() - t0}
         result["best"] = result["miou"] is not None and (self._best_val is None
                                                          or result["miou"] > self._best_val["miou"])
-        with failing_together(self.dist):  # the line first: it is the record (see _save_best_model)
+        with failing_together(self.dist):  # the line first: a resume at its step restores model_best.pt (_restore)
             if self.dist.main:
                 append_line(self.run_dir / VAL_NAME, result)
                 if result["best"]:
