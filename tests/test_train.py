@@ -339,16 +339,16 @@ def test_ctrl_c_is_one_line_and_the_run_resumes(data, tmp_path):
     p = cli_process.start(["train", "--dataset", "nuscenes", "--root", data["n_root"], "--store", data["n_store"],
                            "--mode", "sup-only", "--width", 4, "--max-points", 1500, "--threads", 1, "--epochs", 500,
                            "--max-steps", 1000, "--out", run], env=dict(os.environ, OMP_NUM_THREADS="1"))
-    metrics, deadline = run / "metrics.jsonl", time.monotonic() + 120
-    while p.poll() is None and time.monotonic() < deadline and (
-            not metrics.exists() or len(metrics.read_text().splitlines()) < 2):
+    checkpoint, deadline = run / "checkpoint.pt", time.monotonic() + 120
+    while p.poll() is None and time.monotonic() < deadline and not checkpoint.exists():
         time.sleep(0.05)
+    time.sleep(0.3)  # into the next epoch (Ctrl-C in a checkpoint's write is held back until it is written)
     p.send_signal(signal.SIGINT)
     out, err = p.communicate(timeout=120)
     assert p.returncode == 130, (out, err)
     assert err.splitlines() == ["error: interrupted; what is finished is kept: rerun with --resume to continue"]
-    step = torch.load(run / "checkpoint.pt", weights_only=False)["step"]
-    assert step >= 1  # one step per epoch here: every finished step is checkpointed
+    step = torch.load(checkpoint, weights_only=False)["step"]
+    assert step >= 2 and step % 2 == 0  # the last finished epoch's (2 steps per epoch here)
     r = _check(segprep_cli("train", "--out", run, "--resume", "--max-steps", step + 1))
     assert f"step {step + 1} (1 this run" in r.stdout
 
