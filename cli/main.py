@@ -24,7 +24,7 @@ from segprep.cli import rays  # noqa: F401  (registers rays, parallax)
 from segprep.cli import train  # noqa: F401  (registers train, eval, predict)
 from segprep.cli import viz  # noqa: F401  (registers viz masks|rays|render|bev|parallax|all)
 from segprep.cli.app import app
-from segprep.errors import InputError, PeerFailure, SegprepWarning, TrainingDiverged
+from segprep.errors import InputError, PeerFailure, SegprepWarning, TrainingDiverged, failure_line
 
 __all__ = ["app", "main"]
 
@@ -48,29 +48,20 @@ def main() -> None:
     except typer.Abort:  # end of input at a prompt
         typer.echo("error: aborted", err=True)
         _exit(1)
-    except InputError as e:
-        typer.echo(f"error: {e.message}", err=True)
-        _exit(2)
-    except TrainingDiverged as e:
-        typer.echo(f"error: {e}", err=True)
-        _exit(1)
     except PeerFailure as e:  # another process of a DDP run failed and prints its line; rank 0 says which
         if e.this_rank == 0:
             typer.echo(f"error: {e}", err=True)
         else:  # torchrun ends the job when the first process exits: leave the line's printer time to print it
             time.sleep(PEER_EXIT_DELAY_S)
         _exit(e.exit_code)
-    except OSError as e:  # the environment failed (disk full, file size limit, I/O error): one line naming the file
-        if os.environ.get("SEGPREP_DEBUG"):
+    except Exception as e:  # bad input (2), a diverged run, the environment failing (disk full), a bug (1)
+        told = isinstance(e, (InputError, TrainingDiverged))
+        if not told and os.environ.get("SEGPREP_DEBUG"):
             traceback.print_exc()
-        where = f"{e.filename}: " if e.filename else ""
-        typer.echo(f"error: {where}{e.strerror or e}", err=True)
-        _exit(1)
-    except Exception as e:
-        if os.environ.get("SEGPREP_DEBUG"):
-            traceback.print_exc()
-        typer.echo(f"error: {type(e).__name__}: {e} (set SEGPREP_DEBUG=1 for a traceback)", err=True)
-        _exit(1)
+        line, code = failure_line(e)
+        bug = not told and not isinstance(e, OSError)
+        typer.echo(f"error: {line}" + (" (set SEGPREP_DEBUG=1 for a traceback)" if bug else ""), err=True)
+        _exit(code)
     if code == INTERRUPTED:  # Typer's exit code for Ctrl-C, after which it prints nothing
         typer.echo(interrupted_line(sys.argv[1:]), err=True)
         _exit(INTERRUPTED)

@@ -59,6 +59,17 @@ class CarriedInputError:
 NOT_WRITABLE = (errno.EACCES, errno.EPERM, errno.EROFS, errno.EEXIST, errno.ENOTDIR, errno.EISDIR)
 
 
+def failure_line(e: BaseException) -> tuple[str, int]:
+    """How the CLI tells a failure: the text after "error: " and the exit code (2: bad input, 1: the rest)."""
+    if isinstance(e, InputError):
+        return e.message, 2
+    if isinstance(e, TrainingDiverged):
+        return str(e), 1
+    if isinstance(e, OSError):  # the environment failed (disk full, I/O error): the file, then the problem
+        return (f"{e.filename}: " if e.filename else "") + str(e.strerror or e), 1
+    return f"{type(e).__name__}: {e}", 1
+
+
 def write_error(path: str | Path, e: OSError, what: str = "cannot write") -> Exception:
     """The exception to raise for a failed write of `path`, as the CLI reports it (one line naming `path`).
 

@@ -204,8 +204,9 @@ def test_validation_logs_every_epoch_keeps_the_best_and_leaves_training_alone(da
                                                                         lines[-1]["points_evaluated"])
     best = max(lines, key=lambda v: v["miou"])  # the first of equals
     assert [v["best"] for v in lines] == [True, lines[1]["miou"] > lines[0]["miou"]] and s["best_val"] == best
-    assert evaluate(tmp_path / "a" / "model_best.pt", "nuscenes", data["n_root"], split="val",
-                    write=False)["miou"] == best["miou"]
+    of_best = evaluate(tmp_path / "a" / "model_best.pt", "nuscenes", data["n_root"], split="val")
+    assert of_best["miou"] == best["miou"] and [Path(f).name for f in of_best["files"]] == [
+        "eval_val_model_best.json", "eval_val_model_best.npy"]  # model.pt's eval_val.* are not replaced
     assert torch.load(tmp_path / "a" / "model_best.pt", weights_only=True)["meta"]["val_miou"] == best["miou"]
 
     def weights(run):
@@ -251,8 +252,8 @@ def test_model_best_follows_the_best_line_across_resumes(data, tmp_path):
 
     def run(made_up, max_steps, resume):
         tr = Trainer(dataclasses.replace(cfg, max_steps=max_steps), run_dir, resume=resume)
-        result = tr.val_set.result
-        tr.val_set.result = lambda cm: {**result(cm), "miou": made_up.pop(0)}
+        record = tr.val_set.record
+        tr.val_set.record = lambda cm: {**record(cm), "miou": made_up.pop(0)}
         try:
             return tr.run()
         finally:
@@ -683,6 +684,14 @@ def test_ddp_ranks_stop_together_when_one_is_signalled(data, tmp_path):
     assert f"error: stopped by a stop signal to another process after step {step}; the checkpoint is saved" in err, err
     ck = torch.load(run / "checkpoint.pt", weights_only=False)
     assert ck["step"] == step and ck["world_size"] == 2
+    # resumed with validation newly asked for (1 step per epoch here): the epoch of the checkpoint is validated
+    # first, then the next one; rank 0 tells the other which validations are done
+    r = subprocess.run(torchrun_2(30500) + ["-m", "segprep", "train", "--out", str(run), "--resume", "--device", "cpu",
+                                            "--max-steps", str(step + 1), "--val-every", "1"],
+                       capture_output=True, text=True, env=dict(os.environ, OMP_NUM_THREADS="1"), timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    val = [json.loads(x) for x in (run / "val.jsonl").read_text().splitlines()]
+    assert [(v["epoch"], v["step"]) for v in val] == [(step, step), (step + 1, step + 1)]
 
 
 # ---- the data layer -----------------------------------------------------------------------------

@@ -19,9 +19,9 @@ from dataclasses import dataclass
 import torch
 import torch.distributed as dist
 
-from segprep.errors import InputError, PeerFailure
+from segprep.errors import PeerFailure, failure_line
 
-__all__ = ["DistInfo", "any_process", "failing_together"]
+__all__ = ["DistInfo", "any_process", "collective_device", "failing_together"]
 
 
 @dataclass
@@ -42,15 +42,6 @@ class DistInfo:
                    int(os.environ.get("LOCAL_RANK", "0")))
 
 
-def failure_line(e: BaseException) -> tuple[str, int]:
-    """How the CLI reports `e`: (the message after "error: ", the exit code)."""
-    if isinstance(e, InputError):
-        return e.message, 2
-    if isinstance(e, OSError):
-        return (f"{e.filename}: " if e.filename else "") + str(e.strerror or e), 1
-    return f"{type(e).__name__}: {e}", 1
-
-
 @contextmanager
 def failing_together(info: DistInfo) -> Iterator[None]:
     """Run the block on every process, then agree: if it raised anywhere, it raises everywhere.
@@ -68,15 +59,17 @@ def failing_together(info: DistInfo) -> Iterator[None]:
         failure = e  # (not Ctrl-C or SystemExit: they reach every process of a torchrun job anyway)
     gathered: list = [None] * info.world_size
     try:
-        if not any_process(failure is not None, info):  # the usual answer, in one small all-reduce
-            if failure is not None:  # (cannot be: this process's own flag is in the maximum)
-                raise failure
-            return
-        dist.all_gather_object(gathered, None if failure is None else failure_line(failure))
+        anyone = any_process(failure is not None, info)  # the usual answer, no, in one small all-reduce
+        if anyone:
+            dist.all_gather_object(gathered, None if failure is None else failure_line(failure))
     except Exception as e:  # a peer already gone: this process's own error, if any, is still the one to tell
         if failure is not None:
             raise failure from e
         raise
+    if not anyone:
+        if failure is not None:  # (cannot be: this process's own flag is in the maximum)
+            raise failure
+        return
     first = next(rank for rank, line in enumerate(gathered) if line is not None)
     if first == info.rank:
         raise failure
@@ -84,11 +77,14 @@ def failing_together(info: DistInfo) -> Iterator[None]:
 
 
 def any_process(flag: bool, info: DistInfo) -> bool:
-    """Whether `flag` is true on any process: the same answer on every one (NCCL reduces on this process's
-    current CUDA device)."""
+    """Whether `flag` is true on any process: the same answer on every one."""
     if info.world_size == 1:
         return flag
-    device = f"cuda:{torch.cuda.current_device()}" if dist.get_backend() == "nccl" else "cpu"
-    t = torch.tensor([float(flag)], device=device)
+    t = torch.tensor([float(flag)], device=collective_device())
     dist.all_reduce(t, op=dist.ReduceOp.MAX)
     return bool(t.item())
+
+
+def collective_device() -> str:
+    """Where tensors of a collective must be: NCCL's on this process's current CUDA device, gloo's on the CPU."""
+    return f"cuda:{torch.cuda.current_device()}" if dist.get_backend() == "nccl" else "cpu"

@@ -58,8 +58,13 @@ steps + resume to N give identical weights (bitwise on the CPU with the torch ba
 Distributed: under `torchrun --nproc_per_node N -m segprep train ...` (WORLD_SIZE > 1) the model is
 wrapped in DistributedDataParallel (NCCL on GPUs, gloo on the CPU), each process draws its own shard
 of both samplers, and rank 0 writes checkpoints, metrics and the model. Where the processes check their
-input (the run directory, the store, the checkpoint) they fail together (segprep.train.distributed): an
-error on one stops all, instead of leaving the others in the next collective.
+input (the run directory, the store, the model build, the checkpoint, every batch read and validation scan)
+and where rank 0 writes (run directory, checkpoints, metrics, validations) they fail together
+(segprep.train.distributed): an error on one stops all, said once, instead of leaving the others in the
+next collective.
+
+Divergence: a non-finite loss (outside fp16's gradient scaler) or non-finite weights at a checkpoint stop
+the run before anything of it is saved (TrainingDiverged), so the last good checkpoint is kept.
 """
 
 from __future__ import annotations
@@ -84,7 +89,7 @@ from segprep.interrupts import STOP_SIGNALS, StopRequest, deferred_interrupts, s
 from segprep.labels import CLASSES, IGNORE, num_classes
 from segprep.train.config import CONFIG_NAME, TrainConfig
 from segprep.train.data import MixedBatchSampler, ScanDataset, build_index, make_loader
-from segprep.train.distributed import DistInfo, any_process, failing_together
+from segprep.train.distributed import DistInfo, any_process, collective_device, failing_together
 from segprep.train.losses import combined_loss, semantic_loss
 from segprep.train.model import (
     MODEL_NAME,
@@ -188,7 +193,7 @@ def _dist_setup(device_name: str) -> tuple[DistInfo, torch.device]:
 
 
 def _logged_step(line: str) -> float:
-    """The step of a metrics line; infinity for a torn or foreign line (dropped on resume)."""
+    """The step of a metrics.jsonl or val.jsonl line; infinity for a torn or foreign line (dropped on resume)."""
     try:
         return float(json.loads(line)["step"])
     except (ValueError, KeyError, TypeError):
@@ -312,6 +317,7 @@ class Trainer:
         self.step_in_epoch = 0
         self._elapsed_before = 0.0
         self._checkpoint_step: int | None = None  # the step checkpoint.pt holds
+        self._pending: Exception | None = None  # rank 0's failed metrics write, raised at the next agreement
         self._validated: set[int] = set()  # epochs whose model has a line in val.jsonl
         self._best_val: dict | None = None  # the line of the best validation so far
         self._last_val: dict | None = None
@@ -401,6 +407,7 @@ class Trainer:
 
     def save_checkpoint(self) -> None:
         with failing_together(self.dist):  # rank 0 failing to write (disk full) stops every process
+            self._raise_pending()
             if self.dist.main:
                 saved = [t for t in self.model.state_dict().values() if t.is_floating_point()]  # + BatchNorm stats
                 if not bool(torch.stack([torch.isfinite(t).all() for t in saved]).all()):
@@ -410,8 +417,15 @@ class Trainer:
                     save_inference_model(self.model, self.run_dir / MODEL_NAME, self.model_meta())
         self._checkpoint_step = self.step
 
+    def _raise_pending(self) -> None:
+        """Raise rank 0's failure to log metrics, kept for the next agreement (the others are past it)."""
+        if self._pending is not None:
+            pending, self._pending = self._pending, None
+            raise pending
+
     def _diverged(self, what: str) -> None:
-        """Stop a run gone non-finite before anything of it is saved (every process calls this alike)."""
+        """Stop a run gone non-finite before anything of it is saved. Called on every process alike after a
+        step (the loss is all-reduced), or on rank 0 alone inside an agreement (its weights at a save)."""
         kept = ("no checkpoint was written yet" if self._checkpoint_step is None
                 else f"checkpoint.pt keeps step {self._checkpoint_step}")
         message = f"{self.run_dir}: {what}: stopped without saving it ({kept}; metrics.jsonl shows the terms)"
@@ -427,6 +441,10 @@ class Trainer:
     def _load_checkpoint(self) -> None:
         with failing_together(self.dist):  # a bad checkpoint, or rank 0 failing to rewrite the metrics
             self._restore(read_checkpoint(self.run_dir / CHECKPOINT_NAME))
+        if self.dist.world_size > 1:  # which validations are done decides who validates: rank 0's reading
+            shared = [self._validated, self._best_val]
+            dist.broadcast_object_list(shared, src=0)
+            self._validated, self._best_val = shared
 
     def _restore(self, state: dict) -> None:
         self.sampler.check_state(state["sampler"])
@@ -444,12 +462,12 @@ class Trainer:
         self.epoch, self.step_in_epoch, self.step = int(state["epoch"]), int(state["step_in_epoch"]), int(state["step"])
         self._checkpoint_step = self.step
         self._elapsed_before = float(state.get("elapsed_s", 0.0))
-        # lines logged after the checkpoint (a run killed between checkpoints) are dropped: their steps are redone
-        validations = [json.loads(ln) for ln in _lines_up_to(self.run_dir / VAL_NAME, self.step)]
-        self._validated = {v["epoch"] for v in validations}
-        self._best_val = max((v for v in validations if v.get("miou") is not None), key=lambda v: v["miou"],
-                             default=None)  # the first of equals: a later one must be better to replace it
-        if self.dist.main:
+        if self.dist.main:  # (the other processes get the validations from rank 0)
+            validations = [json.loads(ln) for ln in _lines_up_to(self.run_dir / VAL_NAME, self.step)]
+            self._validated = {v.get("epoch") for v in validations}
+            self._best_val = max((v for v in validations if v.get("miou") is not None), key=lambda v: v["miou"],
+                                 default=None)  # the first of equals: a later one must be better to replace it
+            # lines logged after the checkpoint (a run killed between checkpoints) are dropped: their steps are redone
             for name in (METRICS_NAME, VAL_NAME):
                 _keep_lines_up_to(self.run_dir / name, self.step)
             if self._best_val is not None and self._best_val["step"] == self.step and \
@@ -604,8 +622,7 @@ class Trainer:
         vec = torch.stack([torch.as_tensor(values[n]).detach().to(self.device, torch.float64).reshape(())
                            for n in names])  # one device -> host copy per step
         if self.dist.world_size > 1:
-            if dist.get_backend() != "nccl":
-                vec = vec.cpu()
+            vec = vec.to(collective_device())
             dist.all_reduce(vec)
             vec = vec / self.dist.world_size
         return {n: float(v) for n, v in zip(names, vec.cpu().tolist())}
@@ -622,7 +639,7 @@ class Trainer:
             return True
         return self.epoch >= self.cfg.epochs
 
-    def _stop_agreed(self, request: StopRequest) -> bool:
+    def _stop_before_the_end(self, request: StopRequest) -> bool:
         """Whether to stop before the run's last step: any process has received a stop signal. Every process
         gets the same answer (after the last step there is nothing to stop, and nothing is all-reduced)."""
         if self.step >= self.planned_steps:
@@ -645,22 +662,27 @@ class Trainer:
         self._t_start = time.perf_counter()
         first_step = self.step
         wait_total = step_total = 0.0
-        metrics_file = open(self.run_dir / METRICS_NAME, "a") if self.dist.main else None
+        metrics_file = None
+        with failing_together(self.dist):
+            if self.dist.main:
+                try:
+                    metrics_file = open(self.run_dir / METRICS_NAME, "a")
+                except OSError as e:
+                    raise write_error(self.run_dir / METRICS_NAME, e) from None
         last_saved = self.step if self._resuming else None  # the checkpoint resumed from
+        if self.step_in_epoch >= self.steps_per_epoch:  # resumed from a checkpoint_every save at an epoch's end
+            self.epoch, self.step_in_epoch = self.epoch + 1, 0
+            last_saved = None  # that checkpoint says the epoch is still running
         try:
             stopped = not self._validate(request)  # resumed where a validation was stopped (or newly asked for)
             while not self.done() and not stopped:
-                if self.step_in_epoch >= self.steps_per_epoch:  # resumed from a checkpoint_every at an epoch's end
-                    self.epoch, self.step_in_epoch = self.epoch + 1, 0
-                    last_saved = None  # that checkpoint says the epoch is still running
-                    stopped = not self._validate(request)
-                    continue
                 self.sampler.set_epoch(self.epoch, self.step_in_epoch)
                 it = iter(self.loader)
                 try:
                     while self.step_in_epoch < self.steps_per_epoch and not self.done():
                         t0 = time.perf_counter()
                         with failing_together(self.dist):  # a bad scan or chunk one process reads stops all
+                            self._raise_pending()
                             batch = next(it)
                             if isinstance(batch, CarriedInputError):
                                 raise batch.error()
@@ -681,8 +703,8 @@ class Trainer:
                             try:
                                 metrics_file.write(json.dumps(m, sort_keys=True) + "\n")
                                 metrics_file.flush()
-                            except OSError as e:
-                                raise write_error(self.run_dir / METRICS_NAME, e) from None
+                            except OSError as e:  # raised where the processes agree: the next batch or save
+                                self._pending = write_error(self.run_dir / METRICS_NAME, e)
                         if self.dist.main and self.progress is not None:
                             self.progress(m)
                         # a NaN / inf loss leaves NaN weights (except under fp16, whose scaler skips the step)
@@ -691,7 +713,7 @@ class Trainer:
                         if cfg.checkpoint_every is not None and self.step % cfg.checkpoint_every == 0:
                             self.save_checkpoint()
                             last_saved = self.step
-                        if self._stop_agreed(request):
+                        if self._stop_before_the_end(request):
                             stopped = True
                             break
                 finally:
@@ -700,7 +722,7 @@ class Trainer:
                     self.epoch, self.step_in_epoch = self.epoch + 1, 0
                     self.save_checkpoint()  # every epoch
                     last_saved = self.step
-                    if not stopped and self._stop_agreed(request):
+                    if not stopped and self._stop_before_the_end(request):
                         stopped = True  # arrived during that save
                     if not stopped:
                         stopped = not self._validate(request)
@@ -740,7 +762,7 @@ class Trainer:
             net.train()
         if cm is None:
             return False
-        result = {"step": self.step, "epoch": epochs_done, **self.val_set.result(cm),
+        result = {"step": self.step, "epoch": epochs_done, **self.val_set.record(cm),
                   "seconds": time.perf_counter() - t0}
         result["best"] = result["miou"] is not None and (self._best_val is None
                                                          or result["miou"] > self._best_val["miou"])
@@ -755,7 +777,7 @@ class Trainer:
             self._best_val = result
         if self.dist.main and self.on_validation is not None:
             self.on_validation(result)
-        return not self._stop_agreed(request)  # a signal during the validation's last scan or its writes
+        return not self._stop_before_the_end(request)  # a signal during the validation's last scan or its writes
 
     def _save_best_model(self, line: dict) -> None:
         with deferred_interrupts():

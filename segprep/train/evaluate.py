@@ -8,7 +8,8 @@ the mean over the other classes, x 100. nuScenes has 16 classes, SemanticKITTI /
 ScribbleKITTI's val split is read from the full `labels/` (its reader does so).
 
 Outputs: RUN_DIR/eval_<split>.json (per-class IoU, mIoU, accuracy, point counts, scans, model step)
-and RUN_DIR/eval_<split>.npy (the C x C int64 confusion matrix, rows ground truth, columns prediction).
+and RUN_DIR/eval_<split>.npy (the C x C int64 confusion matrix, rows ground truth, columns prediction);
+for another model file of the run directory (model_best.pt) eval_<split>_<its name>.json / .npy.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ import torch
 
 from segprep.errors import CarriedInputError, InputError, write_error
 from segprep.labels import CLASSES, IGNORE
+from segprep.train.model import MODEL_NAME
 
 __all__ = ["confusion_matrix", "evaluate", "format_table", "iou_from_confusion", "iou_summary", "labeled_split",
            "predict_points", "scan_loader"]
@@ -164,6 +166,9 @@ def evaluate(run_dir, dataset: str, root, version: str | None = None, split: str
     }
     if write:
         base = run_dir if run_dir.is_dir() else run_dir.parent
+        # model.pt's (or RUN's) results are eval_<split>.*; another model file's carry its name: eval_val_model_best
+        name = f"eval_{split}" + ("" if run_dir.is_dir() or run_dir.name == MODEL_NAME else f"_{run_dir.stem}")
+
         def save_npy(p):  # through Python's file write: np.save's ndarray.tofile can lose a short write silently
             buf = io.BytesIO()
             np.save(buf, cm)
@@ -171,7 +176,7 @@ def evaluate(run_dir, dataset: str, root, version: str | None = None, split: str
 
         for suffix, save in ((".npy", save_npy),
                              (".json", lambda p: p.write_text(json.dumps(result, indent=1) + "\n"))):
-            path = base / f"eval_{split}{suffix}"
+            path = base / f"{name}{suffix}"
             tmp = path.with_name(f".tmp-{os.getpid()}-{path.name}")
             try:
                 save(tmp)
@@ -179,7 +184,7 @@ def evaluate(run_dir, dataset: str, root, version: str | None = None, split: str
             except OSError as e:
                 tmp.unlink(missing_ok=True)
                 raise write_error(path, e) from None
-        result["files"] = [str(base / f"eval_{split}.json"), str(base / f"eval_{split}.npy")]
+        result["files"] = [str(base / f"{name}.json"), str(base / f"{name}.npy")]
     return result
 
 

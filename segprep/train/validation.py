@@ -6,12 +6,13 @@ Inference and metric are `segprep eval`'s (segprep.train.evaluate): LiDAR only, 
 line's numbers are those `segprep eval` gives for the epoch's model. Under DDP each process predicts every
 world_size-th scan and the confusion matrices are summed.
 
-A validation belongs to the checkpoint of its epoch: it runs after that checkpoint is written and reads only
-its weights. So a stop request (SIGTERM, SIGUSR1) before it ends stops the run (between two scans, or right
-after the validation), and --resume redoes a validation that has no line yet before training on. The line is
-written before model_best.pt, and a resume at the best line's step rewrites model_best.pt from the checkpoint
-when it holds another step (killed between the two). It draws no random number: training goes on as it
-would have without it.
+A validation belongs to the checkpoint of its epoch: it runs after that checkpoint is written (or, resumed
+from a `checkpoint_every` checkpoint at an epoch's last step, after that one, with the same weights) and
+reads only its weights. So a stop request (SIGTERM, SIGUSR1) before it ends stops the run (between two
+scans, or right after the validation unless it is the run's last), and --resume redoes a validation that
+has no line yet before training on. The line is written before model_best.pt, and a resume at the best
+line's step rewrites model_best.pt from the checkpoint when it holds another step (killed between the
+two). It draws no random number: training goes on as it would have without it.
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ import torch.distributed as dist
 from segprep.errors import write_error
 from segprep.labels import CLASSES
 from segprep.train.data import worker_options
-from segprep.train.distributed import DistInfo, failing_together
+from segprep.train.distributed import DistInfo, collective_device, failing_together
 from segprep.train.evaluate import confusion_matrix, iou_summary, labeled_split, predict_points, scan_loader
 
 __all__ = ["BEST_MODEL_NAME", "VAL_NAME", "ValidationSet", "append_line", "validation_due"]
@@ -56,7 +57,7 @@ class ValidationSet:
         mine = self.scans[info.rank::info.world_size]
         rounds = -(-len(self.scans) // info.world_size)  # the same number of agreements on every process
         cm = np.zeros((C, C), dtype=np.int64)
-        scans = scan_loader(self.reader, mine, self.workers, **(worker_options() if self.workers > 0 else {}))
+        scans = scan_loader(self.reader, mine, self.workers, **worker_options())
         try:
             for i in range(rounds):
                 if stop():
@@ -68,12 +69,13 @@ class ValidationSet:
         finally:
             scans.close()  # its DataLoader workers end with it
         if info.world_size > 1:
-            total = torch.from_numpy(cm).to(device if dist.get_backend() == "nccl" else "cpu")
+            total = torch.from_numpy(cm).to(collective_device())
             dist.all_reduce(total)
             cm = total.cpu().numpy()
         return cm
 
-    def result(self, cm: np.ndarray) -> dict:
+    def record(self, cm: np.ndarray) -> dict:
+        """The metrics of a validation's val.jsonl line (the trainer adds step, epoch, seconds, best)."""
         return {"split": self.split, "scans": len(self.scans), **iou_summary(cm, self.dataset)}
 
 
