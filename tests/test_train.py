@@ -328,6 +328,22 @@ def test_a_non_finite_run_stops_before_anything_of_it_is_saved(data, tmp_path):
     assert not (tmp_path / "b" / "checkpoint.pt").exists() and not (tmp_path / "b" / "model.pt").exists()
 
 
+def test_a_failed_metrics_write_is_told_with_its_file_after_the_step_is_checkpointed(data, tmp_path):
+    """metrics.jsonl on a full disk (/dev/full): the error names the file (not the bare ENOSPC of the file's
+    close), and comes once the step's checkpoint is written (under DDP: where the processes agree)."""
+    from segprep.train.engine import Trainer
+
+    tr = Trainer(tiny(data, max_points=500, rays_per_view=20, max_steps=1), tmp_path / "a")
+    (tmp_path / "a" / "metrics.jsonl").symlink_to("/dev/full")
+    with pytest.raises(OSError) as failure:
+        try:
+            tr.run()
+        finally:
+            tr.close()
+    assert failure.value.filename == str(tmp_path / "a" / "metrics.jsonl") and "cannot write" in str(failure.value)
+    assert torch.load(tmp_path / "a" / "checkpoint.pt", weights_only=False)["step"] == 1
+
+
 # ---- the inference model -------------------------------------------------------------------------
 
 def test_ctrl_c_is_one_line_and_the_run_resumes(data, tmp_path):

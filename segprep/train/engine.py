@@ -69,13 +69,13 @@ the run before anything of it is saved (TrainingDiverged), so the last good chec
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
 import random
 import time
 import warnings
-from contextlib import nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -407,7 +407,6 @@ class Trainer:
 
     def save_checkpoint(self) -> None:
         with failing_together(self.dist):  # rank 0 failing to write (disk full) stops every process
-            self._raise_pending()
             if self.dist.main:
                 saved = [t for t in self.model.state_dict().values() if t.is_floating_point()]  # + BatchNorm stats
                 if not bool(torch.stack([torch.isfinite(t).all() for t in saved]).all()):
@@ -415,6 +414,7 @@ class Trainer:
                 with deferred_interrupts():  # Ctrl-C: both files of this step, or neither
                     atomic_torch_save(self.checkpoint_state(), self.run_dir / CHECKPOINT_NAME)
                     save_inference_model(self.model, self.run_dir / MODEL_NAME, self.model_meta())
+            self._raise_pending()  # after the save: the checkpoint of the step is kept
         self._checkpoint_step = self.step
 
     def _raise_pending(self) -> None:
@@ -505,7 +505,8 @@ class Trainer:
                 ray_batch = torch.cat([ray_batch, lidar[2]])
             if ray_origin.shape[0]:
                 kw.update(ray_origin=ray_origin, ray_direction=ray_direction, ray_batch=ray_batch)
-        ac = (torch.autocast(self.device.type, dtype=self.amp_dtype) if self.amp_dtype is not None else nullcontext())
+        ac = (torch.autocast(self.device.type, dtype=self.amp_dtype) if self.amp_dtype is not None
+              else contextlib.nullcontext())
         with ac:
             out = self.module(batch.points, batch.batch_size, **kw)
         point_logits = out["point_logits"].float()
@@ -730,7 +731,8 @@ class Trainer:
                 self.save_checkpoint()
         finally:
             if metrics_file is not None:
-                metrics_file.close()
+                with contextlib.suppress(OSError):  # it retries a failed write, already reported (_pending)
+                    metrics_file.close()
         steps = self.step - first_step
         return {"run_dir": str(self.run_dir), "steps": self.step, "steps_this_run": steps,
                 "epoch": self.epoch, "epochs": cfg.epochs, "steps_per_epoch": self.steps_per_epoch,

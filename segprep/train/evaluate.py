@@ -142,7 +142,8 @@ def scan_loader(reader, scans, workers: int = 0, **loader_options):
 def evaluate(run_dir, dataset: str, root, version: str | None = None, split: str = "val", device: str = "auto",
              workers: int = 0, backend: str = "auto", progress=lambda it: it, write: bool = True,
              predictor=None) -> dict:
-    """Evaluate RUN_DIR's model on a split; writes eval_<split>.json / .npy into the run dir.
+    """Evaluate RUN_DIR's model on a split; writes eval_<split>.json / .npy into the run dir (for a model file
+    other than model.pt, eval_<split>_<its stem>.* beside it).
 
     predictor(scan) -> (N,) class indices replaces the model's predictions (tests, other models)."""
     run_dir = Path(run_dir)
