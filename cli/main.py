@@ -1,12 +1,13 @@
 """`segprep` entry point. Command modules register themselves on the shared Typer app.
 
 Exit codes: 0 success, 1 failure (also an environment failure such as a full disk), 2 bad input or usage
-(also an output location the user cannot write), 130 interrupted (Ctrl-C), 128 + signal: `train` stopped by
-SIGTERM / SIGUSR1 after its checkpoint (cli/train.py).
+(also an output location the user cannot write), 130 interrupted (Ctrl-C), 128 + signal: stopped by SIGTERM /
+SIGUSR1 (`train` after its checkpoint, cli/train.py; `masks` and `rays` as by Ctrl-C).
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
 import sys
 import time
@@ -25,6 +26,7 @@ from segprep.cli import train  # noqa: F401  (registers train, eval, predict)
 from segprep.cli import viz  # noqa: F401  (registers viz masks|rays|render|bev|parallax|all)
 from segprep.cli.app import app
 from segprep.errors import InputError, PeerFailure, SegprepWarning, TrainingDiverged, failure_line
+from segprep.interrupts import Stopped, stops_raise
 
 __all__ = ["app", "main"]
 
@@ -39,8 +41,13 @@ def main() -> None:
     # and Python would print a RuntimeWarning after the error line (segprep itself has no coroutines)
     warnings.filterwarnings("ignore", message="coroutine .* was never awaited", category=RuntimeWarning)
     warnings.formatwarning = one_line_warnings(warnings.formatwarning)
+    command = next((a for a in sys.argv[1:] if not a.startswith("-")), "")
     try:
-        code = app(standalone_mode=False)
+        with stops_raise() if command in STOPPED_AS_INTERRUPTED else contextlib.nullcontext():
+            code = app(standalone_mode=False)
+    except Stopped as e:  # SIGTERM / SIGUSR1 to masks or rays: what Ctrl-C does, with the signal's exit code
+        typer.echo(f"error: stopped by {e.name}; what is finished is kept: rerun with --resume to continue", err=True)
+        _exit(128 + e.signal)
     except TyperException as e:  # bad options or arguments: one line, as for any other bad input
         if type(e).__name__ != "NoArgsIsHelpError":  # `segprep` or `segprep viz` alone: the help is printed
             typer.echo(usage_error_line(e), err=True)
@@ -71,6 +78,8 @@ def main() -> None:
 INTERRUPTED = 130
 PEER_EXIT_DELAY_S = 1.0
 RESUMABLE = {"masks", "rays", "train"}  # finished views / the last epoch's checkpoint are kept: --resume continues
+# a stop signal ends these as Ctrl-C does (their writes are atomic); train stops after its step, checkpointed
+STOPPED_AS_INTERRUPTED = {"masks", "rays"}
 
 
 def interrupted_line(argv: list[str]) -> str:

@@ -10,7 +10,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 
-__all__ = ["STOP_SIGNALS", "StopRequest", "deferred_interrupts", "stop_requests"]
+__all__ = ["STOP_SIGNALS", "StopRequest", "Stopped", "deferred_interrupts", "stop_requests", "stops_raise"]
 
 # SLURM sends SIGTERM before killing a preempted or timed-out job (and SIGUSR1 with --signal=USR1@SECONDS);
 # torchrun forwards SIGTERM to its workers.
@@ -73,6 +73,43 @@ def stop_requests(signums: tuple[int, ...] = STOP_SIGNALS) -> Iterator[StopReque
     previous = {s: signal.signal(s, record) for s in signums}
     try:
         yield request
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler if handler is not None else signal.SIG_DFL)
+
+
+class Stopped(BaseException):
+    """A stop signal turned into an exception, as Ctrl-C is into KeyboardInterrupt (and, like it, no Exception:
+    no `except Exception` of the library mistakes it for a failure of what it was doing)."""
+
+    def __init__(self, signum: int):
+        self.signal = signum
+        super().__init__(signal.Signals(signum).name)
+
+    @property
+    def name(self) -> str:
+        return signal.Signals(self.signal).name
+
+
+@contextmanager
+def stops_raise(signums: tuple[int, ...] = STOP_SIGNALS) -> Iterator[None]:
+    """Within the block, the first of `signums` raises Stopped where the main thread is (later ones are
+    ignored, so that the cleanup it runs is not cut short). For jobs whose every write is atomic and whose
+    Ctrl-C path already finishes the write in flight (masks, rays): a scheduler's SIGTERM then ends them as
+    Ctrl-C does, with a line saying so, instead of killing them silently."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    raised = []
+
+    def stop(signum, frame):
+        if not raised:
+            raised.append(signum)
+            raise Stopped(signum)
+
+    previous = {s: signal.signal(s, stop) for s in signums}
+    try:
+        yield
     finally:
         for s, handler in previous.items():
             signal.signal(s, handler if handler is not None else signal.SIG_DFL)

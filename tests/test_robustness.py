@@ -1063,10 +1063,10 @@ def _nothing():
 
 # ---- interruption and concurrency ------------------------------------------------------------------------
 
-def _kill_at_random_point(args, store: Path, group: str, seed: int) -> int:
-    """Start `args`, SIGKILL it at a seeded random point (after a random number of finished shards, a
-    random time into the next one, which may fall in its computation or in its writes); returns the
-    views done at the kill."""
+def _kill_at_random_point(args, store: Path, group: str, seed: int, signum=signal.SIGKILL):
+    """Start `args`, send `signum` (SIGKILL) at a seeded random point (after a random number of finished
+    shards, a random time into the next one, which may fall in its computation or in its writes); returns
+    (the views done when it ended, its CompletedProcess)."""
     import zarr
 
     rng = np.random.default_rng(seed)
@@ -1079,11 +1079,11 @@ def _kill_at_random_point(args, store: Path, group: str, seed: int) -> int:
         assert time.monotonic() - t0 < 120, "timed out"
         time.sleep(0.005)
     time.sleep(delay)
-    p.send_signal(signal.SIGKILL)
-    p.communicate()
+    p.send_signal(signum)
+    r = finish(p)
     if not (store / group / "done").exists():
-        return 0
-    return int(zarr.open_group(str(store / group), mode="r")["done"][...].sum())
+        return 0, r
+    return int(zarr.open_group(str(store / group), mode="r")["done"][...].sum()), r
 
 
 @pytest.mark.parametrize("command", ["masks", "rays"])
@@ -1091,7 +1091,7 @@ def _kill_at_random_point(args, store: Path, group: str, seed: int) -> int:
 def test_sigkill_at_a_random_point_then_resume_is_byte_identical(command, seed, data, tmp_path):
     store = Ctx(data, tmp_path).copy(data.n_store)
     make = masks_args if command == "masks" else rays_args
-    done = _kill_at_random_point(make(store, data.n), store, command, seed=100 * seed + len(command))
+    done, _ = _kill_at_random_point(make(store, data.n), store, command, seed=100 * seed + len(command))
     r = ok(segprep(*make(store, data.n, "--resume")))
     views = "images" if command == "masks" else "views"
     assert f"{VIEWS - done} {views} processed, {done} skipped" in r.stdout, r.stdout
@@ -1099,6 +1099,24 @@ def test_sigkill_at_a_random_point_then_resume_is_byte_identical(command, seed, 
     assert not leftovers(store)
     REPORT.append({"command": command, "fault": f"SIGKILL at a random point (seed {seed}), then --resume",
                    "code": -9, "line": f"killed with {done}/{VIEWS} views done", "state": "resumed: byte-identical"})
+
+
+@pytest.mark.parametrize("command", ["masks", "rays"])
+def test_sigterm_at_a_random_point_is_one_line_then_resume_is_byte_identical(command, data, tmp_path):
+    """A scheduler's SIGTERM (preemption, scancel, time limit) ends masks and rays as Ctrl-C does: the shard
+    in flight is finished, one line, exit 143; --resume gives the uninterrupted store."""
+    store = Ctx(data, tmp_path).copy(data.n_store)
+    make = masks_args if command == "masks" else rays_args
+    done, r = _kill_at_random_point(make(store, data.n), store, command, seed=7 + len(command),
+                                    signum=signal.SIGTERM)
+    if r.returncode != 0:  # (0: it had finished before the signal came)
+        assert one_line(r, 143) == ("error: stopped by SIGTERM; what is finished is kept: rerun with --resume to "
+                                    "continue")
+    r = ok(segprep(*make(store, data.n, "--resume")))
+    assert digest(store, command) == data.refs[command] and not leftovers(store)
+    REPORT.append({"command": command, "fault": "SIGTERM at a random point, then --resume", "code": 143,
+                   "line": "error: stopped by SIGTERM; what is finished is kept: rerun with --resume to continue",
+                   "state": f"resumed: byte-identical ({done}/{VIEWS} views done at the stop)"})
 
 
 HOLD = """

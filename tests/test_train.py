@@ -493,6 +493,23 @@ def test_stop_requests_record_the_first_signal_and_restore_the_handlers():
     assert {s: signal.getsignal(s) for s in before} == before
 
 
+def test_stops_raise_the_first_signal_as_stopped_then_ignore_the_rest():
+    import signal
+
+    from segprep.interrupts import Stopped, stops_raise
+
+    before = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGUSR1)}
+    with pytest.raises(Stopped) as stopped:
+        with stops_raise():
+            try:
+                os.kill(os.getpid(), signal.SIGTERM)
+            finally:  # the cleanup a Stopped runs is not cut short by a second signal
+                os.kill(os.getpid(), signal.SIGUSR1)
+    assert (stopped.value.signal, stopped.value.name) == (signal.SIGTERM, "SIGTERM")
+    assert not isinstance(stopped.value, Exception)  # no `except Exception` takes it for a failure
+    assert {s: signal.getsignal(s) for s in before} == before
+
+
 def test_deferred_interrupts_finish_the_block_then_raise():
     import signal
 
