@@ -41,12 +41,11 @@ def main() -> None:
     # and Python would print a RuntimeWarning after the error line (segprep itself has no coroutines)
     warnings.filterwarnings("ignore", message="coroutine .* was never awaited", category=RuntimeWarning)
     warnings.formatwarning = one_line_warnings(warnings.formatwarning)
-    command = next((a for a in sys.argv[1:] if not a.startswith("-")), "")
     try:
-        with stops_raise() if command in STOPPED_AS_INTERRUPTED else contextlib.nullcontext():
+        with stops_raise() if command_of(sys.argv[1:]) in STOPPED_AS_INTERRUPTED else contextlib.nullcontext():
             code = app(standalone_mode=False)
     except Stopped as e:  # SIGTERM / SIGUSR1 to masks or rays: what Ctrl-C does, with the signal's exit code
-        typer.echo(f"error: stopped by {e.name}; what is finished is kept: rerun with --resume to continue", err=True)
+        typer.echo(interrupted_line(sys.argv[1:], f"stopped by {e.name}"), err=True)
         _exit(128 + e.signal)
     except TyperException as e:  # bad options or arguments: one line, as for any other bad input
         if type(e).__name__ != "NoArgsIsHelpError":  # `segprep` or `segprep viz` alone: the help is printed
@@ -82,14 +81,19 @@ RESUMABLE = {"masks", "rays", "train"}  # finished views / the last epoch's chec
 STOPPED_AS_INTERRUPTED = {"masks", "rays"}
 
 
-def interrupted_line(argv: list[str]) -> str:
-    """The one line for Ctrl-C: what the user can do next."""
-    command = next((a for a in argv if not a.startswith("-")), "")
+def command_of(argv: list[str]) -> str:
+    """The command named in `argv` (the first argument that is no option), or ""."""
+    return next((a for a in argv if not a.startswith("-")), "")
+
+
+def interrupted_line(argv: list[str], what: str = "interrupted") -> str:
+    """The one line for Ctrl-C (or a stop signal, `what`): what the user can do next."""
+    command = command_of(argv)
     if command in RESUMABLE:
-        return "error: interrupted; what is finished is kept: rerun with --resume to continue"
+        return f"error: {what}; what is finished is kept: rerun with --resume to continue"
     if command == "demo":
-        return "error: interrupted; rerun the same command to continue the demo"
-    return "error: interrupted"
+        return f"error: {what}; rerun the same command to continue the demo"
+    return f"error: {what}"
 
 
 def one_line_warnings(format_warning):
