@@ -100,7 +100,7 @@ def train(
     def on_validation(v):  # rank 0 only, as on_step
         miou = "n/a" if v["miou"] is None else f"{v['miou']:.2f}"
         best = f" (best: {out / 'model_best.pt'})" if v["best"] else ""
-        bar.write(f"epoch {v['epoch']} (step {v['step']}): {v['split']} mIoU {miou} over {v['scans']} scans{best}")
+        bar.write(f"{_when(v)}: {v['split']} mIoU {miou} over {v['scans']} scans{best}")
 
     try:
         s = run_train(cfg, out, resume=resume, progress=on_step, stop_on_signals=True, on_validation=on_validation)
@@ -116,13 +116,21 @@ def train(
                    + (", val.jsonl, model_best.pt" if s["best_val"] is not None else ""))
         if s["best_val"] is not None:
             b = s["best_val"]
-            typer.echo(f"  best {b['split']} mIoU {b['miou']:.2f} at epoch {b['epoch']} (step {b['step']}): "
+            typer.echo(f"  best {b['split']} mIoU {b['miou']:.2f} at {_when(b)}: "
                        f"{out / 'model_best.pt'}")
     if s["stopped"]:  # SIGTERM / SIGUSR1: the step finished, the checkpoint is written; 128 + signal, as a kill
         if rank0:
             typer.echo(f"error: stopped by {s['stopped']} after step {s['steps']}; the checkpoint is saved: rerun "
                        "with --resume to continue", err=True)
         raise typer.Exit(128 + (s["stop_signal"] or signal.SIGTERM))
+
+
+def _when(line: dict) -> str:
+    """`epoch 2 (step 4)` for a val.jsonl line of an epoch's end, `step 5 (1 step into epoch 3)` mid-epoch."""
+    if line.get("step_in_epoch", 0) == 0:
+        return f"epoch {line['epoch']} (step {line['step']})"
+    n = line["step_in_epoch"]
+    return f"step {line['step']} ({n} step{'s' * (n != 1)} into epoch {line['epoch'] + 1})"
 
 
 @app.command("eval")

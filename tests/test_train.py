@@ -154,8 +154,11 @@ def test_resume_continues_to_the_same_weights(data, tmp_path):
     assert len((tmp_path / "b" / "metrics.jsonl").read_text().splitlines()) == 1
     with open(tmp_path / "b" / "metrics.jsonl", "a") as f:  # a step logged after the checkpoint (killed run)
         f.write(json.dumps({"step": 2, "loss": -1.0}) + "\n" + '{"step": 3, "lo')  # and a torn line
-    r = _check(segprep_cli("train", "--out", tmp_path / "b", "--resume", "--max-steps", 3, "--workers", 1))
+    r = _check(segprep_cli("train", "--out", tmp_path / "b", "--resume", "--max-steps", 3, "--workers", 1,
+                           "--val-every", 2))  # validates only the last step, mid-epoch 2 (none is due before)
     assert "step 3 (2 this run" in r.stdout
+    assert "step 3 (1 step into epoch 2): val mIoU " in r.stdout, r.stdout
+    assert [json.loads(x)["step"] for x in (tmp_path / "b" / "val.jsonl").read_text().splitlines()] == [3]
     a = torch.load(tmp_path / "a" / "checkpoint.pt", weights_only=False)
     b = torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=False)
     assert a["step"] == b["step"] == 3 and a["epoch"] == b["epoch"] == 1
@@ -243,8 +246,9 @@ def test_validation_logs_every_epoch_keeps_the_best_and_leaves_training_alone(da
 
 def test_model_best_follows_the_best_line_across_resumes(data, tmp_path):
     """The best val.jsonl line decides model_best.pt (mIoU made up here): 50 then 40 keeps epoch 1's model; a
-    resume with 45 keeps it (the best is read back from val.jsonl); 60 replaces it. A run killed between
-    the best line and model_best.pt gets it back from the checkpoint when resumed."""
+    resume cut short mid-epoch by max_steps validates its last step (45, kept: the best is read back from
+    val.jsonl), the next resume validates only its epoch's end (44); 60 replaces it. A run killed between the
+    best line and model_best.pt gets it back from the checkpoint when resumed."""
     from segprep.train.engine import Trainer
 
     cfg = tiny(data, max_points=500, rays_per_view=20, epochs=4, val_every=1)
@@ -260,7 +264,7 @@ def test_model_best_follows_the_best_line_across_resumes(data, tmp_path):
             tr.close()
 
     def lines():
-        return [(v["epoch"], v["step"], v["miou"], v["best"])
+        return [(v["epoch"], v["step_in_epoch"], v["step"], v["miou"], v["best"])
                 for v in map(json.loads, (run_dir / "val.jsonl").read_text().splitlines())]
 
     def best_meta():
@@ -268,11 +272,14 @@ def test_model_best_follows_the_best_line_across_resumes(data, tmp_path):
         return meta["step"], meta["val_miou"]
 
     run([50.0, 40.0], 4, False)  # 2 steps per epoch
-    assert lines() == [(1, 2, 50.0, True), (2, 4, 40.0, False)] and best_meta() == (2, 50.0)
-    run([45.0], 6, True)
-    assert lines()[2:] == [(3, 6, 45.0, False)] and best_meta() == (2, 50.0)
+    assert lines() == [(1, 0, 2, 50.0, True), (2, 0, 4, 40.0, False)] and best_meta() == (2, 50.0)
+    s = run([45.0], 5, True)
+    assert lines()[2:] == [(2, 1, 5, 45.0, False)] and best_meta() == (2, 50.0) and s["val"]["step"] == 5
+    assert run([], 5, True)["val"] is None  # done already
+    run([44.0], 6, True)
+    assert lines()[3:] == [(3, 0, 6, 44.0, False)] and best_meta() == (2, 50.0)
     s = run([60.0], 8, True)
-    assert lines()[3:] == [(4, 8, 60.0, True)] and best_meta() == (8, 60.0) and s["best_val"]["epoch"] == 4
+    assert lines()[4:] == [(4, 0, 8, 60.0, True)] and best_meta() == (8, 60.0) and s["best_val"]["epoch"] == 4
     best.unlink()  # as if killed after the line
     assert run([], 8, True)["steps_this_run"] == 0 and best_meta() == (8, 60.0)
 

@@ -318,7 +318,7 @@ class Trainer:
         self._elapsed_before = 0.0
         self._checkpoint_step: int | None = None  # the step checkpoint.pt holds
         self._pending: Exception | None = None  # rank 0's failed metrics write, raised at the next agreement
-        self._validated: set[int] = set()  # epochs whose model has a line in val.jsonl
+        self._validated: set[int] = set()  # steps whose model has a line in val.jsonl
         self._best_val: dict | None = None  # the line of the best validation so far
         self._last_val: dict | None = None
         if resume:
@@ -464,7 +464,7 @@ class Trainer:
         self._elapsed_before = float(state.get("elapsed_s", 0.0))
         if self.dist.main:  # (the other processes get the validations from rank 0)
             validations = [json.loads(ln) for ln in _lines_up_to(self.run_dir / VAL_NAME, self.step)]
-            self._validated = {v.get("epoch") for v in validations}
+            self._validated = {v.get("step") for v in validations}
             self._best_val = max((v for v in validations if v.get("miou") is not None), key=lambda v: v["miou"],
                                  default=None)  # the first of equals: a later one must be better to replace it
             # lines logged after the checkpoint (a run killed between checkpoints) are dropped: their steps are redone
@@ -729,6 +729,8 @@ class Trainer:
                         stopped = not self._validate(request)
             if last_saved != self.step:
                 self.save_checkpoint()
+            if not stopped:  # the model of a run cut short by max_steps (a no-op when its epoch's was done)
+                stopped = not self._validate(request)
         finally:
             if metrics_file is not None:
                 with contextlib.suppress(OSError):  # it retries a failed write, already reported (_pending)
@@ -746,11 +748,14 @@ class Trainer:
                 "val": self._last_val, "best_val": self._best_val}
 
     def _validate(self, request: StopRequest) -> bool:
-        """Validate the model of the epoch just ended when it is due and not done yet (segprep.train.validation);
-        False when a stop request ended the validation (--resume redoes it) or came while it ran."""
-        epochs_done = self.epoch
-        if (self.val_set is None or self.step_in_epoch != 0 or epochs_done in self._validated
-                or not validation_due(epochs_done, self.cfg.val_every, self.cfg.epochs)):
+        """Validate the model of the last checkpoint when it is due (at the end of an epoch, by
+        segprep.train.validation.validation_due; and at the run's last step, also mid-epoch under max_steps)
+        and not done yet; False when a stop request ended the validation (--resume redoes it) or came while
+        it ran."""
+        if self.val_set is None or self.step in self._validated:
+            return True
+        at_epoch_end = self.step_in_epoch == 0 and validation_due(self.epoch, self.cfg.val_every, self.cfg.epochs)
+        if not (at_epoch_end or (self.step == self.planned_steps and self.step > 0)):
             return True
         t0 = time.perf_counter()
         net = self.model.net  # the inference model: backbone + vox head, as in model.pt
@@ -764,8 +769,8 @@ class Trainer:
             net.train()
         if cm is None:
             return False
-        result = {"step": self.step, "epoch": epochs_done, **self.val_set.record(cm),
-                  "seconds": time.perf_counter() - t0}
+        result = {"step": self.step, "epoch": self.epoch, "step_in_epoch": self.step_in_epoch,
+                  **self.val_set.record(cm), "seconds": time.perf_counter() - t0}
         result["best"] = result["miou"] is not None and (self._best_val is None
                                                          or result["miou"] > self._best_val["miou"])
         with failing_together(self.dist):  # the line first: a resume at its step restores model_best.pt (_restore)
@@ -773,7 +778,7 @@ class Trainer:
                 append_line(self.run_dir / VAL_NAME, result)
                 if result["best"]:
                     self._save_best_model(result)
-        self._validated.add(epochs_done)
+        self._validated.add(self.step)
         self._last_val = result
         if result["best"]:
             self._best_val = result

@@ -1,17 +1,18 @@
-"""Validation during training: after every `val_every` epochs and after the last, the current model's IoU on
-a split (`val_split`), one line per validation in RUN_DIR/val.jsonl, and the best model so far (highest mIoU)
-kept as RUN_DIR/model_best.pt, an inference model like model.pt.
+"""Validation during training: after every `val_every` epochs and after the last (a run cut short by
+max_steps mid-epoch: after its last step), the current model's IoU on a split (`val_split`), one line per
+validation in RUN_DIR/val.jsonl, and the best model so far (highest mIoU) kept as RUN_DIR/model_best.pt, an
+inference model like model.pt.
 
 Inference and metric are `segprep eval`'s (segprep.train.evaluate): LiDAR only, the model in eval mode, so a
 line's numbers are those `segprep eval` gives for the epoch's model. Under DDP each process predicts every
 world_size-th scan and the confusion matrices are summed.
 
-A validation belongs to the checkpoint of its epoch: it runs after that checkpoint is written (or, resumed
-from a `checkpoint_every` checkpoint at an epoch's last step, after that one, with the same weights) and
-reads only its weights. So a stop request (SIGTERM, SIGUSR1) before it ends stops the run (between two
-scans, or right after the validation unless it is the run's last), and --resume redoes a validation that
-has no line yet before training on. The line is written before model_best.pt, and a resume at the best
-line's step rewrites model_best.pt from the checkpoint when it holds another step (killed between the
+A validation belongs to the checkpoint of its epoch (or of the run's last step): it runs after that checkpoint
+is written (or, resumed from a `checkpoint_every` checkpoint at an epoch's last step, after that one, with the
+same weights) and reads only its weights. So a stop request (SIGTERM, SIGUSR1) before it ends stops the run
+(between two scans, or right after the validation unless it is the run's last), and --resume redoes a
+validation that has no line yet before training on. The line is written before model_best.pt, and a resume at
+the best line's step rewrites model_best.pt from the checkpoint when it holds another step (killed between the
 two). It draws no random number: training goes on as it would have without it.
 """
 
