@@ -338,6 +338,30 @@ def test_gather_trilinear_gradcheck():
     torch.testing.assert_close(gather_trilinear(F, rows, w), (F[rows] * w[..., None]).sum(1))
 
 
+@pytest.mark.parametrize("device", ["cpu"] + (["cuda"] if torch.cuda.is_available() else []))
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16])
+def test_gather_trilinear_sums_low_precision_features_in_float32(device, dtype):
+    # AMP: bf16 / fp16 voxel features, and thousands of samples share a voxel (near a camera): the 8-term
+    # interpolation and the gradient summed into each voxel are float32 sums rounded once to the dtype
+    g = torch.Generator().manual_seed(0)
+    S = 20000
+    F = torch.randn(4, 16, generator=g).to(dtype)
+    rows = torch.randint(0, 4, (S, 8), generator=g)
+    w = torch.rand(S, 8, generator=g)
+    grad_out = (torch.rand(S, 16, generator=g) * 1e-3).to(dtype)
+    f = F.to(device).requires_grad_(True)
+    out = gather_trilinear(f, rows.to(device), w.to(device))
+    out.backward(grad_out.to(device))
+    F64, w64, go64 = F.double(), w.double(), grad_out.double()
+    ref_out = (F64[rows] * w64[..., None]).sum(1)
+    ref_grad = torch.zeros(4, 16, dtype=torch.float64).index_add_(
+        0, rows.reshape(-1), (go64[:, None, :] * w64[..., None]).reshape(-1, 16))
+    assert out.dtype == dtype and f.grad.dtype == dtype
+    ulp = 2.0 ** -8 if dtype == torch.bfloat16 else 2.0 ** -11  # one rounding: within one unit of the last place
+    torch.testing.assert_close(out.cpu().double(), ref_out, rtol=ulp, atol=1e-6)
+    torch.testing.assert_close(f.grad.cpu().double(), ref_grad, rtol=ulp, atol=0)
+
+
 def test_trilinear_corners_weights_sum_to_one_inside():
     sp = make_sparse([[0, i, j, k] for i in (10, 11) for j in (0, 178) for k in (3, 4)], channels=1)
     c = centre([10, 0, 3]) + np.array([0.4, -0.7, 0.6]) * IV  # cell spanning the phi seam, all 8 present

@@ -208,31 +208,44 @@ def nonempty(vhash: VoxelHash, positions: torch.Tensor, batch: torch.Tensor, cli
 
 
 class _TrilinearGather(torch.autograd.Function):
-    """out[s] = Σ_c w[s, c] * F[rows[s, c]]; saves only rows and weights (no (S, 8, F) tensor)."""
+    """out[s] = Σ_c w[s, c] * F[rows[s, c]]; saves only rows and weights (no (S, 8, F) tensor).
+
+    Sums are accumulated in float32 also for bf16 / fp16 features (AMP): a voxel near a camera receives the
+    gradient of thousands of samples, which CUDA's low-precision atomic adds would round away one by one."""
 
     @staticmethod
     def forward(ctx, features, rows, weights):
-        out = features.new_zeros((rows.shape[0], features.shape[1]))
+        acc = accumulation_dtype(features.dtype)
+        out = torch.zeros((rows.shape[0], features.shape[1]), dtype=acc, device=features.device)
         for c in range(rows.shape[1]):
             out.addcmul_(features.index_select(0, rows[:, c]), weights[:, c:c + 1])
         ctx.save_for_backward(rows, weights)
         ctx.num_rows = features.shape[0]
-        return out
+        return out.to(features.dtype)
 
     @staticmethod
     def backward(ctx, grad_out):
         rows, weights = ctx.saved_tensors
         grad = None
         if ctx.needs_input_grad[0]:
-            grad = grad_out.new_zeros((ctx.num_rows, grad_out.shape[1]))
+            acc = accumulation_dtype(grad_out.dtype)
+            g = grad_out.to(acc)
+            grad = torch.zeros((ctx.num_rows, g.shape[1]), dtype=acc, device=g.device)
             for c in range(rows.shape[1]):
-                grad.index_add_(0, rows[:, c], grad_out * weights[:, c:c + 1])
+                grad.index_add_(0, rows[:, c], g * weights[:, c:c + 1])
+            grad = grad.to(grad_out.dtype)
         return grad, None, None
 
 
+def accumulation_dtype(dtype: torch.dtype) -> torch.dtype:
+    """float32 for bf16 / fp16 / float32 features (the interpolation weights and sums), float64 for float64."""
+    return torch.promote_types(dtype, torch.float32)
+
+
 def gather_trilinear(features: torch.Tensor, rows: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
-    """(N, F) voxel features, (S, 8) rows and weights from `trilinear_corners` -> (S, F)."""
-    return _TrilinearGather.apply(features, rows, weights.to(features.dtype))
+    """(N, F) voxel features, (S, 8) rows and weights from `trilinear_corners` -> (S, F) in the features' dtype
+    (summed in float32)."""
+    return _TrilinearGather.apply(features, rows, weights.to(accumulation_dtype(features.dtype)))
 
 
 def interpolate_features(sparse, positions: torch.Tensor, batch: torch.Tensor | None = None, *, clip: bool = False,
@@ -245,5 +258,5 @@ def interpolate_features(sparse, positions: torch.Tensor, batch: torch.Tensor | 
         vhash = VoxelHash(sparse, grid)
     if batch is None:
         batch = torch.zeros(positions.shape[0], dtype=torch.int64, device=positions.device)
-    rows, w = trilinear_corners(vhash, positions, batch, clip=clip, dtype=sparse.features.dtype)
+    rows, w = trilinear_corners(vhash, positions, batch, clip=clip, dtype=accumulation_dtype(sparse.features.dtype))
     return gather_trilinear(sparse.features, rows, w)
