@@ -736,6 +736,17 @@ def test_ddp_ranks_stop_together_when_one_is_signalled(data, tmp_path):
 
 # ---- the data layer -----------------------------------------------------------------------------
 
+def test_voxel_majority_is_cylinder3ds_vote():
+    from segprep.train.engine import voxel_majority
+
+    # voxel 0: 2 x class 3, 1 x class 1 -> 3; voxel 1: class 2 vs ignore, one each -> ignore (ignore is the
+    # lowest raw label in Cylinder3D); voxel 2: classes 4 and 1 tie -> 1; voxel 3: no points; voxel 4: 2 ignore
+    # (255 and an out-of-range 7) vs 1 x class 0 -> ignore; voxel 5: class 0 alone
+    row = torch.tensor([0, 0, 0, 1, 1, 2, 2, 4, 4, 4, 5])
+    lab = torch.tensor([3, 1, 3, 2, 255, 4, 1, 255, 7, 0, 0])
+    assert voxel_majority(row, lab, 6, 5, ignore_index=255).tolist() == [3, 255, 1, 255, 255, 0]
+
+
 def test_sampler_shards_mixes_and_is_deterministic():
     from segprep.train.data import LABELED, UNLABELED, MixedBatchSampler
 

@@ -148,16 +148,14 @@ def resolve_backend(backend: str, device: torch.device) -> str:
 
 def voxel_majority(voxel_row: torch.Tensor, labels: torch.Tensor, num_voxels: int, num_classes: int,
                    ignore_index: int = IGNORE) -> torch.Tensor:
-    """(V,) int64 voxel labels: the most frequent point label per voxel, ignore counting as a vote (as
-    Cylinder3D's nb_process_label counts every label); ties go to the lowest class index; voxels without
-    points get ignore_index."""
+    """(V,) int64 voxel labels: the most frequent point label per voxel, ignore counting as a vote and winning
+    ties, then the lowest class index (as Cylinder3D's nb_process_label: argmax over raw labels, ignore = 0);
+    voxels without points get ignore_index."""
     C = num_classes
-    cls = torch.where((labels >= 0) & (labels < C), labels, C).to(torch.int64)
-    counts = torch.bincount(voxel_row.to(torch.int64) * (C + 1) + cls, minlength=num_voxels * (C + 1))
-    counts = counts.view(num_voxels, C + 1)
-    lab = counts.argmax(1)
-    lab = torch.where(lab == C, ignore_index, lab)
-    return torch.where(counts.sum(1) > 0, lab, ignore_index)
+    votes = torch.where((labels >= 0) & (labels < C), labels + 1, 0).to(torch.int64)  # column 0: ignore
+    counts = torch.bincount(voxel_row.to(torch.int64) * (C + 1) + votes, minlength=num_voxels * (C + 1))
+    lab = counts.view(num_voxels, C + 1).argmax(1) - 1  # the first of equal counts; empty voxels -> -1
+    return torch.where(lab >= 0, lab, ignore_index)
 
 
 def lidar_rays(batch, t_samples: torch.Tensor):
