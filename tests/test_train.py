@@ -244,6 +244,25 @@ def test_validation_logs_every_epoch_keeps_the_best_and_leaves_training_alone(da
         train(dataclasses.replace(val_cfg, val_split="test"), tmp_path / "never")
 
 
+def test_the_dataset_is_indexed_once_per_process(data, tmp_path, monkeypatch):
+    """The reader training opened serves its DataLoader workers and the validation: nuScenes' tables
+    (sample_data.json: ~2.6 M records on trainval) are read once per process, not once per worker."""
+    import segprep.datasets
+    from segprep.train.engine import train
+
+    opened = []
+    real = segprep.datasets.open_dataset
+
+    def open_once(*a, **kw):
+        assert not opened, f"dataset opened again (process {os.getpid()})"  # a worker's fails its batch
+        opened.append(os.getpid())
+        return real(*a, **kw)
+
+    monkeypatch.setattr(segprep.datasets, "open_dataset", open_once)
+    s = train(tiny(data, max_points=1000, rays_per_view=40, workers=2, val_every=1, max_steps=2), tmp_path / "run")
+    assert opened == [os.getpid()] and s["steps"] == 2 and s["val"]["scans"] > 0
+
+
 def test_model_best_follows_the_best_line_across_resumes(data, tmp_path):
     """The best val.jsonl line decides model_best.pt (mIoU made up here): 50 then 40 keeps epoch 1's model; a
     resume cut short mid-epoch by max_steps validates its last step (45, kept: the best is read back from

@@ -40,7 +40,7 @@ from __future__ import annotations
 import math
 import signal
 import sys
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -89,7 +89,9 @@ class DataIndex:
     far: float | None = None
     samples: int | None = None
     grid: object = None
-    notes: list[str] = field(default_factory=list)
+    # the dataset reader opened here: loading a scan reads only its files, so the DataLoader workers (and
+    # the validation) use this one instead of each re-reading the tables (nuScenes: sample_data.json etc.)
+    reader: object = None
 
 
 def build_index(cfg: TrainConfig) -> DataIndex:
@@ -155,7 +157,8 @@ def build_index(cfg: TrainConfig) -> DataIndex:
     K, T = calib["K"], calib[tname]
     grid = VoxelGrid.preset(cfg.dataset)
     index = DataIndex(cfg.dataset, str(cfg.root), str(cfg.store), reader.version, split, ids,
-                      {r: by_id[ids[r]] for r in train_rows}, labeled, unlabeled, views_of, hw, K, T, grid=grid)
+                      {r: by_id[ids[r]] for r in train_rows}, labeled, unlabeled, views_of, hw, K, T, grid=grid,
+                      reader=reader)
     uviews = sorted(v for r in unlabeled for v in views_of[r])
     if cfg.mode != "sup-only" and not uviews:
         raise InputError(store_path, "the unlabeled scans have no camera views")
@@ -264,24 +267,17 @@ class ScanDataset(torch.utils.data.Dataset):
     def __init__(self, cfg: TrainConfig, index: DataIndex):
         self.cfg = cfg
         self.index = index
-        self._reader = None
         self._store = None
 
     def __len__(self) -> int:  # keys are not integers; the sampler defines the order
         return len(self.index.labeled) + len(self.index.unlabeled)
 
-    # lazily per process: readers and zarr groups are not shared across workers
     @property
     def reader(self):
-        if self._reader is None:
-            from segprep.datasets import open_dataset
-
-            self._reader = open_dataset(self.index.dataset, self.index.root, self.index.version, self.index.split,
-                                        cameras=False)
-        return self._reader
+        return self.index.reader
 
     @property
-    def store(self):
+    def store(self):  # lazily per process: zarr groups are not shared across workers
         if self._store is None:
             from segprep.store import open_store
 
@@ -290,7 +286,7 @@ class ScanDataset(torch.utils.data.Dataset):
 
     def __getstate__(self):
         state = dict(self.__dict__)
-        state["_reader"] = state["_store"] = None
+        state["_store"] = None
         return state
 
     def __getitem__(self, key: ItemKey) -> Item:

@@ -269,7 +269,8 @@ class Trainer:
             self.index = build_index(cfg)
             self.val_set = None
             if cfg.val_every:
-                self.val_set = ValidationSet(cfg.dataset, cfg.root, self.index.version, cfg.val_split, cfg.workers)
+                self.val_set = ValidationSet(cfg.dataset, cfg.root, self.index.version, cfg.val_split, cfg.workers,
+                                             self.index.reader)
         self._prepare_run_dir()
         resume = self._resuming  # rank 0's decision, made under the lock
         self.num_classes = num_classes(cfg.dataset)

@@ -68,12 +68,19 @@ def iou_summary(cm: np.ndarray, dataset: str) -> dict:
             "classes_in_mean": int((~np.isnan(iou)).sum())}
 
 
-def labeled_split(dataset: str, root, version: str | None, split: str):
-    """(reader, the split's scans with labels) for LiDAR-only inference; InputError when there are none."""
+def labeled_split(dataset: str, root, version: str | None, split: str, reader=None):
+    """(reader, the split's scans with labels) for LiDAR-only inference; InputError when there are none.
+
+    reader: an open LiDAR-only reader of this dataset and root (training's) to take the scans from when it
+    holds the whole split (opened with `split`, or with "all" for an official train / val / test split);
+    otherwise one is opened."""
     from segprep.datasets import open_dataset
 
-    reader = open_dataset(dataset, root, version=version, split=split, cameras=False)
-    scans = [s for s in reader.scans if s.label is not None]
+    usable = reader is not None and version in (None, reader.version) and (
+        reader.split == split or (reader.split == "all" and split in ("train", "val", "test")))
+    if not usable:
+        reader = open_dataset(dataset, root, version=version, split=split, cameras=False)
+    scans = [s for s in reader.scans if s.label is not None and (reader.split == split or s.split == split)]
     if not scans:
         raise InputError(root, f"split {split!r} has no labeled scans to evaluate on")
     return reader, scans
