@@ -156,6 +156,32 @@ def test_eval_and_predict_refuse_bad_input(data, run, tmp_path):
     assert num_classes("nuscenes") == 16
 
 
+def test_a_short_label_file_stops_eval_before_its_first_scan_and_is_no_concern_of_predict(data, run, tmp_path):
+    import shutil
+
+    from segprep.datasets import open_dataset
+    from segprep.train.evaluate import evaluate
+    from segprep.train.predict import predict_run
+
+    root = tmp_path / "root"
+    shutil.copytree(data["n_root"], root)
+    last = open_dataset("nuscenes", root, split="val").scans[-1]
+    label = root / last.label
+    label.write_bytes(label.read_bytes()[:-3])
+    seen = []
+
+    def progress(it):
+        for x in it:
+            seen.append(x)
+            yield x
+
+    with pytest.raises(InputError, match="has \\d+ labels but .* has \\d+ points") as e:
+        evaluate(run, "nuscenes", root, progress=progress)
+    assert e.value.path == str(label) and seen == []  # refused up front, not after predicting the other scans
+    s = predict_run(run, "nuscenes", root, tmp_path / "pred")
+    assert s["scans"] == 4 and s["points"] == sum(p.stat().st_size for p in (tmp_path / "pred").rglob("*.bin"))
+
+
 # ---- LiDAR only ------------------------------------------------------------------------------------
 
 def _without_images(src, dst, pattern: str):

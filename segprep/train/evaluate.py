@@ -69,7 +69,8 @@ def iou_summary(cm: np.ndarray, dataset: str) -> dict:
 
 
 def labeled_split(dataset: str, root, version: str | None, split: str, reader=None):
-    """(reader, the split's scans with labels) for LiDAR-only inference; InputError when there are none.
+    """(reader, the split's scans with labels) for LiDAR-only inference; InputError when there are none or
+    a scan's LiDAR or label file has the wrong size.
 
     reader: an open LiDAR-only reader of this dataset and root (training's) to take the scans from when it
     holds the whole split (opened with `split`, or with "all" for an official train / val / test split);
@@ -83,6 +84,8 @@ def labeled_split(dataset: str, root, version: str | None, split: str, reader=No
     scans = [s for s in reader.scans if s.label is not None and (reader.split == split or s.split == split)]
     if not scans:
         raise InputError(root, f"split {split!r} has no labeled scans to evaluate on")
+    for info in scans:  # file sizes only: a short label file is refused before the first scan, not at it
+        reader.verify(info)
     return reader, scans
 
 

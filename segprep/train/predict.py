@@ -7,11 +7,13 @@
   raw label through learning_map_inv (instance bits 0), the semantic-kitti-api submission layout.
 
 Every point of every scan of the split gets a prediction (the files have as many entries as the scan
-has points). Files are written atomically (temporary name, then rename).
+has points); only the LiDAR files are read, never the labels. Files are written atomically (temporary
+name, then rename).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import time
 from pathlib import Path
@@ -56,10 +58,13 @@ def predict_run(run_dir, dataset: str, root, out, version: str | None = None, sp
 
     model, meta, dev = inference_setup(run_dir, dataset, device, backend)
     reader = open_dataset(dataset, root, version=version, split=split, cameras=False)  # LiDAR-only inference
-    if not reader.scans:
+    # the LiDAR files only: predictions need no ground truth (a test split has none, a broken label file is
+    # not predict's concern)
+    scans = [dataclasses.replace(info, label=None) for info in reader.scans]
+    if not scans:
         raise InputError(root, f"no scans in split {split!r}")
-    for info in reader.scans:  # LiDAR file sizes (cheap): a truncated scan is refused before anything is written
-        reader.num_points(info)
+    for info in scans:  # file sizes (cheap): a truncated scan is refused before anything is written
+        reader.verify(info)
     out = Path(out)
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -68,7 +73,7 @@ def predict_run(run_dir, dataset: str, root, out, version: str | None = None, sp
     t0 = time.perf_counter()
     points = 0
     files = []
-    for info, scan in progress(scan_loader(reader, reader.scans, workers)):
+    for info, scan in progress(scan_loader(reader, scans, workers)):
         pred = predict_points(model, scan.points, dev)
         path = prediction_path(out, dataset, info.id, reader.version)
         write_prediction(path, dataset, pred)
