@@ -263,6 +263,23 @@ def test_the_dataset_is_indexed_once_per_process(data, tmp_path, monkeypatch):
     assert opened == [os.getpid()] and s["steps"] == 2 and s["val"]["scans"] > 0
 
 
+def test_a_mini_train_store_says_which_of_its_scans_training_leaves_out(tmp_path):
+    """The devkit's mini_train holds two official val scenes (scene-0553, scene-0796); training keeps the
+    official splits and says so in one warning line, instead of silently using fewer scans."""
+    n, store = tmp_path / "n", tmp_path / "s.zarr"
+    _check(segprep_cli("synth", "--format", "nuscenes", "--out", n, "--scans", 1, "--sequences", 3,
+                       "--image-scale", 0.25))  # scene-0061 (train), scene-0103 (mini_val), scene-0553
+    _check(segprep_cli("calib", "--dataset", "nuscenes", "--root", n, "--store", store, "--split", "mini_train",
+                       "--labeled-fraction", 1))
+    r = _check(segprep_cli("train", "--dataset", "nuscenes", "--root", n, "--store", store, "--mode", "sup-only",
+                           "--max-steps", 1, "--width", 4, "--out", tmp_path / "run"))
+    assert r.stderr.splitlines() == [
+        f"warning: {store}: 1 of the store's 2 mini_train scans are of scenes in nuScenes' official val split "
+        "(scene-0553, scene-0796); segprep keeps the official splits, so training uses the other 1 (and "
+        "--val-split val includes those scenes)"], r.stderr
+    assert "1 labeled + 0 unlabeled scans" in r.stdout
+
+
 def test_model_best_follows_the_best_line_across_resumes(data, tmp_path):
     """The best val.jsonl line decides model_best.pt (mIoU made up here): 50 then 40 keeps epoch 1's model; a
     resume cut short mid-epoch by max_steps validates its last step (45, kept: the best is read back from

@@ -40,7 +40,7 @@ from __future__ import annotations
 import math
 import signal
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -92,6 +92,7 @@ class DataIndex:
     # the dataset reader opened here: loading a scan reads only its files, so the DataLoader workers (and
     # the validation) use this one instead of each re-reading the tables (nuScenes: sample_data.json etc.)
     reader: object = None
+    notes: list[str] = field(default_factory=list)  # warnings for the user (rank 0 shows them)
 
 
 def build_index(cfg: TrainConfig) -> DataIndex:
@@ -159,6 +160,15 @@ def build_index(cfg: TrainConfig) -> DataIndex:
     index = DataIndex(cfg.dataset, str(cfg.root), str(cfg.store), reader.version, split, ids,
                       {r: by_id[ids[r]] for r in train_rows}, labeled, unlabeled, views_of, hw, K, T, grid=grid,
                       reader=reader)
+    if split == "mini_train" and len(train_rows) < len(ids):
+        from segprep.datasets.nuscenes import official_splits
+
+        official = official_splits()
+        names = ", ".join(sorted(set(official["mini_train"]) & set(official["val"])))
+        index.notes.append(f"{store_path}: {len(ids) - len(train_rows)} of the store's {len(ids)} mini_train scans "
+                           f"are of scenes in nuScenes' official val split ({names}); segprep keeps the official "
+                           f"splits, so training uses the other {len(train_rows)} (and --val-split val includes "
+                           "those scenes)")
     uviews = sorted(v for r in unlabeled for v in views_of[r])
     if cfg.mode != "sup-only" and not uviews:
         raise InputError(store_path, "the unlabeled scans have no camera views")

@@ -267,6 +267,8 @@ class Trainer:
             # False also when a run stopped before its first checkpoint: it starts over
             self._resuming = self._check_run_dir(resume)
             self.index = build_index(cfg)
+            for note in self.index.notes if self.dist.main else ():
+                warnings.warn(SegprepWarning(note), stacklevel=2)
             self.val_set = None
             if cfg.val_every:
                 self.val_set = ValidationSet(cfg.dataset, cfg.root, self.index.version, cfg.val_split, cfg.workers,
