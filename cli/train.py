@@ -5,11 +5,17 @@ from __future__ import annotations
 import os
 import signal
 import sys
+from enum import Enum
 from pathlib import Path
 from typing import Optional
 
 import typer
 from segprep.cli.app import Format, Split, app, progress
+
+
+class Layout(str, Enum):  # segprep.train.predict.LAYOUTS
+    dataset = "dataset"
+    challenge = "challenge"
 
 
 def _str(p):
@@ -166,13 +172,21 @@ def predict(
     split: Split = typer.Option(Split.val, help="Split to predict."),
     device: str = typer.Option("auto", help="auto | cpu | cuda."),
     workers: int = typer.Option(0, min=0, help="DataLoader workers reading scans."),
+    layout: Layout = typer.Option(Layout.dataset, "--format",
+                                  help="dataset: the dataset's own label format; challenge: the layout the "
+                                       "benchmark's evaluation reads (nuScenes lidarseg: class indices 1-16 "
+                                       "under lidarseg/<split>/, <split>/submission.json; KITTI: as dataset)."),
 ) -> None:
     """Per-point predictions in the dataset's own label format (nuScenes lidarseg .bin, KITTI .label)."""
     from segprep.train.predict import predict_run
 
     s = predict_run(run, dataset.value, root, out, version=version, split=split.value, device=device, workers=workers,
-                    progress=progress(f"predict {split.value}", "scan"))
-    layout = ("lidarseg/<version>/<token>_lidarseg.bin (uint8 raw category)" if dataset.value == "nuscenes"
-              else "sequences/SS/predictions/NNNNNN.label (uint32 raw label)")
+                    progress=progress(f"predict {split.value}", "scan"), layout=layout.value)
+    if dataset.value != "nuscenes":
+        files = "sequences/SS/predictions/NNNNNN.label (uint32 raw label)"
+    elif layout is Layout.challenge:
+        files = f"lidarseg/{split.value}/<token>_lidarseg.bin (uint8 class 1-16), {split.value}/submission.json"
+    else:
+        files = "lidarseg/<version>/<token>_lidarseg.bin (uint8 raw category)"
     typer.echo(f"predicted {s['scans']} scans ({s['points']} points) of {dataset.value} {split.value} into {out}: "
-               f"{layout}, {s['seconds']:.1f} s")
+               f"{files}, {s['seconds']:.1f} s")

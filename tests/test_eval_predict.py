@@ -113,6 +113,55 @@ def test_predict_command_writes_nuscenes_lidarseg_files(data, run, tmp_path):
             assert np.array_equal(got, TRAIN_TO_RAW["nuscenes"][pred])
 
 
+def test_the_challenge_layout_is_what_the_nuscenes_devkit_validates_and_scores(run, tmp_path):
+    """--format challenge on a synthetic v1.0-mini holding both mini_val scenes: the official devkit's
+    validate_submission accepts the folder and its LidarSegEval gives segprep eval's IoU per class."""
+    pytest.importorskip("nuscenes")
+    from nuscenes.eval.lidarseg.evaluate import LidarSegEval
+    from nuscenes.eval.lidarseg.validate_submission import validate_submission
+    from nuscenes.nuscenes import NuScenes
+
+    from segprep.train.evaluate import evaluate
+
+    root, out = tmp_path / "n", tmp_path / "results"
+    r = segprep_cli("synth", "--format", "nuscenes", "--out", root, "--scans", 1, "--sequences", 4,
+                    "--image-scale", 0.25)  # scene-0061, scene-0103, scene-0553, scene-0916
+    assert r.returncode == 0, r.stderr
+    r = segprep_cli("predict", "--run", run, "--dataset", "nuscenes", "--root", root, "--out", out,
+                    "--split", "mini_val", "--format", "challenge")
+    assert r.returncode == 0, r.stderr
+    assert "lidarseg/mini_val/<token>_lidarseg.bin (uint8 class 1-16), mini_val/submission.json" in r.stdout
+    meta = json.loads((out / "mini_val" / "submission.json").read_text())["meta"]
+    assert meta["use_lidar"] and not meta["use_camera"] and not meta["use_external"]  # a sup-only run
+    nusc = NuScenes(version="v1.0-mini", dataroot=str(root), verbose=False)
+    validate_submission(nusc, str(out), "mini_val")  # raises AssertionError on any fault
+    theirs = LidarSegEval(nusc, str(out), "mini_val").evaluate()
+    ours = evaluate(run, "nuscenes", root, split="mini_val", write=False)
+    for c in CLASSES["nuscenes"]:
+        t, o = theirs["iou_per_class"][c], ours["iou"][c]
+        assert (o is None and math.isnan(t)) or 100 * t == pytest.approx(o, abs=1e-4), c
+    assert 100 * theirs["miou"] == pytest.approx(ours["miou"], abs=1e-4)
+    # every class: the ground truth written as a prediction (ignored points as any class) scores 100
+    from segprep.datasets import open_dataset
+    from segprep.train.predict import prediction_path, write_prediction
+
+    reader = open_dataset("nuscenes", root, split="mini_val")
+    present = set()
+    for info in reader.scans:
+        labels = reader.load(info).labels
+        present |= set(np.unique(labels[labels != IGNORE]).tolist())
+        write_prediction(prediction_path(out, "nuscenes", info.id, reader.version, "challenge", "mini_val"),
+                         "nuscenes", np.where(labels == IGNORE, 0, labels), "challenge")
+    perfect = LidarSegEval(nusc, str(out), "mini_val").evaluate()
+    assert len(present) >= 8 and perfect["miou"] == 1.0
+    assert {c for c in CLASSES["nuscenes"] if perfect["iou_per_class"][c] == 1.0} == {
+        CLASSES["nuscenes"][i] for i in present}
+    with pytest.raises(InputError, match="per evaluation set"):
+        from segprep.train.predict import predict_run
+
+        predict_run(run, "nuscenes", root, tmp_path / "o", split="all", layout="challenge")
+
+
 def test_predict_writes_kitti_labels(data, tmp_path):
     from segprep.datasets import open_dataset
     from segprep.train.model import SegmentationModel, save_inference_model

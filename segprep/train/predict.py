@@ -1,10 +1,17 @@
-"""`segprep predict`: per-point predictions of a run's inference model in the dataset's own label format.
+"""`segprep predict`: per-point predictions of a run's inference model, in the dataset's own label format
+(layout "dataset") or in the layout the benchmark's evaluation and submission read (layout "challenge").
 
-- nuScenes: DIR/lidarseg/<version>/<lidar sample_data token>_lidarseg.bin, uint8 per point holding the
-  raw category index (the lidarseg ground-truth format; each training class is written as its most
-  common raw member, segprep.labels.TRAIN_TO_RAW: bus -> 16 vehicle.bus.rigid, pedestrian -> 2 adult, ...).
-- SemanticKITTI / ScribbleKITTI: DIR/sequences/SS/predictions/NNNNNN.label, uint32 per point holding the
-  raw label through learning_map_inv (instance bits 0), the semantic-kitti-api submission layout.
+- nuScenes, "dataset": DIR/lidarseg/<version>/<lidar sample_data token>_lidarseg.bin, uint8 per point
+  holding the raw category index (the lidarseg ground-truth format; each training class is written as its
+  most common raw member, segprep.labels.TRAIN_TO_RAW: bus -> 16 vehicle.bus.rigid, pedestrian -> 2 adult).
+- nuScenes, "challenge": DIR/lidarseg/<split>/<token>_lidarseg.bin, uint8 per point holding the lidarseg
+  challenge class index 1..16 (training class + 1; 0 is the challenge's ignore), and
+  DIR/<split>/submission.json: what the devkit's eval/lidarseg (validate_submission, LidarSegEval with
+  eval_set <split>) reads. Its meta says LiDAR only at test time (the lidar track); `use_external` is true
+  for the modes trained with SAM masks (nerf, perspective), whose SAM was trained on external data.
+- SemanticKITTI / ScribbleKITTI (both layouts): DIR/sequences/SS/predictions/NNNNNN.label, uint32 per
+  point holding the raw label through learning_map_inv (instance bits 0), the semantic-kitti-api
+  submission layout.
 
 Every point of every scan of the split gets a prediction (the files have as many entries as the scan
 has points); only the LiDAR files are read, never the labels. Files are written atomically (temporary
@@ -14,6 +21,7 @@ name, then rename).
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import time
 from pathlib import Path
@@ -23,36 +31,64 @@ import numpy as np
 from segprep.errors import InputError, write_error
 from segprep.labels import train_to_raw
 
-__all__ = ["prediction_path", "predict_run", "write_prediction"]
+__all__ = ["LAYOUTS", "prediction_path", "predict_run", "submission_meta", "write_prediction"]
+
+LAYOUTS = ("dataset", "challenge")
+SAM_MODES = ("nerf", "perspective")  # the modes whose training read SAM masks
 
 
-def prediction_path(out: Path, dataset: str, scan_id: str, version: str | None) -> Path:
+def prediction_path(out: Path, dataset: str, scan_id: str, version: str | None, layout: str = "dataset",
+                    split: str | None = None) -> Path:
     out = Path(out)
     if dataset == "nuscenes":
-        return out / "lidarseg" / str(version) / f"{scan_id}_lidarseg.bin"
+        return out / "lidarseg" / str(split if layout == "challenge" else version) / f"{scan_id}_lidarseg.bin"
     seq, frame = scan_id.split("/")
     return out / "sequences" / seq / "predictions" / f"{frame}.label"
 
 
-def write_prediction(path: Path, dataset: str, classes: np.ndarray) -> np.ndarray:
-    """Write training-class predictions (N,) as the dataset's raw labels; returns what was written."""
+def prediction_values(dataset: str, classes: np.ndarray, layout: str = "dataset") -> np.ndarray:
+    """(N,) training classes -> the values a prediction file holds, in its dtype."""
+    if dataset == "nuscenes" and layout == "challenge":
+        return (np.asarray(classes, dtype=np.int64) + 1).astype(np.uint8)
     raw = train_to_raw(dataset, classes)
-    data = raw.astype(np.uint8) if dataset == "nuscenes" else raw.astype(np.uint32)
+    return raw.astype(np.uint8) if dataset == "nuscenes" else raw.astype(np.uint32)
+
+
+def _write_atomic(path: Path, data: bytes) -> None:
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         with open(tmp, "wb") as f:  # (not ndarray.tofile, whose short writes carry no errno)
-            f.write(data.tobytes())
+            f.write(data)
         os.replace(tmp, path)
     except OSError as e:
         tmp.unlink(missing_ok=True)
         raise write_error(path, e) from None
+
+
+def write_prediction(path: Path, dataset: str, classes: np.ndarray, layout: str = "dataset") -> np.ndarray:
+    """Write training-class predictions (N,) in `layout`'s values; returns what was written."""
+    data = prediction_values(dataset, classes, layout)
+    _write_atomic(path, data.tobytes())
     return data
 
 
+def submission_meta(mode: str | None) -> dict:
+    """The nuScenes lidarseg submission.json of a model trained in `mode` (LiDAR-only inference)."""
+    return {"meta": {"use_camera": False, "use_lidar": True, "use_radar": False, "use_map": False,
+                     "use_external": mode in SAM_MODES}}
+
+
 def predict_run(run_dir, dataset: str, root, out, version: str | None = None, split: str = "val",
-                device: str = "auto", workers: int = 0, backend: str = "auto", progress=lambda it: it) -> dict:
-    """Predict every scan of `split` with RUN_DIR's model into `out`; returns a summary."""
+                device: str = "auto", workers: int = 0, backend: str = "auto", progress=lambda it: it,
+                layout: str = "dataset") -> dict:
+    """Predict every scan of `split` with RUN_DIR's model into `out` in `layout` (LAYOUTS); returns a
+    summary."""
+    if layout not in LAYOUTS:
+        raise InputError(None, f"unknown prediction layout {layout!r} (expected one of {', '.join(LAYOUTS)})")
+    if dataset == "nuscenes" and layout == "challenge" and split == "all":
+        raise InputError(None, "the challenge layout is per evaluation set: pass --split train, val, test, "
+                               "mini_train or mini_val, not all")
     from segprep.datasets import open_dataset
     from segprep.train.evaluate import inference_setup, predict_points, scan_loader
 
@@ -75,9 +111,13 @@ def predict_run(run_dir, dataset: str, root, out, version: str | None = None, sp
     files = []
     for info, scan in progress(scan_loader(reader, scans, workers)):
         pred = predict_points(model, scan.points, dev)
-        path = prediction_path(out, dataset, info.id, reader.version)
-        write_prediction(path, dataset, pred)
+        path = prediction_path(out, dataset, info.id, reader.version, layout, split)
+        write_prediction(path, dataset, pred, layout)
         files.append(str(path))
         points += len(pred)
-    return {"dataset": dataset, "split": split, "version": reader.version, "scans": len(files), "points": points,
+    if dataset == "nuscenes" and layout == "challenge":  # last: a folder with it holds every scan's file
+        path = out / split / "submission.json"
+        _write_atomic(path, (json.dumps(submission_meta(meta.get("mode")), indent=2) + "\n").encode())
+        files.append(str(path))
+    return {"dataset": dataset, "split": split, "version": reader.version, "scans": len(scans), "points": points,
             "out": str(out), "files": files, "seconds": time.perf_counter() - t0}
