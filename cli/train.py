@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 import signal
 import sys
 from enum import Enum
@@ -65,6 +64,7 @@ def train(
     """Train Cylinder3D with NeRF self-supervision (or an ablation) on a store's labeled + unlabeled scans."""
     from segprep.train.config import CONFIG_NAME, TrainConfig, resolve_config, resume_config
     from segprep.train.engine import train as run_train
+    from segprep.train.distributed import DistInfo
 
     overrides = {
         "dataset": None if dataset is None else dataset.value, "root": _str(root), "store": _str(store),
@@ -85,7 +85,7 @@ def train(
     else:
         cfg = resolve_config(overrides, config)
 
-    rank0 = int(os.environ.get("RANK", "0")) == 0
+    rank0 = DistInfo.from_env().main  # torchrun's process 0 shows progress and the summary
     bar = None
     if rank0:
         from tqdm import tqdm

@@ -188,3 +188,24 @@ def test_preprocess_is_bit_exact(models):
         t = (t - torch.tensor(PIXEL_MEAN).view(-1, 1, 1)) / torch.tensor(PIXEL_STD).view(-1, 1, 1)
         ref = torch.nn.functional.pad(t, (0, 1024 - t.shape[-1], 0, 1024 - t.shape[-2])).numpy()
         np.testing.assert_array_equal(preprocess(img)[0], ref)
+
+
+def test_a_gpu_provider_that_does_not_start_is_an_error_not_a_silent_cpu_run(models, monkeypatch):
+    """onnxruntime only logs a CUDA provider that fails to start (missing CUDA / cuDNN libraries) and runs
+    on the CPU: asked for, that is an error naming the model file; under auto, a warning line."""
+    import warnings
+
+    import onnxruntime as ort
+
+    from segprep.errors import SegprepWarning
+
+    # this onnxruntime has no CUDA provider: listed as available, it fails to start exactly so
+    monkeypatch.setattr(ort, "get_available_providers", lambda: ["CUDAExecutionProvider", "CPUExecutionProvider"])
+    with pytest.raises(InputError, match="could not start CUDAExecutionProvider .* would run on CPUExecutionProvider"):
+        load_model_dir(models / "sam", provider="cuda")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        m = load_model_dir(models / "sam", provider="auto")
+    ours = [w for w in caught if issubclass(w.category, SegprepWarning)]
+    assert len(ours) == 2 and all("encoder.onnx" in str(w.message) or "decoder.onnx" in str(w.message) for w in ours)
+    assert m.encoder.get_providers() == m.decoder.get_providers() == ["CPUExecutionProvider"]

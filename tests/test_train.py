@@ -371,6 +371,51 @@ def test_a_non_finite_run_stops_before_anything_of_it_is_saved(data, tmp_path):
     assert not (tmp_path / "b" / "checkpoint.pt").exists() and not (tmp_path / "b" / "model.pt").exists()
 
 
+def test_fp16s_scaler_skips_non_finite_losses_until_too_many_in_a_row(data, tmp_path):
+    """Under fp16 (its GradScaler, here enabled on the CPU) a NaN loss skips the step and leaves the weights
+    alone; MAX_SKIPPED_STEPS such steps in a row stop the run as a non-finite loss does without the scaler.
+    The resumed run starts a fresh scaler: a run without it saved an empty state."""
+    from segprep.errors import TrainingDiverged
+    from segprep.train.engine import MAX_SKIPPED_STEPS, Trainer
+
+    cfg = tiny(data, max_points=500, rays_per_view=20, epochs=20, mode="sup-only")
+    tr = Trainer(cfg, tmp_path / "a")
+    tr.scaler = torch.amp.GradScaler("cpu", enabled=True)
+    compute = tr.compute_loss
+    nan_steps = {2, 4, 5} | set(range(7, 7 + MAX_SKIPPED_STEPS))  # 0-based steps: isolated ones, then a run
+
+    def nan_loss(batch, gamma):
+        res = compute(batch, gamma)
+        if tr.step in nan_steps:
+            res.loss = res.loss * float("nan")
+            res.values["loss"] = res.loss.detach()
+        return res
+
+    tr.compute_loss = nan_loss
+    weights = []
+    step = tr.train_step
+    tr.train_step = lambda b: (step(b), weights.append([p.detach().clone() for p in tr.model.parameters()]))[0]
+    last = 7 + MAX_SKIPPED_STEPS
+    with pytest.raises(TrainingDiverged, match=rf"not finite at {MAX_SKIPPED_STEPS} steps in a row, up to step "
+                                               rf"{last} \(nan; the fp16 gradient scaler skipped them\)"):
+        tr.run()
+    assert tr.step == last and len(weights) == last
+    unchanged = [all(torch.equal(a, b) for a, b in zip(weights[i - 1], weights[i])) for i in range(1, last)]
+    assert unchanged == [i in nan_steps for i in range(1, last)]  # exactly the NaN steps left the weights alone
+    tr.close()
+
+    from segprep.train.engine import CHECKPOINT_NAME, read_checkpoint, train
+
+    train(dataclasses.replace(cfg, max_steps=1), tmp_path / "b")  # no scaler (CPU): its state is {}
+    state = read_checkpoint(tmp_path / "b" / CHECKPOINT_NAME)
+    assert state["scaler"] == {}
+    tr = Trainer(dataclasses.replace(cfg, max_steps=2), tmp_path / "b", resume=True)
+    tr.scaler = torch.amp.GradScaler("cpu", enabled=True)  # resumed where fp16 applies (e.g. --device cuda)
+    tr._restore(state)
+    assert tr.scaler.get_scale() == 65536.0
+    tr.close()
+
+
 def test_a_failed_metrics_write_is_told_with_its_file_after_the_step_is_checkpointed(data, tmp_path):
     """metrics.jsonl on a full disk (/dev/full): the error names the file (not the bare ENOSPC of the file's
     close), and comes once the step's checkpoint is written (under DDP: where the processes agree)."""
@@ -771,6 +816,51 @@ def test_ddp_ranks_stop_together_when_one_is_signalled(data, tmp_path):
 
 
 # ---- the data layer -----------------------------------------------------------------------------
+
+def test_cuda_device_backend_and_autocast_choices(monkeypatch):
+    """The CUDA-only choices, with torch.cuda faked (this machine has no GPU): the process's GPU becomes
+    the current device; an explicit GPU index is refused under torchrun; bf16 only on compute capability
+    8.0+ and never with spconv (its convolutions cast to fp16 under autocast); spconv only as a CUDA build,
+    and not with deterministic."""
+    import segprep.model.sparse as sparse
+    from segprep.train import engine
+    from segprep.train.config import TrainConfig
+
+    current = []
+    capability = [(9, 0)]
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 2)
+    monkeypatch.setattr(torch.cuda, "set_device", current.append)
+    monkeypatch.setattr(torch.cuda, "get_device_capability", lambda device=None: capability[0])
+    assert engine.resolve_device("cuda", local_rank=3, world_size=4) == torch.device("cuda", 1)
+    assert engine.resolve_device("cuda:1") == torch.device("cuda", 1) and current == [torch.device("cuda", 1)] * 2
+    with pytest.raises(InputError, match="under torchrun would put every process on one GPU"):
+        engine.resolve_device("cuda:1", local_rank=0, world_size=2)
+    with pytest.raises(InputError, match="this machine has 2 CUDA device"):
+        engine.resolve_device("cuda:2")
+    with pytest.raises(InputError, match="not a device"):
+        engine.resolve_device("gpu0")
+
+    gpu = torch.device("cuda", 0)
+    amp = {a: TrainConfig(dataset="nuscenes", root="r", store="s", amp=a).validate() for a in ("auto", "bf16")}
+    assert engine._autocast_dtype(amp["auto"], gpu, "torch") == torch.bfloat16
+    assert engine._autocast_dtype(amp["auto"], gpu, "spconv") == torch.float16
+    with pytest.raises(InputError, match="spconv computes its convolutions in fp16"):
+        engine._autocast_dtype(amp["bf16"], gpu, "spconv")
+    capability[0] = (7, 5)  # T4: bf16 only emulated
+    assert engine._autocast_dtype(amp["auto"], gpu, "torch") == torch.float16
+    assert engine._autocast_dtype(amp["auto"], torch.device("cpu"), "torch") is None
+
+    cuda_build = [False]
+    monkeypatch.setattr(sparse, "spconv_cuda_available", lambda: cuda_build[0])
+    assert engine.resolve_backend("auto", gpu) == "torch"  # CPU-only spconv wheel (or none)
+    with pytest.raises(InputError, match="no CUDA build of spconv"):
+        engine.resolve_backend("spconv", gpu)
+    cuda_build[0] = True
+    assert engine.resolve_backend("auto", gpu) == "spconv"
+    assert engine.resolve_backend("auto", gpu, deterministic=True) == "torch"
+    assert engine.resolve_backend("auto", torch.device("cpu")) == "torch"
+
 
 def test_voxel_majority_is_cylinder3ds_vote():
     from segprep.train.engine import voxel_majority

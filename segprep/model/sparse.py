@@ -57,6 +57,7 @@ __all__ = [
     "linear_key",
     "make_backend",
     "sparse_conv",
+    "spconv_cuda_available",
     "strided_map",
     "subm_map",
 ]
@@ -483,6 +484,16 @@ def _spconv_importable() -> bool:
     return True
 
 
+def spconv_cuda_available() -> bool:
+    """A CUDA build of spconv is importable and CUDA is available (the `spconv` wheel is CPU only, and
+    imports under the same name as `spconv-cu12x`)."""
+    if not (torch.cuda.is_available() and _spconv_importable()):
+        return False
+    from spconv import cppconstants
+
+    return not cppconstants.CPU_ONLY_BUILD
+
+
 def available_backends() -> list[str]:
     """Backends that can be built here ("torch" always)."""
     return ["torch"] + (["spconv"] if _spconv_importable() else [])
@@ -493,10 +504,10 @@ def make_backend(name: str = "auto") -> SimpleNamespace:
     `SparseInverseConv3d` (same constructor arguments and weight layout in every backend),
     `to_native(SparseTensor)` and `from_native(tensor) -> SparseTensor`.
 
-    "auto": spconv when it is importable and CUDA is available, else the pure-PyTorch backend (spconv's
+    "auto": spconv when a CUDA build of it is importable and CUDA is available, else the pure-PyTorch backend (spconv's
     CPU build is wrong with more than one thread and has no backward pass; REFERENCE §8)."""
     if name == "auto":
-        name = "spconv" if torch.cuda.is_available() and _spconv_importable() else "torch"
+        name = "spconv" if spconv_cuda_available() else "torch"
     if name == "torch":
         return _torch_backend()
     if name == "spconv":

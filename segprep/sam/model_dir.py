@@ -28,12 +28,13 @@ from __future__ import annotations
 
 import hashlib
 import json
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from segprep.errors import InputError
+from segprep.errors import InputError, SegprepWarning
 
 MODEL_JSON = "model.json"
 FORMAT = "segprep-sam-onnx"
@@ -249,9 +250,19 @@ def load_model_dir(path: str | Path, provider: str = "auto", threads: int | None
         if threads:
             opts.intra_op_num_threads, opts.inter_op_num_threads = int(threads), 1
         try:
-            return ort.InferenceSession(str(path / name), sess_options=opts, providers=providers)
+            sess = ort.InferenceSession(str(path / name), sess_options=opts, providers=providers)
         except Exception as e:  # onnxruntime raises its own exception types for bad models
             raise InputError(path / name, f"onnxruntime cannot load it ({str(e).splitlines()[0]})") from None
+        # a GPU provider that fails to start (CUDA / cuDNN libraries missing) is only logged by onnxruntime,
+        # which then runs on the CPU
+        got = sess.get_providers()[0]
+        if got != providers[0]:
+            what = (f"onnxruntime could not start {providers[0]} (its log above says why: often CUDA or cuDNN "
+                    f"libraries it cannot find) and would run on {got}")
+            if provider != "auto":
+                raise InputError(path / name, what)
+            warnings.warn(SegprepWarning(f"{path / name}: {what}; running there"), stacklevel=3)
+        return sess
 
     # the CPU arena keeps the decoder's largest batch allocations (3.3 GB instead of 1.2 GB peak at B = 64)
     return SamModel(path, meta, session("encoder.onnx"), session("decoder.onnx", arena=False), providers)

@@ -63,8 +63,9 @@ and where rank 0 writes (run directory, checkpoints, metrics, validations) they 
 (segprep.train.distributed): an error on one stops all, said once, instead of leaving the others in the
 next collective.
 
-Divergence: a non-finite loss (outside fp16's gradient scaler) or non-finite weights at a checkpoint stop
-the run before anything of it is saved (TrainingDiverged), so the last good checkpoint is kept.
+Divergence: a non-finite loss (under fp16's gradient scaler, which skips such steps: MAX_SKIPPED_STEPS in a
+row) or non-finite weights at a checkpoint stop the run before anything of it is saved (TrainingDiverged), so
+the last good checkpoint is kept.
 """
 
 from __future__ import annotations
@@ -107,6 +108,9 @@ CHECKPOINT_NAME = "checkpoint.pt"
 LOCK_NAME = ".segprep-train.lock"  # flock'ed by the run's rank 0 (a second train on the directory is refused)
 METRICS_NAME = "metrics.jsonl"
 CHECKPOINT_FORMAT = "segprep-train-checkpoint-1"
+# fp16: the gradient scaler skips a step with a non-finite loss, but its scale does not act on the forward
+# pass, so a loss that stays non-finite this many steps in a row ends the run
+MAX_SKIPPED_STEPS = 8
 
 
 # ---- helpers ----------------------------------------------------------------------------------
@@ -123,27 +127,44 @@ def read_checkpoint(path: Path) -> dict:
         raise InputError(path, "not a segprep training checkpoint")
     return state
 
-def resolve_device(name: str, local_rank: int = 0) -> torch.device:
+def resolve_device(name: str, local_rank: int = 0, world_size: int = 1) -> torch.device:
+    """The torch device of `--device` (auto | cpu | cuda | cuda:N); plain cuda is this process's
+    GPU (LOCAL_RANK modulo the GPU count), which also becomes the current CUDA device: spconv launches its
+    kernels on the current device's stream, wherever its tensors are."""
     if name == "auto":
         name = "cuda" if torch.cuda.is_available() else "cpu"
-    dev = torch.device(name)
+    try:
+        dev = torch.device(name)
+    except RuntimeError:
+        raise InputError(None, f"--device {name}: not a device (auto, cpu, cuda or cuda:N)") from None
     if dev.type == "cuda":
         if not torch.cuda.is_available():
             raise InputError(None, "--device cuda: no CUDA device is available")
         if dev.index is None:
             dev = torch.device("cuda", local_rank % torch.cuda.device_count())
+        elif world_size > 1:
+            raise InputError(None, f"--device {name} under torchrun would put every process on one GPU: pass "
+                                   "--device cuda (each process takes its LOCAL_RANK's GPU)")
+        elif dev.index >= torch.cuda.device_count():
+            raise InputError(None, f"--device {name}: this machine has {torch.cuda.device_count()} CUDA device(s)")
+        torch.cuda.set_device(dev)
     return dev
 
 
-def resolve_backend(backend: str, device: torch.device) -> str:
-    """'auto' is spconv only on CUDA (spconv's CPU build is wrong with several threads), else torch."""
+def resolve_backend(backend: str, device: torch.device, deterministic: bool = False) -> str:
+    """'auto' is spconv on CUDA when a CUDA build of it is installed, else torch (spconv's CPU build is
+    wrong with several threads); with `deterministic`, torch (spconv's CUDA kernels are not covered by
+    torch.use_deterministic_algorithms). InputError for spconv on CUDA without a CUDA build of it."""
+    from segprep.model.sparse import spconv_cuda_available
+
+    if backend == "spconv" and device.type == "cuda" and not spconv_cuda_available():
+        raise InputError(None, "backend spconv on CUDA: no CUDA build of spconv is importable (install "
+                               "spconv-cu12x matching your CUDA, not the CPU wheel `spconv`)")
     if backend != "auto":
         return backend
-    if device.type != "cuda":
+    if device.type != "cuda" or deterministic:
         return "torch"
-    from segprep.model.sparse import available_backends
-
-    return "spconv" if "spconv" in available_backends() else "torch"
+    return "spconv" if spconv_cuda_available() else "torch"
 
 
 def voxel_majority(voxel_row: torch.Tensor, labels: torch.Tensor, num_voxels: int, num_classes: int,
@@ -171,19 +192,25 @@ def lidar_rays(batch, t_samples: torch.Tensor):
     return o, v / r[:, None], batch.points[idx, 0].long(), batch.labels[idx]
 
 
-def _autocast_dtype(cfg: TrainConfig, device: torch.device) -> torch.dtype | None:
+def _autocast_dtype(cfg: TrainConfig, device: torch.device, backend: str) -> torch.dtype | None:
+    """auto: bf16 on GPUs with bf16 arithmetic (compute capability 8.0+: A100, H100, ...; not emulated),
+    else fp16 with the gradient scaler; fp16 also with spconv, whose convolutions cast their inputs to fp16
+    under any autocast (amp.custom_fwd(cast_inputs=torch.float16)): a bf16 run would train them in fp16
+    without the scaler."""
     if device.type != "cuda" or cfg.amp == "off":
         return None
-    if cfg.amp == "bf16" or (cfg.amp == "auto" and torch.cuda.is_bf16_supported()):
+    if cfg.amp == "bf16" and backend == "spconv":
+        raise InputError(None, "--amp bf16: spconv computes its convolutions in fp16 under autocast; use --amp "
+                               "fp16 (with the gradient scaler), --amp off, or the torch backend (config backend: torch)")
+    bf16_ok = torch.cuda.get_device_capability(device)[0] >= 8 and backend != "spconv"
+    if cfg.amp == "bf16" or (cfg.amp == "auto" and bf16_ok):
         return torch.bfloat16
     return torch.float16
 
 
 def _dist_setup(device_name: str) -> tuple[DistInfo, torch.device]:
     info = DistInfo.from_env()
-    device = resolve_device(device_name, info.local_rank)
-    if info.world_size > 1 and device.type == "cuda":
-        torch.cuda.set_device(device)  # the device of NCCL's collectives, also in a group made by the caller
+    device = resolve_device(device_name, info.local_rank, info.world_size)  # also NCCL's current device
     if info.world_size > 1 and not dist.is_initialized():
         dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
         info.initialized_here = True
@@ -284,7 +311,8 @@ class Trainer:
 
             t = torch.from_numpy(sample_distances(self.index.near, self.index.far, self.index.samples))
         with failing_together(self.dist):  # a backend or a GPU one process lacks: before DDP's first broadcast
-            self.backend = resolve_backend(cfg.backend, self.device)
+            self.backend = resolve_backend(cfg.backend, self.device, cfg.deterministic)
+            self.amp_dtype = _autocast_dtype(cfg, self.device, self.backend)
             self.model = SegmentationModel(self.num_classes, width=cfg.width, grid=self.index.grid,
                                            backend=self.backend, nerf=cfg.has_nerf_head, hidden=cfg.nerf_hidden,
                                            density_bias=cfg.density_bias, t_samples=t).to(self.device)
@@ -310,7 +338,6 @@ class Trainer:
                 div_factor=cfg.div_factor, final_div_factor=cfg.final_div_factor)
         else:
             self.scheduler = None
-        self.amp_dtype = _autocast_dtype(cfg, self.device)
         self.scaler = torch.amp.GradScaler(self.device.type, enabled=self.amp_dtype == torch.float16)
 
         self.step = 0  # optimizer steps done
@@ -453,7 +480,8 @@ class Trainer:
         self.optimizer.load_state_dict(state["optimizer"])
         if self.scheduler is not None and state["scheduler"] is not None:
             self.scheduler.load_state_dict(state["scheduler"])
-        self.scaler.load_state_dict(state["scaler"])
+        if state["scaler"]:  # {} from a run without the scaler (amp off, bf16, CPU): this one starts afresh
+            self.scaler.load_state_dict(state["scaler"])
         rng = state["rng"]
         torch.set_rng_state(rng["torch"])
         np.random.set_state(rng["numpy"])
@@ -664,6 +692,7 @@ class Trainer:
         self._t_start = time.perf_counter()
         first_step = self.step
         wait_total = step_total = 0.0
+        skipped = 0  # steps in a row with a non-finite loss (skipped by the fp16 scaler)
         metrics_file = None
         with failing_together(self.dist):
             if self.dist.main:
@@ -712,6 +741,10 @@ class Trainer:
                         # a NaN / inf loss leaves NaN weights (except under fp16, whose scaler skips the step)
                         if not finite and not self.scaler.is_enabled():
                             self._diverged(f"the loss is not finite at step {self.step} ({values['loss']})")
+                        skipped = 0 if finite else skipped + 1
+                        if skipped == MAX_SKIPPED_STEPS:
+                            self._diverged(f"the loss is not finite at {skipped} steps in a row, up to step "
+                                           f"{self.step} ({values['loss']}; the fp16 gradient scaler skipped them)")
                         if cfg.checkpoint_every is not None and self.step % cfg.checkpoint_every == 0:
                             self.save_checkpoint()
                             last_saved = self.step

@@ -52,11 +52,14 @@ def load_run_model(run_dir: str | Path, device="cpu"):
     """(SegmentationModel with its NeRF head, in eval mode on `device`, TrainConfig) from RUN_DIR/checkpoint.pt.
 
     InputError when there is no checkpoint or the run has no NeRF head (modes sup-only, perspective)."""
+    import torch
+
     from segprep.train.config import TrainConfig
     from segprep.train.engine import resolve_backend
     from segprep.train.model import SegmentationModel
     from segprep.voxel_grid import VoxelGrid
 
+    device = torch.device(device)  # (a str too)
     state = _checkpoint(run_dir)
     cfg = TrainConfig.from_dict(dict(state["config"]), Path(run_dir) / "checkpoint.pt")
     if not cfg.has_nerf_head:
