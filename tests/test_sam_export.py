@@ -190,6 +190,7 @@ def test_preprocess_is_bit_exact(models):
         np.testing.assert_array_equal(preprocess(img)[0], ref)
 
 
+@pytest.mark.filterwarnings("ignore:Specified provider 'CUDAExecutionProvider'")  # onnxruntime's own, expected
 def test_a_gpu_provider_that_does_not_start_is_an_error_not_a_silent_cpu_run(models, monkeypatch):
     """onnxruntime only logs a CUDA provider that fails to start (missing CUDA / cuDNN libraries) and runs
     on the CPU: asked for, that is an error naming the model file; under auto, a warning line."""
