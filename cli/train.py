@@ -55,7 +55,7 @@ def train(
     deterministic: Optional[bool] = typer.Option(None, "--deterministic/--no-deterministic",
                                                  help="torch.use_deterministic_algorithms (for exact resume on CUDA)."),
     augment: Optional[bool] = typer.Option(None, "--augment/--no-augment", help="Cylinder3D augmentation (on)."),
-    val_every: Optional[int] = typer.Option(None, help="Validate every E epochs and after the last: mIoU on "
+    val_every: Optional[int] = typer.Option(None, help="Validate every E epochs and after the last step: mIoU on "
                                                       "--val-split into val.jsonl, the best model as model_best.pt "
                                                       "(default 0: never)."),
     val_split: Optional[Split] = typer.Option(None, help="Split of the validations (default val)."),
@@ -177,7 +177,8 @@ def predict(
                                        "benchmark's evaluation reads (nuScenes lidarseg: class indices 1-16 "
                                        "under lidarseg/<split>/, <split>/submission.json; KITTI: as dataset)."),
 ) -> None:
-    """Per-point predictions in the dataset's own label format (nuScenes lidarseg .bin, KITTI .label)."""
+    """Per-point predictions in the dataset's own label format (nuScenes lidarseg .bin, KITTI .label), or in the
+    benchmark's layout (--format challenge)."""
     from segprep.train.predict import predict_run
 
     s = predict_run(run, dataset.value, root, out, version=version, split=split.value, device=device, workers=workers,

@@ -160,6 +160,8 @@ def test_the_challenge_layout_is_what_the_nuscenes_devkit_validates_and_scores(r
         from segprep.train.predict import predict_run
 
         predict_run(run, "nuscenes", root, tmp_path / "o", split="all", layout="challenge")
+    with pytest.raises(InputError, match="per mini split"):  # the devkit's val names scenes mini lacks
+        predict_run(run, "nuscenes", root, tmp_path / "o", split="val", layout="challenge")
 
 
 def test_predict_writes_kitti_labels(data, tmp_path):

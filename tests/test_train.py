@@ -258,9 +258,14 @@ def test_the_dataset_is_indexed_once_per_process(data, tmp_path, monkeypatch):
         opened.append(os.getpid())
         return real(*a, **kw)
 
+    # a store of the train split (the README's recipe), validated on val
+    store = tmp_path / "train.zarr"
+    _check(segprep_cli("calib", "--dataset", "nuscenes", "--root", data["n_root"], "--store", store, "--split",
+                       "train", "--labeled-fraction", 0.5))
     monkeypatch.setattr(segprep.datasets, "open_dataset", open_once)
-    s = train(tiny(data, max_points=1000, rays_per_view=40, workers=2, val_every=1, max_steps=2), tmp_path / "run")
-    assert opened == [os.getpid()] and s["steps"] == 2 and s["val"]["scans"] > 0
+    s = train(tiny(data, store=str(store), mode="sup-only", max_points=1000, workers=2, val_every=1, max_steps=2),
+              tmp_path / "run")
+    assert opened == [os.getpid()] and s["steps"] == 2 and s["val"]["scans"] > 0 and s["val"]["split"] == "val"
 
 
 def test_a_mini_train_store_says_which_of_its_scans_training_leaves_out(tmp_path):
@@ -413,6 +418,11 @@ def test_fp16s_scaler_skips_non_finite_losses_until_too_many_in_a_row(data, tmp_
     tr.scaler = torch.amp.GradScaler("cpu", enabled=True)  # resumed where fp16 applies (e.g. --device cuda)
     tr._restore(state)
     assert tr.scaler.get_scale() == 65536.0
+    tr._skipped = 5  # the count of skipped steps in a row survives a resume (a requeued job keeps counting)
+    tr.save_checkpoint()
+    tr.close()
+    tr = Trainer(dataclasses.replace(cfg, max_steps=2), tmp_path / "b", resume=True)
+    assert tr._skipped == 5
     tr.close()
 
 
@@ -849,6 +859,8 @@ def test_cuda_device_backend_and_autocast_choices(monkeypatch):
         engine._autocast_dtype(amp["bf16"], gpu, "spconv")
     capability[0] = (7, 5)  # T4: bf16 only emulated
     assert engine._autocast_dtype(amp["auto"], gpu, "torch") == torch.float16
+    with pytest.raises(InputError, match=r"compute capability 7.5\) has no bf16 arithmetic"):
+        engine._autocast_dtype(amp["bf16"], gpu, "torch")
     assert engine._autocast_dtype(amp["auto"], torch.device("cpu"), "torch") is None
 
     cuda_build = [False]

@@ -489,9 +489,11 @@ def spconv_cuda_available() -> bool:
     imports under the same name as `spconv-cu12x`)."""
     if not (torch.cuda.is_available() and _spconv_importable()):
         return False
-    from spconv import cppconstants
-
-    return not cppconstants.CPU_ONLY_BUILD
+    try:
+        from spconv.cppconstants import CPU_ONLY_BUILD
+    except (ImportError, AttributeError):  # a spconv without the flag: not trusted with CUDA tensors
+        return False
+    return not CPU_ONLY_BUILD
 
 
 def available_backends() -> list[str]:

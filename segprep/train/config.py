@@ -99,7 +99,7 @@ class TrainConfig:
     threads: int | None = None  # torch.set_num_threads in the main process (None = leave)
     log_every: int = 1  # metrics line every N steps
     checkpoint_every: int | None = None  # also checkpoint every N steps (always: every epoch and at the end)
-    val_every: int = 0  # validate (mIoU on val_split, model_best.pt) every N epochs and after the last; 0 = never
+    val_every: int = 0  # validate (mIoU on val_split, model_best.pt) every N epochs and the run's last step; 0 = never
     val_split: str = "val"
     near: float | None = None  # sample range and count along rays: None = the store's rays parameters
     far: float | None = None

@@ -89,8 +89,8 @@ class DataIndex:
     far: float | None = None
     samples: int | None = None
     grid: object = None
-    # the dataset reader opened here: loading a scan reads only its files, so the DataLoader workers (and
-    # the validation) use this one instead of each re-reading the tables (nuScenes: sample_data.json etc.)
+    # the dataset reader opened here (split "all"): loading a scan reads only its files, so the DataLoader
+    # workers and the validation use this one instead of each re-reading the tables (nuScenes' JSON)
     reader: object = None
     notes: list[str] = field(default_factory=list)  # warnings for the user (rank 0 shows them)
 
@@ -114,7 +114,9 @@ def build_index(cfg: TrainConfig) -> DataIndex:
     meta = dict(top.attrs["segprep"])
     version = cfg.version if cfg.version is not None else meta.get("version")
     split = meta.get("split", "all")
-    reader = open_dataset(cfg.dataset, cfg.root, version=version, split=split, cameras=False)  # images: in the store
+    # every split of the root (the store's scans are looked up by id): the validation takes its split from
+    # this reader too, so a process reads the tables once (images: in the store)
+    reader = open_dataset(cfg.dataset, cfg.root, version=version, split="all", cameras=False)
     scans = top["scans"]
     ids = [str(x) for x in scans["id"][...]]
     splits = [str(x) for x in scans["split"][...]]

@@ -37,7 +37,8 @@ epoch, every loss term and its CE / Lovasz parts, gamma, lr, step time, data-wai
 pseudo-label statistics), checkpoint.pt (model, optimizer, scheduler, scaler, sampler state, RNG
 states, epoch / step; written atomically at the end of every epoch, every `checkpoint_every` steps and
 when the run stops), model.pt (the inference model: backbone + vox head, no NeRF parameter); with
-val_every, val.jsonl and model_best.pt (segprep.train.validation: after an epoch's checkpoint).
+val_every, val.jsonl and model_best.pt (segprep.train.validation: after an epoch's checkpoint, and after
+the run's last step).
 
 Stopping (`run(stop_on_signals=True)`, as `segprep train` runs it): SIGTERM or SIGUSR1 (a scheduler's
 preemption or time limit; SLURM `--signal=USR1@120`) does not kill a run: the step in progress
@@ -202,8 +203,11 @@ def _autocast_dtype(cfg: TrainConfig, device: torch.device, backend: str) -> tor
     if cfg.amp == "bf16" and backend == "spconv":
         raise InputError(None, "--amp bf16: spconv computes its convolutions in fp16 under autocast; use --amp "
                                "fp16 (with the gradient scaler), --amp off, or the torch backend (config backend: torch)")
-    bf16_ok = torch.cuda.get_device_capability(device)[0] >= 8 and backend != "spconv"
-    if cfg.amp == "bf16" or (cfg.amp == "auto" and bf16_ok):
+    capability = torch.cuda.get_device_capability(device)
+    if cfg.amp == "bf16" and capability[0] < 8:
+        raise InputError(None, f"--amp bf16: {device} (compute capability {capability[0]}.{capability[1]}) has no "
+                               "bf16 arithmetic (8.0+: A100, H100, ...); use --amp fp16 or auto")
+    if cfg.amp == "bf16" or (cfg.amp == "auto" and capability[0] >= 8 and backend != "spconv"):
         return torch.bfloat16
     return torch.float16
 
@@ -294,6 +298,8 @@ class Trainer:
             # False also when a run stopped before its first checkpoint: it starts over
             self._resuming = self._check_run_dir(resume)
             self.index = build_index(cfg)
+            self.backend = resolve_backend(cfg.backend, self.device, cfg.deterministic)
+            self.amp_dtype = _autocast_dtype(cfg, self.device, self.backend)
             for note in self.index.notes if self.dist.main else ():
                 warnings.warn(SegprepWarning(note), stacklevel=2)
             self.val_set = None
@@ -311,8 +317,6 @@ class Trainer:
 
             t = torch.from_numpy(sample_distances(self.index.near, self.index.far, self.index.samples))
         with failing_together(self.dist):  # a backend or a GPU one process lacks: before DDP's first broadcast
-            self.backend = resolve_backend(cfg.backend, self.device, cfg.deterministic)
-            self.amp_dtype = _autocast_dtype(cfg, self.device, self.backend)
             self.model = SegmentationModel(self.num_classes, width=cfg.width, grid=self.index.grid,
                                            backend=self.backend, nerf=cfg.has_nerf_head, hidden=cfg.nerf_hidden,
                                            density_bias=cfg.density_bias, t_samples=t).to(self.device)
@@ -346,6 +350,7 @@ class Trainer:
         self._elapsed_before = 0.0
         self._checkpoint_step: int | None = None  # the step checkpoint.pt holds
         self._pending: Exception | None = None  # rank 0's failed metrics write, raised at the next agreement
+        self._skipped = 0  # steps in a row with a non-finite loss (skipped by the fp16 scaler), up to self.step
         self._validated: set[int] = set()  # steps whose model has a line in val.jsonl
         self._best_val: dict | None = None  # the line of the best validation so far
         self._last_val: dict | None = None
@@ -423,6 +428,7 @@ class Trainer:
             "optimizer": self.optimizer.state_dict(),
             "scheduler": None if self.scheduler is None else self.scheduler.state_dict(),
             "scaler": self.scaler.state_dict(),
+            "skipped_steps": self._skipped,
             "sampler": sampler,
             "rng": rng,
             "epoch": self.epoch,
@@ -482,6 +488,7 @@ class Trainer:
             self.scheduler.load_state_dict(state["scheduler"])
         if state["scaler"]:  # {} from a run without the scaler (amp off, bf16, CPU): this one starts afresh
             self.scaler.load_state_dict(state["scaler"])
+        self._skipped = int(state.get("skipped_steps", 0))  # (not in checkpoints before it was counted)
         rng = state["rng"]
         torch.set_rng_state(rng["torch"])
         np.random.set_state(rng["numpy"])
@@ -692,7 +699,6 @@ class Trainer:
         self._t_start = time.perf_counter()
         first_step = self.step
         wait_total = step_total = 0.0
-        skipped = 0  # steps in a row with a non-finite loss (skipped by the fp16 scaler)
         metrics_file = None
         with failing_together(self.dist):
             if self.dist.main:
@@ -741,9 +747,9 @@ class Trainer:
                         # a NaN / inf loss leaves NaN weights (except under fp16, whose scaler skips the step)
                         if not finite and not self.scaler.is_enabled():
                             self._diverged(f"the loss is not finite at step {self.step} ({values['loss']})")
-                        skipped = 0 if finite else skipped + 1
-                        if skipped == MAX_SKIPPED_STEPS:
-                            self._diverged(f"the loss is not finite at {skipped} steps in a row, up to step "
+                        self._skipped = 0 if finite else self._skipped + 1
+                        if self._skipped == MAX_SKIPPED_STEPS:
+                            self._diverged(f"the loss is not finite at {self._skipped} steps in a row, up to step "
                                            f"{self.step} ({values['loss']}; the fp16 gradient scaler skipped them)")
                         if cfg.checkpoint_every is not None and self.step % cfg.checkpoint_every == 0:
                             self.save_checkpoint()

@@ -122,6 +122,23 @@ def inference_setup(run_dir, dataset: str, device: str = "auto", backend: str = 
     return model, meta, dev
 
 
+class _LoadedScans(torch.utils.data.Dataset):
+    """(i, Scan) of scans[i], or (i, CarriedInputError): a module-level class, so that spawned workers
+    (macOS, Windows) can unpickle it."""
+
+    def __init__(self, reader, scans):
+        self.reader, self.scans = reader, scans
+
+    def __len__(self):
+        return len(self.scans)
+
+    def __getitem__(self, i):
+        try:
+            return i, self.reader.load(self.scans[i])
+        except InputError as e:  # raised again in the main process (scan_loader)
+            return i, CarriedInputError(e)
+
+
 def scan_loader(reader, scans, workers: int = 0, **loader_options):
     """Iterate (info, Scan) over `scans`, loaded in `workers` DataLoader workers (0: inline); loader_options go
     to the DataLoader (training passes its workers' signal handling)."""
@@ -130,18 +147,8 @@ def scan_loader(reader, scans, workers: int = 0, **loader_options):
             yield info, reader.load(info)
         return
 
-    class _Scans(torch.utils.data.Dataset):
-        def __len__(self):
-            return len(scans)
-
-        def __getitem__(self, i):
-            try:
-                return i, reader.load(scans[i])
-            except InputError as e:  # raised again below, in this process (CarriedInputError)
-                return i, CarriedInputError(e)
-
     # a generator of its own: the workers' seeds are not drawn from (and do not advance) torch's global RNG
-    loader = torch.utils.data.DataLoader(_Scans(), batch_size=None, num_workers=workers,
+    loader = torch.utils.data.DataLoader(_LoadedScans(reader, scans), batch_size=None, num_workers=workers,
                                          generator=torch.Generator().manual_seed(0), **loader_options)
     for i, scan in loader:
         if isinstance(scan, CarriedInputError):

@@ -94,6 +94,9 @@ def predict_run(run_dir, dataset: str, root, out, version: str | None = None, sp
 
     model, meta, dev = inference_setup(run_dir, dataset, device, backend)
     reader = open_dataset(dataset, root, version=version, split=split, cameras=False)  # LiDAR-only inference
+    if dataset == "nuscenes" and layout == "challenge" and reader.version == "v1.0-mini" and split not in ("mini_train", "mini_val"):
+        raise InputError(None, f"the challenge layout of v1.0-mini is per mini split: the devkit's {split} set "
+                               "names scenes v1.0-mini lacks (pass --split mini_val or mini_train)")
     # the LiDAR files only: predictions need no ground truth (a test split has none, a broken label file is
     # not predict's concern)
     scans = [dataclasses.replace(info, label=None) for info in reader.scans]

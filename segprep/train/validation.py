@@ -1,5 +1,5 @@
-"""Validation during training: after every `val_every` epochs and after the last (a run cut short by
-max_steps mid-epoch: after its last step), the current model's IoU on a split (`val_split`), one line per
+"""Validation during training: after every `val_every` epochs and after the run's last step (the last
+epoch's end, or where max_steps cuts the run), the current model's IoU on a split (`val_split`), one line per
 validation in RUN_DIR/val.jsonl, and the best model so far (highest mIoU) kept as RUN_DIR/model_best.pt, an
 inference model like model.pt.
 
