@@ -207,6 +207,18 @@ def test_eval_and_predict_refuse_bad_input(data, run, tmp_path):
     assert num_classes("nuscenes") == 16
 
 
+def test_scan_loader_workers_also_spawn(data):
+    """eval / predict / validation workers under spawn (macOS's and Windows' default): the dataset pickles."""
+    from segprep.datasets import open_dataset
+    from segprep.train.evaluate import scan_loader
+
+    reader = open_dataset("nuscenes", data["n_root"], split="val", cameras=False)
+    scans = reader.scans[:2]
+    got = list(scan_loader(reader, scans, workers=1, multiprocessing_context="spawn"))
+    assert [i.id for i, _ in got] == [i.id for i in scans]
+    assert all(np.array_equal(scan.points, reader.load(i).points) for i, scan in got)
+
+
 def test_a_short_label_file_stops_eval_before_its_first_scan_and_is_no_concern_of_predict(data, run, tmp_path):
     import shutil
 
