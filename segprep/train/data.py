@@ -89,8 +89,8 @@ class DataIndex:
     far: float | None = None
     samples: int | None = None
     grid: object = None
-    # the dataset reader opened here (split "all"): loading a scan reads only its files, so the DataLoader
-    # workers and the validation use this one instead of each re-reading the tables (nuScenes' JSON)
+    # the dataset reader opened here (nuScenes: split "all"): loading a scan reads only its files, so the
+    # DataLoader workers and the validation use this one instead of each re-reading the tables
     reader: object = None
     notes: list[str] = field(default_factory=list)  # warnings for the user (rank 0 shows them)
 
@@ -114,9 +114,11 @@ def build_index(cfg: TrainConfig) -> DataIndex:
     meta = dict(top.attrs["segprep"])
     version = cfg.version if cfg.version is not None else meta.get("version")
     split = meta.get("split", "all")
-    # every split of the root (the store's scans are looked up by id): the validation takes its split from
-    # this reader too, so a process reads the tables once (images: in the store)
-    reader = open_dataset(cfg.dataset, cfg.root, version=version, split="all", cameras=False)
+    # nuScenes: every split of the root (the store's scans are looked up by id), so that the validation takes
+    # its split from this reader too and a process parses the JSON tables once; KITTI's index is a file
+    # listing, read for the store's split only (images: in the store)
+    index_split = "all" if cfg.dataset == "nuscenes" else split
+    reader = open_dataset(cfg.dataset, cfg.root, version=version, split=index_split, cameras=False)
     scans = top["scans"]
     ids = [str(x) for x in scans["id"][...]]
     splits = [str(x) for x in scans["split"][...]]
