@@ -62,6 +62,9 @@ def calib(
     state = "unchanged" if summary["unchanged"] else "wrote"
     typer.echo(f"{state} {store}: {summary['scans']} scans, {summary['views']} views, "
                f"{summary['labeled']} in the labeled subset")
+    if (labeled_fraction or labeled_list is not None) and not summary["labeled"]:  # train would refuse it
+        typer.echo(f"warning: {store}: the labeled subset is empty (floor(p * N) of the labeled train scans, or "
+                   "no listed scan in the store): segprep train needs one", err=True)
 
 
 @app.command()

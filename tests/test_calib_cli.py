@@ -54,6 +54,15 @@ def test_labeled_subset_and_split(datasets, tmp_path):
     r = segprep("calib", "--dataset", "nuscenes", "--root", datasets / "nuscenes", "--store", store,
                 "--split", "train", "--labeled-fraction", 0.5, "--split-seed", 1)
     assert r.returncode == 0 and "1 in the labeled subset" in r.stdout, r.stderr
+    assert r.stderr == ""
+    r = segprep("calib", "--dataset", "nuscenes", "--root", datasets / "nuscenes", "--store", tmp_path / "e.zarr",
+                "--split", "train", "--labeled-fraction", 0.1)  # floor(0.1 * 2) = 0: written, and told
+    assert r.returncode == 0 and "0 in the labeled subset" in r.stdout
+    assert r.stderr == (f"warning: {tmp_path / 'e.zarr'}: the labeled subset is empty (floor(p * N) of the labeled "
+                        "train scans, or no listed scan in the store): segprep train needs one\n")
+    r = segprep("calib", "--dataset", "nuscenes", "--root", datasets / "nuscenes", "--store", store,
+                "--split", "train", "--labeled-fraction", 1.0)  # another subset: the way that keeps masks and rays
+    assert r.returncode == 2 and "for another labeled subset only, pass --labeled-fraction" in r.stderr
     r = segprep("calib", "--dataset", "nuscenes", "--root", datasets / "nuscenes", "--store", tmp_path / "v.zarr",
                 "--split", "val")
     assert r.returncode == 2 and "no scans" in r.stderr  # one synthetic scene: scene-0061 (train)

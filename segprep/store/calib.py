@@ -116,7 +116,9 @@ def write_calibration(
     if Path(store).exists() and not overwrite:
         existing = open_store(store, dataset=reader.name)  # refuses other datasets and schema versions
         if not _same_calibration(existing, attrs, table, views):
-            raise InputError(store, "already holds a different calibration (use --overwrite to replace the store)")
+            raise InputError(store, "already holds a different calibration (use --overwrite to replace the store, "
+                                    "which deletes its masks and rays; for another labeled subset only, pass "
+                                    "--labeled-fraction / --labeled-list to segprep train instead)")
         return {**summary, "unchanged": True}
     with atomic_store(store, overwrite) as group:
         group.attrs.update(attrs)
