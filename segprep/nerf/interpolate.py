@@ -177,9 +177,10 @@ def trilinear_corners(vhash: VoxelHash, positions: torch.Tensor, batch: torch.Te
     """Neighbour rows and trilinear weights of S positions.
 
     positions (S, 3) Cartesian in the LiDAR frame, batch (S,) int (scan of each position).
-    Returns rows (S, 8) int64 (absent neighbours -> row 0) and weights (S, 8) `dtype` (absent -> 0),
-    so Σ_c weights[:, c] * features[rows[:, c]] is the interpolated feature. No gradient (the
-    geometry is fixed; gradients reach the features through `gather_trilinear`)."""
+    Returns rows (S, 8) int64 (absent neighbours -> row 0) and weights (S, 8) in accumulation_dtype(dtype)
+    (pass the features' dtype; absent -> 0), so Σ_c weights[:, c] * features[rows[:, c]] is the interpolated
+    feature. No gradient (the geometry is fixed; gradients reach the features through `gather_trilinear`)."""
+    dtype = accumulation_dtype(dtype)
     base, frac = _continuous(vhash.grid, positions, clip)
     corners = _CORNERS.to(positions.device)
     idx = base[:, None, :] + corners[None]  # (S, 8, 3)
@@ -258,5 +259,5 @@ def interpolate_features(sparse, positions: torch.Tensor, batch: torch.Tensor | 
         vhash = VoxelHash(sparse, grid)
     if batch is None:
         batch = torch.zeros(positions.shape[0], dtype=torch.int64, device=positions.device)
-    rows, w = trilinear_corners(vhash, positions, batch, clip=clip, dtype=accumulation_dtype(sparse.features.dtype))
+    rows, w = trilinear_corners(vhash, positions, batch, clip=clip, dtype=sparse.features.dtype)
     return gather_trilinear(sparse.features, rows, w)

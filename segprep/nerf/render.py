@@ -152,7 +152,7 @@ def render_rays(field: NeRFField, sparse, origins: torch.Tensor, directions: tor
                 sel = torch.nonzero(nonempty(vhash, pos, bb)).squeeze(1)
                 pos, bb = pos[sel], bb[sel]
                 flat.append(sel + p0 * M)
-            r, ww = trilinear_corners(vhash, pos, bb, dtype=accumulation_dtype(feats.dtype))
+            r, ww = trilinear_corners(vhash, pos, bb, dtype=feats.dtype)
             rows.append(r)
             w.append(ww)
         rows = torch.cat(rows) if rows else torch.zeros((0, 8), dtype=torch.int64, device=feats.device)
@@ -191,5 +191,5 @@ def predict_points(field: NeRFField, sparse, points: torch.Tensor, batch: torch.
         vhash = VoxelHash(sparse, grid)
     if batch is None:
         batch = torch.zeros(points.shape[0], dtype=torch.int64, device=points.device)
-    rows, w = trilinear_corners(vhash, points, batch, clip=clip, dtype=accumulation_dtype(sparse.features.dtype))
+    rows, w = trilinear_corners(vhash, points, batch, clip=clip, dtype=sparse.features.dtype)
     return field(gather_trilinear(sparse.features, rows, w))
