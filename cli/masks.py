@@ -62,6 +62,8 @@ def masks(
     if generator is Generator.slic:
         if model is not None:
             raise typer.BadParameter("--model is for --generator sam; slic needs no model")
+        if provider is not Provider.auto:
+            raise typer.BadParameter(f"--provider {provider.value} is for --generator sam; slic runs on the CPU")
         from segprep.masks.slic_generator import SlicMaskGenerator
 
         gen = SlicMaskGenerator(n_segments=slic_n_segments, compactness=slic_compactness, sigma=slic_sigma)

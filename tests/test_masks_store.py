@@ -13,6 +13,7 @@ import signal
 import subprocess
 import sys
 import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -22,7 +23,7 @@ import numpy as np
 import pytest
 import zarr
 
-from segprep.errors import InputError
+from segprep.errors import InputError, SegprepWarning
 from segprep.masks.run import read_image, run_masks
 from segprep.masks.store import load_view_masks, mask_bound, open_masks
 from segprep.store import open_store
@@ -314,6 +315,12 @@ def test_generic_sharded_group(store):
     with ShardedGroup.open(store, "demo", cols, {"what": "test"}, views_per_shard=5, shard=(1, 2),
                            mode="resume") as g:
         assert g.owned_shards() == [1] and g.read(1)["value"][0, 0] == 5
+    with pytest.warns(SegprepWarning, match=r"demo: --shard 3/4 owns none of its 3 Zarr shards \(5 views each\), so "
+                                            r"this process has nothing to do; at most 3 processes get work"):
+        ShardedGroup.open(store, "demo", cols, {"what": "test"}, shard=(3, 4), mode="resume").close()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a process that owns a shard is not warned
+        ShardedGroup.open(store, "demo", cols, {"what": "test"}, shard=(2, 4), mode="resume").close()
     with pytest.raises(InputError, match=r"was made with what=\"test\", this run has what=\"other\""):
         ShardedGroup.open(store, "demo", cols, {"what": "other"}, views_per_shard=5, mode="resume")
     open_store(store)  # a group without a schema file is left alone by the store check
@@ -327,6 +334,16 @@ def test_concurrent_shard_processes_equal_one_process_fake(store, root, referenc
         r = _finish(p)
         assert r.returncode == 0, r.stderr
     assert digest(store) == reference["fake"] and not temp_files(store)
+
+
+@needs_slic
+def test_a_process_given_no_shard_says_so(store, root):
+    """--shard 7/8 over 6 Zarr shards: exit 0 (a job array may be larger than the work), one warning line."""
+    r = slic(store, root, "--shard", "7/8")
+    assert r.returncode == 0, r.stderr
+    assert r.stderr.strip() == (f"warning: {store / 'masks'}: --shard 7/8 owns none of its 6 Zarr shards (2 views "
+                                "each), so this process has nothing to do; at most 6 processes get work"), r.stderr
+    assert "0 images processed, 0 skipped" in r.stdout
 
 
 @needs_slic
@@ -464,6 +481,10 @@ def test_cli_resume_with_other_parameters_and_existing_group(store, root):
     assert r.returncode == 0 and "0 images processed, 12 skipped" in r.stdout  # the group's views per shard
     r = slic(store, root, "--resume", "--overwrite")
     assert r.returncode == 2 and "Traceback" not in r.stderr
+    r = slic(store, root, "--resume", "--provider", "cuda")
+    assert r.returncode == 2 and r.stderr.strip().splitlines() == [
+        "error: python -m segprep masks: Invalid value: --provider cuda is for --generator sam; slic runs on the CPU "
+        "(see `python -m segprep masks --help`)"], r.stderr
 
 
 def test_too_many_masks_is_a_bug(store, root):

@@ -55,6 +55,7 @@ import math
 import os
 import shutil
 import uuid
+import warnings
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -65,7 +66,7 @@ import zarr
 from zarr.codecs import ZstdCodec
 from zarr.storage import LocalStore
 
-from segprep.errors import InputError, write_error
+from segprep.errors import InputError, SegprepWarning, write_error
 from segprep.file_lock import FileLock
 
 WORK_DIR = ".segprep"  # under the store root: locks/ and tmp/ (staging and trash of whole groups)
@@ -336,7 +337,13 @@ class ShardedGroup:
             raise
         finally:
             create_lock.release()
-        return cls(store, name, group, columns, shard, recompute, use_lock)
+        opened = cls(store, name, group, columns, shard, recompute, use_lock)
+        if rows and not opened.owned_shards():  # its summary alone would read like a job already finished
+            warnings.warn(SegprepWarning(
+                f"{gpath}: --shard {k}/{n} owns none of its {opened.n_shards} Zarr shards ({views_per_shard} views "
+                f"each), so this process has nothing to do; at most {opened.n_shards} processes get work"),
+                stacklevel=3)
+        return opened
 
     @staticmethod
     def _mismatch(root: zarr.Group, name: str, wanted: dict, columns: list[Column], rows: int) -> str | None:
