@@ -41,7 +41,8 @@ def train(
     width: Optional[int] = typer.Option(None, help="Cylinder3D width (default 32)."),
     batch_labeled: Optional[int] = typer.Option(None, help="Labeled scans per batch and process (default 1)."),
     batch_unlabeled: Optional[int] = typer.Option(None, help="Unlabeled scans per batch and process (default 1)."),
-    workers: Optional[int] = typer.Option(None, help="DataLoader worker processes (default 0)."),
+    workers: Optional[int] = typer.Option(None, help="DataLoader worker processes (default 0); the validation "
+                                                     "reads its scans in as many threads."),
     seed: Optional[int] = typer.Option(None, help="Seed of initialisation, sampling and augmentation (default 0)."),
     device: Optional[str] = typer.Option(None, help="auto | cpu | cuda (default auto)."),
     lr: Optional[float] = typer.Option(None, help="Peak learning rate of the one-cycle schedule (default 1e-3)."),
@@ -147,7 +148,7 @@ def eval_(
     version: Optional[str] = typer.Option(None, help="nuScenes version (default: the one present)."),
     split: Split = typer.Option(Split.val, help="Split to evaluate on."),
     device: str = typer.Option("auto", help="auto | cpu | cuda."),
-    workers: int = typer.Option(0, min=0, help="DataLoader workers reading scans."),
+    workers: int = typer.Option(0, min=0, help="Threads reading scans ahead (0: none)."),
     json_out: bool = typer.Option(False, "--json", help="Print the result as JSON."),
 ) -> None:
     """LiDAR-only inference of a run's model on a split: per-class IoU, mIoU, confusion matrix."""
@@ -171,7 +172,7 @@ def predict(
     version: Optional[str] = typer.Option(None, help="nuScenes version (default: the one present)."),
     split: Split = typer.Option(Split.val, help="Split to predict."),
     device: str = typer.Option("auto", help="auto | cpu | cuda."),
-    workers: int = typer.Option(0, min=0, help="DataLoader workers reading scans."),
+    workers: int = typer.Option(0, min=0, help="Threads reading scans ahead (0: none)."),
     layout: Layout = typer.Option(Layout.dataset, "--format",
                                   help="dataset: the dataset's own label format; challenge: the layout the "
                                        "benchmark's evaluation reads (nuScenes lidarseg: class indices 1-16 "

@@ -207,16 +207,39 @@ def test_eval_and_predict_refuse_bad_input(data, run, tmp_path):
     assert num_classes("nuscenes") == 16
 
 
-def test_scan_loader_workers_also_spawn(data):
-    """eval / predict / validation workers under spawn (macOS's and Windows' default): the dataset pickles."""
+def test_scan_loader_threads_read_ahead_in_order_and_raise_a_bad_scan_at_its_turn(data, tmp_path):
+    """eval / predict / validation read scans in threads (no fork mid-run): the scans come in order, as read
+    inline; a scan that cannot be read raises its InputError when its turn comes, after the ones before it;
+    closing the loader early ends its threads."""
+    import shutil
+    import threading
+
     from segprep.datasets import open_dataset
     from segprep.train.evaluate import scan_loader
 
-    reader = open_dataset("nuscenes", data["n_root"], split="val", cameras=False)
-    scans = reader.scans[:2]
-    got = list(scan_loader(reader, scans, workers=1, multiprocessing_context="spawn"))
-    assert [i.id for i, _ in got] == [i.id for i in scans]
-    assert all(np.array_equal(scan.points, reader.load(i).points) for i, scan in got)
+    root = tmp_path / "root"
+    shutil.copytree(data["n_root"], root)
+    reader = open_dataset("nuscenes", root, split="val", cameras=False)
+    scans = reader.scans[:5]
+    inline = list(scan_loader(reader, scans))
+    got = list(scan_loader(reader, scans, workers=2))
+    assert [i.id for i, _ in got] == [i.id for i, _ in inline] == [i.id for i in scans]
+    assert all(np.array_equal(a.points, b.points) and np.array_equal(a.labels, b.labels)
+               for (_, a), (_, b) in zip(got, inline))
+
+    (root / scans[3].lidar).write_bytes(b"\0" * 7)  # not a whole point
+    seen = []
+    with pytest.raises(InputError, match=str(root / scans[3].lidar)):
+        for info, _ in scan_loader(reader, scans, workers=2):
+            seen.append(info.id)
+    assert seen == [i.id for i in scans[:3]]
+
+    before = threading.active_count()
+    loader = scan_loader(reader, scans, workers=3)
+    next(loader)
+    assert threading.active_count() > before
+    loader.close()
+    assert threading.active_count() == before
 
 
 def test_a_short_label_file_stops_eval_before_its_first_scan_and_is_no_concern_of_predict(data, run, tmp_path):

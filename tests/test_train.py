@@ -218,7 +218,7 @@ def test_validation_logs_every_epoch_keeps_the_best_and_leaves_training_alone(da
     plain, a = weights(tmp_path / "plain"), weights(tmp_path / "a")
     assert all(torch.equal(plain[k], a[k]) for k in plain)
 
-    tr = Trainer(dataclasses.replace(val_cfg, workers=1), tmp_path / "b")  # validation reads in a worker too
+    tr = Trainer(dataclasses.replace(val_cfg, workers=1), tmp_path / "b")  # validation reads in a thread
     confusion = tr.val_set.confusion
 
     def preempted(*args, **kwargs):  # the scheduler's signal arrives as the first validation starts

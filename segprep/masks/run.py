@@ -21,6 +21,7 @@ import numpy as np
 from segprep.datasets.image_files import truncation
 from segprep.errors import InputError
 from segprep.masks.store import load_view_masks, open_masks, pack  # noqa: F401  (load_view_masks re-exported)
+from segprep.prefetch import Prefetcher
 from segprep.store import open_store
 from segprep.store.sharded import DEFAULT_VIEWS_PER_SHARD
 
@@ -47,39 +48,6 @@ def read_image(path: Path, hw: tuple[int, int]) -> np.ndarray:
         raise InputError(path, f"image is {bgr.shape[1]}x{bgr.shape[0]} (WxH), the store's views table says "
                                f"{hw[1]}x{hw[0]} (images changed since calib?)")
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-
-
-class Prefetcher:
-    """Reads the images of `order` (view indices) in order, up to `depth` ahead, in threads."""
-
-    def __init__(self, load: Callable[[int], np.ndarray], order: list[int], depth: int = 4, workers: int = 2):
-        self.load, self.order, self.depth = load, order, max(1, depth)
-        self.pool = ThreadPoolExecutor(max_workers=max(1, workers), thread_name_prefix="segprep-read")
-        self.pending: dict[int, Future] = {}
-        self.next = 0
-        self._fill()
-
-    def _fill(self) -> None:
-        while self.next < len(self.order) and len(self.pending) < self.depth:
-            i = self.order[self.next]
-            self.pending[i] = self.pool.submit(self.load, i)
-            self.next += 1
-
-    def get(self, i: int) -> np.ndarray:
-        future = self.pending.pop(i)
-        self._fill()
-        return future.result()
-
-    def discard(self, i: int) -> None:
-        future = self.pending.pop(i, None)
-        if future is not None:
-            future.cancel()
-        self._fill()
-
-    def close(self) -> None:
-        for f in self.pending.values():
-            f.cancel()
-        self.pool.shutdown(wait=True, cancel_futures=True)
 
 
 def _check_images_exist(top, root: Path, images: list[str], mode: str, shard: tuple[int, int],

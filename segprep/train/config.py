@@ -47,7 +47,7 @@ class TrainConfig:
     split_seed: int = 0  # seed of the --labeled-fraction draw
     batch_labeled: int = 1  # labeled scans per batch and process
     batch_unlabeled: int = 1  # unlabeled scans per batch and process (0 in sup-only)
-    workers: int = 0  # DataLoader worker processes
+    workers: int = 0  # DataLoader worker processes (the validation: threads reading its scans)
     prefetch_factor: int = 2  # batches each worker loads ahead (workers > 0)
     max_points: int | None = None  # random subset of at most this many points per scan (smoke tests; None = all)
     rays_per_view: int | None = None  # random subset of at most this many stored rays per view (None = all)

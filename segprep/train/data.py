@@ -589,14 +589,10 @@ def make_loader(dataset: ScanDataset, sampler: MixedBatchSampler, workers: int, 
     if workers <= 0:
         return torch.utils.data.DataLoader(dataset, batch_sampler=sampler, collate_fn=collate,
                                            pin_memory=pin_memory)
+    # Workers leave the stop signals to the main process, and fork on Linux (Python 3.14 defaults to
+    # forkserver, whose server a group SIGTERM would kill); they start once, at the first epoch.
     return torch.utils.data.DataLoader(_CarryInputErrors(dataset), batch_sampler=sampler,
                                        collate_fn=_collate_or_carry, num_workers=int(workers), pin_memory=pin_memory,
                                        persistent_workers=True, prefetch_factor=int(prefetch_factor),
-                                       **worker_options())
-
-
-def worker_options() -> dict:
-    """DataLoader options of every loader of a training run: workers leave the stop signals to the main
-    process, and fork on Linux (Python 3.14 defaults to forkserver, whose server a group SIGTERM would kill)."""
-    return {"worker_init_fn": _worker_init, "multiprocessing_context": "fork" if sys.platform.startswith("linux")
-            else None}
+                                       worker_init_fn=_worker_init,
+                                       multiprocessing_context="fork" if sys.platform.startswith("linux") else None)

@@ -24,8 +24,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from segprep.errors import CarriedInputError, InputError, write_error
+from segprep.errors import InputError, write_error
 from segprep.labels import CLASSES, IGNORE
+from segprep.prefetch import Prefetcher
 from segprep.train.model import MODEL_NAME
 
 __all__ = ["confusion_matrix", "evaluate", "format_table", "iou_from_confusion", "iou_summary", "labeled_split",
@@ -122,38 +123,19 @@ def inference_setup(run_dir, dataset: str, device: str = "auto", backend: str = 
     return model, meta, dev
 
 
-class _LoadedScans(torch.utils.data.Dataset):
-    """(i, Scan) of scans[i], or (i, CarriedInputError): a module-level class, so that spawned workers
-    (macOS, Windows) can unpickle it."""
-
-    def __init__(self, reader, scans):
-        self.reader, self.scans = reader, scans
-
-    def __len__(self):
-        return len(self.scans)
-
-    def __getitem__(self, i):
-        try:
-            return i, self.reader.load(self.scans[i])
-        except InputError as e:  # raised again in the main process (scan_loader)
-            return i, CarriedInputError(e)
-
-
-def scan_loader(reader, scans, workers: int = 0, **loader_options):
-    """Iterate (info, Scan) over `scans`, loaded in `workers` DataLoader workers (0: inline); loader_options go
-    to the DataLoader (training passes its workers' signal handling)."""
+def scan_loader(reader, scans, workers: int = 0):
+    """Iterate (info, Scan) over `scans` in order; `workers` > 0: that many threads read up to 2 x workers scans
+    ahead (segprep.prefetch). A scan that cannot be read raises its InputError when its turn comes."""
     if workers <= 0:
         for info in scans:
             yield info, reader.load(info)
         return
-
-    # a generator of its own: the workers' seeds are not drawn from (and do not advance) torch's global RNG
-    loader = torch.utils.data.DataLoader(_LoadedScans(reader, scans), batch_size=None, num_workers=workers,
-                                         generator=torch.Generator().manual_seed(0), **loader_options)
-    for i, scan in loader:
-        if isinstance(scan, CarriedInputError):
-            raise scan.error()
-        yield scans[int(i)], scan
+    ahead = Prefetcher(lambda k: reader.load(scans[k]), range(len(scans)), depth=2 * workers, workers=workers)
+    try:
+        for k, info in enumerate(scans):
+            yield info, ahead.get(k)
+    finally:
+        ahead.close()
 
 
 def evaluate(run_dir, dataset: str, root, version: str | None = None, split: str = "val", device: str = "auto",

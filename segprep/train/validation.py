@@ -28,7 +28,6 @@ import torch.distributed as dist
 
 from segprep.errors import write_error
 from segprep.labels import CLASSES
-from segprep.train.data import worker_options
 from segprep.train.distributed import DistInfo, collective_device, failing_together
 from segprep.train.evaluate import confusion_matrix, iou_summary, labeled_split, predict_points, scan_loader
 
@@ -58,7 +57,7 @@ class ValidationSet:
         mine = self.scans[info.rank::info.world_size]
         rounds = -(-len(self.scans) // info.world_size)  # the same number of agreements on every process
         cm = np.zeros((C, C), dtype=np.int64)
-        scans = scan_loader(self.reader, mine, self.workers, **worker_options())
+        scans = scan_loader(self.reader, mine, self.workers)
         try:
             for i in range(rounds):
                 if stop():
@@ -68,7 +67,7 @@ class ValidationSet:
                         _, scan = next(scans)
                         cm += confusion_matrix(scan.labels, predict_points(model, scan.points, device), C)
         finally:
-            scans.close()  # its DataLoader workers end with it
+            scans.close()  # its reading threads end with it
         if info.world_size > 1:
             total = torch.from_numpy(cm).to(collective_device())
             dist.all_reduce(total)
