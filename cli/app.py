@@ -10,6 +10,10 @@ from tqdm import tqdm
 
 import segprep
 
+# No tqdm monitor thread: it refreshes bars from a thread of its own, and a fork (DataLoader workers) while it
+# holds stderr's lock leaves the child blocked on its first write to stderr (CPython gh-84579).
+tqdm.monitor_interval = 0
+
 app = typer.Typer(
     help="segprep: driving datasets -> Zarr store -> NeRF self-supervised LiDAR segmentation.",
     no_args_is_help=True,

@@ -96,6 +96,18 @@ def test_missing_store_is_one_line_exit_2(tmp_path):
     assert r.stderr.strip().splitlines() == [f"error: {tmp_path / 'nope.zarr'}: no segprep store here (run `segprep calib` first)"]
 
 
+def test_progress_bars_start_no_monitor_thread():
+    """tqdm's monitor thread writes to stderr by itself; the CLI turns it off before DataLoader workers fork."""
+    import subprocess
+    import sys
+
+    code = ("import sys, threading; from segprep.cli.app import progress; from tqdm import tqdm; "
+            "list(progress('x', 'it')(range(3))); tqdm(total=2, file=sys.stderr, disable=False).update(1); "
+            "print(sorted(t.name for t in threading.enumerate()))")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and r.stdout.strip() == "['MainThread']", (r.stdout, r.stderr)
+
+
 def test_library_never_imports_the_cli():
     code = ("import sys, segprep, segprep.store, segprep.store.calib, segprep.datasets.subsets, segprep.synth; "
             "print(any(m.startswith('segprep.cli') for m in sys.modules))")
