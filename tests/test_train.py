@@ -128,6 +128,37 @@ def test_ablation_modes_train_and_log_their_terms(data, tmp_path, mode):
     assert any(k.startswith("nerf.") for k in sd) == (mode == "no-sam")
 
 
+# ---- a DataLoader worker killed (out of memory) -----------------------------------------------------
+
+def test_a_killed_dataloader_worker_is_one_line_naming_the_checkpoint_to_resume_from(data, tmp_path):
+    """SIGKILL to `segprep train`'s DataLoader worker once step 3 is logged (2 steps per epoch), as the kernel's
+    out-of-memory killer does: torch raises `DataLoader worker (pid N) is killed by signal: Killed.` (from its
+    SIGCHLD handler, wherever the main thread is) or `... exited unexpectedly`; the command ends with one line
+    naming the checkpoint kept (exit 1), and --resume finishes the run."""
+    import re
+    import signal
+    import time
+
+    cfg = tiny(data, workers=1, epochs=3, max_points=1000, rays_per_view=30)
+    conf, run = tmp_path / "tiny.json", tmp_path / "run"
+    conf.write_text(json.dumps(cfg.to_dict()))
+    p = cli_process.start(["train", "--config", conf, "--out", run], env=dict(os.environ, OMP_NUM_THREADS="1"))
+    metrics, deadline = run / "metrics.jsonl", time.monotonic() + 200
+    while p.poll() is None and time.monotonic() < deadline and (
+            not metrics.exists() or len(metrics.read_text().splitlines()) < 3):
+        time.sleep(0.02)
+    for pid in Path(f"/proc/{p.pid}/task/{p.pid}/children").read_text().split():
+        os.kill(int(pid), signal.SIGKILL)
+    out, err = p.communicate(timeout=200)
+    m = re.fullmatch(f"error: {re.escape(str(run))}: " + r"DataLoader worker \(pid(\(s\))? \d+\) (is killed by signal: "
+                     r"Killed|exited unexpectedly) \(out of memory\? fewer --workers need less\); checkpoint.pt "
+                     r"keeps step (\d+): rerun with --resume to continue\n", err)
+    assert p.returncode == 1 and m, (p.returncode, err)
+    assert int(m[3]) == torch.load(run / "checkpoint.pt", weights_only=False)["step"] in (2, 4)
+    r = _check(segprep_cli("train", "--out", run, "--resume"))
+    assert "step 6 (" in r.stdout, r.stdout
+
+
 # ---- exact resume ---------------------------------------------------------------------------------
 
 def test_resume_continues_to_the_same_weights(data, tmp_path):

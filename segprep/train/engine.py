@@ -85,7 +85,8 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
-from segprep.errors import CarriedInputError, InputError, PeerFailure, SegprepWarning, TrainingDiverged, write_error
+from segprep.errors import (CarriedInputError, InputError, PeerFailure, SegprepWarning, TrainingDiverged,
+                            WorkerLost, write_error)
 from segprep.file_lock import FileLock, LockingUnsupported
 from segprep.interrupts import STOP_SIGNALS, StopRequest, deferred_interrupts, stop_requests
 from segprep.labels import CLASSES, IGNORE, num_classes
@@ -451,6 +452,15 @@ class Trainer:
             self._raise_pending()  # after the save: the checkpoint of the step is kept
         self._checkpoint_step = self.step
 
+    def _worker_lost(self, e: RuntimeError) -> WorkerLost | None:
+        """torch's error for a DataLoader worker that died ("DataLoader worker (pid ...) is killed by signal",
+        raised in the next batch or by its SIGCHLD handler wherever the main thread is), as the line to tell."""
+        if not str(e).startswith("DataLoader worker"):
+            return None
+        kept = ("no checkpoint was written yet: rerun the command" if self._checkpoint_step is None
+                else f"checkpoint.pt keeps step {self._checkpoint_step}: rerun with --resume to continue")
+        return WorkerLost(f"{self.run_dir}: {str(e).rstrip(' .')} (out of memory? fewer --workers need less); {kept}")
+
     def _raise_pending(self) -> None:
         """Raise rank 0's failure to log metrics, kept for the next agreement (the others are past it)."""
         if self._pending is not None:
@@ -771,6 +781,11 @@ class Trainer:
                 self.save_checkpoint()
             if not stopped:  # the model of a run cut short by max_steps (a no-op when its epoch's was done)
                 stopped = not self._validate(request)
+        except RuntimeError as e:
+            lost = self._worker_lost(e)
+            if lost is None:
+                raise
+            raise lost from None
         finally:
             if metrics_file is not None:
                 with contextlib.suppress(OSError):  # it retries a failed write, already reported (_pending)
