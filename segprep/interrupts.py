@@ -10,39 +10,46 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 
-__all__ = ["STOP_SIGNALS", "StopRequest", "Stopped", "deferred_interrupts", "stop_requests", "stops_raise"]
+__all__ = ["DEFERRED", "STOP_SIGNALS", "StopRequest", "Stopped", "deferred_interrupts", "stop_requests", "stops_raise"]
 
 # SLURM sends SIGTERM before killing a preempted or timed-out job (and SIGUSR1 with --signal=USR1@SECONDS);
 # torchrun forwards SIGTERM to its workers.
 STOP_SIGNALS = tuple(getattr(signal, name) for name in ("SIGTERM", "SIGUSR1") if hasattr(signal, name))
 
 
+# SIGCHLD: torch's handler (set while DataLoader workers run) raises when a worker died
+DEFERRED = (signal.SIGINT,) + ((signal.SIGCHLD,) if hasattr(signal, "SIGCHLD") else ())
+
+
 @contextmanager
 def deferred_interrupts() -> Iterator[None]:
-    """A SIGINT that arrives inside the block is acted on when the block ends, as it would have been.
+    """A SIGINT, or a SIGCHLD with a Python handler, that arrives inside the block is acted on when the block
+    ends, as it would have been.
 
-    torch.save's zip writer turns a KeyboardInterrupt raised in its write callback into a RuntimeError
-    ("unexpected pos"), so a checkpoint being written when the user presses Ctrl-C would end the run as a
-    failure instead of an interrupt. Only the main thread can change signal handlers; elsewhere, or when
-    SIGINT's handler was not set from Python, the block runs unguarded."""
+    torch.save's zip writer turns an exception raised in its write callback (the KeyboardInterrupt of Ctrl-C,
+    torch's "DataLoader worker ... is killed" from its SIGCHLD handler) into a RuntimeError ("unexpected pos"),
+    so a checkpoint being written would end the run as an unexplained failure. Only the main thread can change
+    signal handlers; elsewhere, or for a handler not set from Python, the block runs unguarded."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    previous = signal.getsignal(signal.SIGINT)
-    if previous is None:
-        yield
-        return
-    held: list = []
-    signal.signal(signal.SIGINT, lambda signum, frame: held.append(frame))
+    previous = {s: signal.getsignal(s) for s in DEFERRED}
+    # SIGINT's default action is replayed too; SIGCHLD's (ignore, or SIG_IGN's auto-reaping) is left alone
+    guarded = {s: h for s, h in previous.items() if h is not None and (s == signal.SIGINT or callable(h))}
+    held: dict = {}
+    for s in guarded:
+        signal.signal(s, lambda signum, frame: held.setdefault(signum, frame))
     try:
         yield
     finally:
-        signal.signal(signal.SIGINT, previous)
-    if held:
-        if callable(previous):
-            previous(signal.SIGINT, held[0])  # default_int_handler: KeyboardInterrupt
-        elif previous == signal.SIG_DFL:
-            os.kill(os.getpid(), signal.SIGINT)
+        for s, handler in guarded.items():
+            signal.signal(s, handler)
+    for s, frame in held.items():  # in the order they came
+        handler = guarded[s]
+        if callable(handler):
+            handler(s, frame)  # default_int_handler: KeyboardInterrupt
+        elif handler == signal.SIG_DFL:
+            os.kill(os.getpid(), s)
 
 
 @dataclass

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 
 import numpy as np
 import pytest
@@ -220,7 +221,8 @@ def test_scan_loader_threads_read_ahead_in_order_and_raise_a_bad_scan_at_its_tur
     root = tmp_path / "root"
     shutil.copytree(data["n_root"], root)
     reader = open_dataset("nuscenes", root, split="val", cameras=False)
-    scans = reader.scans[:5]
+    scans = reader.scans[:4]
+    assert len(scans) == 4
     inline = list(scan_loader(reader, scans))
     got = list(scan_loader(reader, scans, workers=2))
     assert [i.id for i, _ in got] == [i.id for i, _ in inline] == [i.id for i in scans]
@@ -229,7 +231,7 @@ def test_scan_loader_threads_read_ahead_in_order_and_raise_a_bad_scan_at_its_tur
 
     (root / scans[3].lidar).write_bytes(b"\0" * 7)  # not a whole point
     seen = []
-    with pytest.raises(InputError, match=str(root / scans[3].lidar)):
+    with pytest.raises(InputError, match=re.escape(str(root / scans[3].lidar))):
         for info, _ in scan_loader(reader, scans, workers=2):
             seen.append(info.id)
     assert seen == [i.id for i in scans[:3]]

@@ -957,7 +957,7 @@ def _(ctx):
     return Expect(eval_args(run, root), 2, labels, r"has \d+ labels but .* has \d+ points", [run])
 
 
-@case("eval", "label count mismatch, with DataLoader workers")
+@case("eval", "label count mismatch, with reading threads")
 def _(ctx):
     root = ctx.copy(ctx.data.n, "root")
     labels = truncate(nus_lidarseg(root, nus_scan(root, 1)), 3)

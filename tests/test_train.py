@@ -656,6 +656,39 @@ def test_deferred_interrupts_finish_the_block_then_raise():
         done.append("quiet")
 
 
+def test_deferred_interrupts_hold_a_python_sigchld_handler_until_the_block_ends(tmp_path):
+    """torch's SIGCHLD handler (DataLoader workers) raises when a worker died; raised inside torch.save it would
+    become "unexpected pos". Held: the checkpoint is written whole, then the handler's error comes."""
+    import signal
+
+    from segprep.interrupts import deferred_interrupts
+    from segprep.train.model import atomic_torch_save
+
+    calls = []
+
+    def like_torch(signum, frame):
+        calls.append(signum)
+        raise RuntimeError("DataLoader worker (pid 1) is killed by signal: Killed.")
+
+    before = signal.signal(signal.SIGCHLD, like_torch)
+    try:
+        with pytest.raises(RuntimeError, match=r"^DataLoader worker \(pid 1\) is killed"):
+            with deferred_interrupts():
+                os.kill(os.getpid(), signal.SIGCHLD)
+                atomic_torch_save({"x": torch.arange(10)}, tmp_path / "a.pt")
+                assert calls == []
+        assert calls == [signal.SIGCHLD] and signal.getsignal(signal.SIGCHLD) is like_torch
+        assert torch.equal(torch.load(tmp_path / "a.pt")["x"], torch.arange(10))
+    finally:
+        signal.signal(signal.SIGCHLD, before)
+    signal.signal(signal.SIGCHLD, signal.SIG_DFL)  # not a Python handler: left as it is
+    try:
+        with deferred_interrupts():
+            assert signal.getsignal(signal.SIGCHLD) == signal.SIG_DFL
+    finally:
+        signal.signal(signal.SIGCHLD, before)
+
+
 def test_inference_model_has_no_nerf_parameters(data, tmp_path):
     from segprep.model import Cylinder3D
     from segprep.train.engine import Trainer

@@ -339,10 +339,14 @@ class ShardedGroup:
             create_lock.release()
         opened = cls(store, name, group, columns, shard, recompute, use_lock)
         if rows and not opened.owned_shards():  # its summary alone would read like a job already finished
-            warnings.warn(SegprepWarning(
-                f"{gpath}: --shard {k}/{n} owns none of its {opened.n_shards} Zarr shards ({views_per_shard} views "
-                f"each), so this process has nothing to do; at most {opened.n_shards} processes get work"),
-                stacklevel=3)
+            try:
+                warnings.warn(SegprepWarning(
+                    f"{gpath}: --shard {k}/{n} owns none of its {opened.n_shards} Zarr shards ({views_per_shard} "
+                    f"views each), so this process has nothing to do; at most {opened.n_shards} processes get work"),
+                    stacklevel=3)
+            except BaseException:  # a warnings filter that raises: not with the group's lock held
+                opened.close()
+                raise
         return opened
 
     @staticmethod

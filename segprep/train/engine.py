@@ -449,17 +449,22 @@ class Trainer:
                 with deferred_interrupts():  # Ctrl-C: both files of this step, or neither
                     atomic_torch_save(self.checkpoint_state(), self.run_dir / CHECKPOINT_NAME)
                     save_inference_model(self.model, self.run_dir / MODEL_NAME, self.model_meta())
+                    self._checkpoint_step = self.step  # before a signal held meanwhile acts
             self._raise_pending()  # after the save: the checkpoint of the step is kept
         self._checkpoint_step = self.step
 
-    def _worker_lost(self, e: RuntimeError) -> WorkerLost | None:
-        """torch's error for a DataLoader worker that died ("DataLoader worker (pid ...) is killed by signal",
-        raised in the next batch or by its SIGCHLD handler wherever the main thread is), as the line to tell."""
-        if not str(e).startswith("DataLoader worker"):
+    def worker_lost(self, e: RuntimeError) -> WorkerLost | None:
+        """torch's error for a DataLoader worker that died ("DataLoader worker (pid N) is killed by signal:
+        Killed.", "... exited unexpectedly"), raised in the next batch or by its SIGCHLD handler wherever the
+        main thread is, as the line to tell; None for any other error."""
+        text = str(e).rstrip(" .")
+        if not text.startswith("DataLoader worker (pid"):
             return None
-        kept = ("no checkpoint was written yet: rerun the command" if self._checkpoint_step is None
-                else f"checkpoint.pt keeps step {self._checkpoint_step}: rerun with --resume to continue")
-        return WorkerLost(f"{self.run_dir}: {str(e).rstrip(' .')} (out of memory? fewer --workers need less); {kept}")
+        if text.endswith(("signal: Killed", "exited unexpectedly")):  # SIGKILL: the out-of-memory killer's
+            text += " (out of memory? fewer --workers need less)"
+        kept = ("no checkpoint was written yet: rerun with --resume to start it again" if self._checkpoint_step
+                is None else f"checkpoint.pt keeps step {self._checkpoint_step}: rerun with --resume to continue")
+        return WorkerLost(f"{self.run_dir}: {text}; {kept}")
 
     def _raise_pending(self) -> None:
         """Raise rank 0's failure to log metrics, kept for the next agreement (the others are past it)."""
@@ -730,7 +735,13 @@ class Trainer:
                         t0 = time.perf_counter()
                         with failing_together(self.dist):  # a bad scan or chunk one process reads stops all
                             self._raise_pending()
-                            batch = next(it)
+                            try:
+                                batch = next(it)
+                            except RuntimeError as e:  # told inside the agreement: every rank's line says it
+                                lost = self.worker_lost(e)
+                                if lost is None:
+                                    raise
+                                raise lost from None
                             if isinstance(batch, CarriedInputError):
                                 raise batch.error()
                         t1 = time.perf_counter()
@@ -781,11 +792,6 @@ class Trainer:
                 self.save_checkpoint()
             if not stopped:  # the model of a run cut short by max_steps (a no-op when its epoch's was done)
                 stopped = not self._validate(request)
-        except RuntimeError as e:
-            lost = self._worker_lost(e)
-            if lost is None:
-                raise
-            raise lost from None
         finally:
             if metrics_file is not None:
                 with contextlib.suppress(OSError):  # it retries a failed write, already reported (_pending)
@@ -870,6 +876,12 @@ def train(cfg: TrainConfig, run_dir: str | Path, resume: bool = False, progress=
     """Train (or resume) a run in `run_dir`; returns the summary of `Trainer.run`."""
     trainer = Trainer(cfg, run_dir, resume=resume, progress=progress, on_validation=on_validation)
     try:
-        return trainer.run(stop_on_signals=stop_on_signals)
-    finally:
-        trainer.close()
+        try:
+            return trainer.run(stop_on_signals=stop_on_signals)
+        finally:
+            trainer.close()
+    except RuntimeError as e:  # a worker's death told by torch's SIGCHLD handler, wherever the run was
+        lost = trainer.worker_lost(e)
+        if lost is None:
+            raise
+        raise lost from None
