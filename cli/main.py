@@ -25,7 +25,7 @@ from segprep.cli import rays  # noqa: F401  (registers rays, parallax)
 from segprep.cli import train  # noqa: F401  (registers train, eval, predict)
 from segprep.cli import viz  # noqa: F401  (registers viz masks|rays|render|bev|parallax|all)
 from segprep.cli.app import app
-from segprep.errors import InputError, PeerFailure, SegprepWarning, TrainingDiverged, WorkerLost, failure_line
+from segprep.errors import InputError, PeerFailure, ProcessLost, SegprepWarning, TrainingDiverged, failure_line
 from segprep.interrupts import Stopped, stops_raise
 
 __all__ = ["app", "main"]
@@ -61,7 +61,7 @@ def main() -> None:
             time.sleep(PEER_EXIT_DELAY_S)
         _exit(e.exit_code)
     except Exception as e:  # bad input (2), a diverged run, the environment failing (disk full), a bug (1)
-        told = isinstance(e, (InputError, TrainingDiverged, WorkerLost))
+        told = isinstance(e, (InputError, TrainingDiverged, ProcessLost))
         if not told and os.environ.get("SEGPREP_DEBUG"):
             traceback.print_exc()
         line, code = failure_line(e)

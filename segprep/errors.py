@@ -27,9 +27,9 @@ class TrainingDiverged(Exception):
     """Training produced a non-finite loss or weights; the run stops before saving them (one line, exit 1)."""
 
 
-class WorkerLost(Exception):
-    """A DataLoader worker process died (most often the kernel's out-of-memory killer); the run stops with its
-    checkpoints as they are (one line, exit 1)."""
+class ProcessLost(Exception):
+    """A process the run depends on died: a DataLoader worker (most often the kernel's out-of-memory killer)
+    or, under torchrun, another rank; the run stops with its checkpoints as they are (one line, exit 1)."""
 
 
 class PeerFailure(Exception):
@@ -68,7 +68,7 @@ def failure_line(e: BaseException) -> tuple[str, int]:
     """How the CLI tells a failure: the text after "error: " and the exit code (2: bad input, 1: the rest)."""
     if isinstance(e, InputError):
         return e.message, 2
-    if isinstance(e, (TrainingDiverged, WorkerLost)):
+    if isinstance(e, (TrainingDiverged, ProcessLost)):
         return str(e), 1
     if isinstance(e, OSError):  # the environment failed (disk full, I/O error): the file, then the problem
         return (f"{e.filename}: " if e.filename else "") + str(e.strerror or e), 1

@@ -888,6 +888,23 @@ def test_ddp_ranks_stop_together_when_one_is_signalled(data, tmp_path):
     val = [json.loads(x) for x in (run / "val.jsonl").read_text().splitlines()]
     assert [(v["epoch"], v["step"]) for v in val] == [(step, step), (step + 1, step + 1)]
 
+    # SIGKILL to rank 1 (the out-of-memory killer taking a whole process): rank 0 meets the lost peer in a
+    # collective (gloo: "Connection reset / closed by peer") and says so in one line naming the checkpoint
+    p = subprocess.Popen(torchrun_2(30500) + ["-m", "segprep", "train", "--out", str(run), "--resume", "--device",
+                                              "cpu", "--max-steps", str(step + 100)],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         env=dict(os.environ, OMP_NUM_THREADS="1"))
+    logged, deadline = len(metrics.read_text().splitlines()), time.monotonic() + 200
+    while p.poll() is None and time.monotonic() < deadline and len(metrics.read_text().splitlines()) < logged + 2:
+        time.sleep(0.05)
+    workers = Path(f"/proc/{p.pid}/task/{p.pid}/children").read_text().split()
+    os.kill(next(int(w) for w in workers if rank_of(w) == 1), signal.SIGKILL)
+    out, err = p.communicate(timeout=200)
+    kept = torch.load(run / "checkpoint.pt", weights_only=False)["step"]
+    assert p.returncode != 0 and [x for x in err.splitlines() if x.startswith("error: ")] == [
+        f"error: {run}: rank 0 lost its connection to another process of the run, which stopped (its own line, or "
+        f"torchrun's summary, says why); checkpoint.pt keeps step {kept}: rerun with --resume to continue"], err
+
 
 # ---- the data layer -----------------------------------------------------------------------------
 

@@ -85,8 +85,8 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
-from segprep.errors import (CarriedInputError, InputError, PeerFailure, SegprepWarning, TrainingDiverged,
-                            WorkerLost, write_error)
+from segprep.errors import (CarriedInputError, InputError, PeerFailure, ProcessLost, SegprepWarning,
+                            TrainingDiverged, write_error)
 from segprep.file_lock import FileLock, LockingUnsupported
 from segprep.interrupts import STOP_SIGNALS, StopRequest, deferred_interrupts, stop_requests
 from segprep.labels import CLASSES, IGNORE, num_classes
@@ -453,7 +453,7 @@ class Trainer:
             self._raise_pending()  # after the save: the checkpoint of the step is kept
         self._checkpoint_step = self.step
 
-    def worker_lost(self, e: RuntimeError) -> WorkerLost | None:
+    def worker_lost(self, e: RuntimeError) -> ProcessLost | None:
         """torch's error for a DataLoader worker that died ("DataLoader worker (pid N) is killed by signal:
         Killed.", "... exited unexpectedly"), raised in the next batch or by its SIGCHLD handler wherever the
         main thread is, as the line to tell; None for any other error."""
@@ -462,9 +462,21 @@ class Trainer:
             return None
         if text.endswith(("signal: Killed", "exited unexpectedly")):  # SIGKILL: the out-of-memory killer's
             text += " (out of memory? fewer --workers need less)"
-        kept = ("no checkpoint was written yet: rerun with --resume to start it again" if self._checkpoint_step
-                is None else f"checkpoint.pt keeps step {self._checkpoint_step}: rerun with --resume to continue")
-        return WorkerLost(f"{self.run_dir}: {text}; {kept}")
+        return ProcessLost(f"{self.run_dir}: {text}; {self._checkpoint_kept()}")
+
+    def peer_lost(self, e: RuntimeError) -> ProcessLost | None:
+        """gloo's error in a collective whose peer is gone (a rank killed, or failed outside an agreement) as
+        the line to tell; None for any other error. (NCCL reports a lost peer through its own watchdog.)"""
+        if self.dist.world_size == 1 or not any(f"Connection {w} by peer" in str(e) for w in ("reset", "closed")):
+            return None
+        return ProcessLost(f"{self.run_dir}: rank {self.dist.rank} lost its connection to another process of the "
+                           "run, which stopped (its own line, or torchrun's summary, says why); "
+                           f"{self._checkpoint_kept()}")
+
+    def _checkpoint_kept(self) -> str:
+        if self._checkpoint_step is None:
+            return "no checkpoint was written yet: rerun with --resume to start it again"
+        return f"checkpoint.pt keeps step {self._checkpoint_step}: rerun with --resume to continue"
 
     def _raise_pending(self) -> None:
         """Raise rank 0's failure to log metrics, kept for the next agreement (the others are past it)."""
@@ -880,8 +892,8 @@ def train(cfg: TrainConfig, run_dir: str | Path, resume: bool = False, progress=
             return trainer.run(stop_on_signals=stop_on_signals)
         finally:
             trainer.close()
-    except RuntimeError as e:  # a worker's death told by torch's SIGCHLD handler, wherever the run was
-        lost = trainer.worker_lost(e)
+    except RuntimeError as e:  # a worker's death told by torch's SIGCHLD handler, or a peer gone, mid-step
+        lost = trainer.worker_lost(e) or trainer.peer_lost(e)
         if lost is None:
             raise
         raise lost from None
