@@ -749,7 +749,7 @@ class Trainer:
                             self._raise_pending()
                             try:
                                 batch = next(it)
-                            except RuntimeError as e:  # told inside the agreement: every rank's line says it
+                            except RuntimeError as e:  # told inside the agreement: all ranks stop, rank 0 names it
                                 lost = self.worker_lost(e)
                                 if lost is None:
                                     raise
