@@ -336,6 +336,23 @@ def test_concurrent_shard_processes_equal_one_process_fake(store, root, referenc
     assert digest(store) == reference["fake"] and not temp_files(store)
 
 
+def test_a_reading_hold_blocks_replacing_the_group_and_never_fails_the_reader(store, root, tmp_path):
+    """hold_for_reading (segprep train): an --overwrite is refused while it is held; no lock directory (a
+    group never written) or a lock file that cannot be opened (read-only store) gives None, not an error."""
+    from segprep.store.sharded import hold_for_reading
+
+    assert hold_for_reading(store, "masks") is None and not (store / ".segprep").exists()  # nothing created
+    run_masks(store, root, FakeGenerator(), views_per_shard=2)
+    hold = hold_for_reading(store, "masks")
+    assert hold is not None
+    with pytest.raises(InputError, match="is in use by another segprep process"):
+        run_masks(store, root, FakeGenerator(), views_per_shard=2, mode="overwrite")
+    hold.release()
+    run_masks(store, root, FakeGenerator(), views_per_shard=2, mode="overwrite")
+    (store / ".segprep" / "locks" / "rays.use.lock").mkdir()  # cannot be opened as a file
+    assert hold_for_reading(store, "rays") is None
+
+
 @needs_slic
 def test_a_process_given_no_shard_says_so(store, root):
     """--shard 7/8 over 6 Zarr shards: exit 0 (a job array may be larger than the work), one warning line."""
@@ -453,7 +470,7 @@ def test_existing_group_needs_resume_or_overwrite(store, root, reference):
 def test_overwrite_waits_for_no_one_and_refuses_a_group_in_use(store, root):
     run_masks(store, root, FakeGenerator(), views_per_shard=2)
     with open_masks(store, open_store(store), FakeGenerator(), mode="resume", views_per_shard=2):  # a running writer
-        with pytest.raises(InputError, match="is being written by another segprep process; not replacing it"):
+        with pytest.raises(InputError, match="is in use by another segprep process .*; not replacing it"):
             run_masks(store, root, FakeGenerator(n=2), views_per_shard=2, mode="overwrite")
     assert open_store(store)["masks"].attrs["parameters"] == {"n": 4}
 

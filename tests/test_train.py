@@ -128,6 +128,33 @@ def test_ablation_modes_train_and_log_their_terms(data, tmp_path, mode):
     assert any(k.startswith("nerf.") for k in sd) == (mode == "no-sam")
 
 
+def test_a_training_run_keeps_the_groups_it_reads_from_being_replaced(data, tmp_path):
+    """While a nerf run is open, `rays --overwrite` / `masks --overwrite` (which would move the group away and
+    recreate it empty) are refused, one line, exit 2; once it is closed they run. sup-only reads neither."""
+    from segprep.train.engine import Trainer
+
+    store = tmp_path / "n.zarr"
+    shutil.copytree(data["n_store"], store)
+    rays = ("rays", "--dataset", "nuscenes", "--root", data["n_root"], "--store", store, "--min-cover", "--overwrite")
+    masks = ("masks", "--dataset", "nuscenes", "--root", data["n_root"], "--store", store, "--generator", "slic",
+             "--overwrite")
+    tr = Trainer(tiny(data, store=str(store), max_steps=1), tmp_path / "run")
+    try:
+        for args, group in ((rays, "rays"), (masks, "masks")):
+            r = segprep_cli(*args)
+            assert r.returncode == 2 and r.stderr.splitlines() == [
+                f"error: {store / group}: is in use by another segprep process (a masks / rays job writing it, or a "
+                "train run reading it); not replacing it (stop that job first)"], r.stderr
+    finally:
+        tr.close()
+    _check(segprep_cli(*rays))
+    tr = Trainer(tiny(data, store=str(store), mode="sup-only", max_steps=1), tmp_path / "sup")
+    try:
+        _check(segprep_cli(*masks))
+    finally:
+        tr.close()
+
+
 # ---- a DataLoader worker killed (out of memory) -----------------------------------------------------
 
 def test_a_killed_dataloader_worker_is_one_line_naming_the_checkpoint_to_resume_from(data, tmp_path):

@@ -186,6 +186,22 @@ def _lock_dir(store: Path) -> Path:
     return path
 
 
+def hold_for_reading(store: str | Path, name: str) -> FileLock | None:
+    """A shared hold on group `name`'s use lock for a process that reads the group as it runs (segprep train):
+    while it lasts, an --overwrite that would replace the group is refused (release() ends it). None where the
+    group was never written here (no lock directory), or the lock file cannot be opened (a read-only store,
+    which cannot be replaced either) or locked (no flock)."""
+    path = Path(store) / WORK_DIR / "locks"
+    if not path.is_dir():
+        return None
+    lock = FileLock(path / f"{name}.use.lock")
+    try:
+        lock.acquire(exclusive=False, blocking=True)  # waits only while an --overwrite swaps the group in
+    except (InputError, OSError):
+        return None
+    return lock
+
+
 # --------------------------------------------------------------------------------------------
 # The group
 # --------------------------------------------------------------------------------------------
@@ -312,8 +328,9 @@ class ShardedGroup:
                 problem = cls._mismatch(root, name, wanted, columns, rows)
                 if mode == "overwrite" and (n == 1 or problem):
                     if not use_lock.acquire(exclusive=True, blocking=False):
-                        raise InputError(gpath, "is being written by another segprep process; not replacing it "
-                                                "(stop that job first)")
+                        raise InputError(gpath, "is in use by another segprep process (a masks / rays job writing "
+                                                "it, or a train run reading it); not replacing it (stop that job "
+                                                "first)")
                     _move_away(gpath, tmp / f"trash-{name}-{os.getpid()}-{uuid.uuid4().hex[:8]}")
                     exists = False
                 elif problem:

@@ -90,6 +90,7 @@ from segprep.errors import (CarriedInputError, InputError, PeerFailure, ProcessL
 from segprep.file_lock import FileLock, LockingUnsupported
 from segprep.interrupts import STOP_SIGNALS, StopRequest, deferred_interrupts, stop_requests
 from segprep.labels import CLASSES, IGNORE, num_classes
+from segprep.store.sharded import hold_for_reading
 from segprep.train.config import CONFIG_NAME, TrainConfig
 from segprep.train.data import MixedBatchSampler, ScanDataset, build_index, make_loader
 from segprep.train.distributed import DistInfo, any_process, collective_device, failing_together
@@ -277,6 +278,7 @@ class Trainer:
         self.on_validation = on_validation
         self.dist, self.device = _dist_setup(cfg.device)
         self._lock: FileLock | None = None
+        self._store_holds: list[FileLock] = []  # segprep.store.sharded.hold_for_reading
         try:
             self._build(resume)
         except BaseException:
@@ -299,6 +301,9 @@ class Trainer:
             # False also when a run stopped before its first checkpoint: it starts over
             self._resuming = self._check_run_dir(resume)
             self.index = build_index(cfg)
+            # groups read all run long: no --overwrite replaces them meanwhile (taken after the store's check)
+            groups = ("rays",) * cfg.uses_rays + ("masks",) * cfg.uses_masks
+            self._store_holds = [h for g in groups if (h := hold_for_reading(cfg.store, g)) is not None]
             self.backend = resolve_backend(cfg.backend, self.device, cfg.deterministic)
             self.amp_dtype = _autocast_dtype(cfg, self.device, self.backend)
             for note in self.index.notes if self.dist.main else ():
@@ -878,6 +883,9 @@ class Trainer:
                 if self._lock is not None:
                     lock, self._lock = self._lock, None
                     lock.release()
+                for hold in self._store_holds:
+                    hold.release()
+                self._store_holds = []
             finally:
                 if self.dist.initialized_here and dist.is_initialized():
                     dist.destroy_process_group()
