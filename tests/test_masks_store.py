@@ -353,6 +353,28 @@ def test_a_reading_hold_blocks_replacing_the_group_and_never_fails_the_reader(st
     assert hold_for_reading(store, "rays") is None
 
 
+def test_calib_overwrite_does_not_replace_a_store_in_use(store, root):
+    """calib --overwrite replaces the whole store: refused (exit 2, store unchanged) while a masks / rays job or
+    a train run holds one of its groups; done once they let go."""
+    from segprep.store.sharded import hold_for_reading
+
+    run_masks(store, root, FakeGenerator(), views_per_shard=2)
+    before = digest(store)
+    hold = hold_for_reading(store, "masks")
+    calib = ("calib", "--dataset", "nuscenes", "--root", root, "--store", store, "--overwrite")
+    try:
+        r = cli_process.run(calib)
+    finally:
+        hold.release()
+    assert r.returncode == 2 and r.stderr.splitlines() == [
+        f"error: {store / 'masks'}: is in use by another segprep process (a masks / rays job writing it, or a train "
+        "run reading it); not replacing the store (stop that job first)"], r.stderr
+    assert digest(store) == before
+    r = cli_process.run(calib)
+    assert r.returncode == 0, r.stderr
+    assert not (store / "masks").exists()
+
+
 @needs_slic
 def test_a_process_given_no_shard_says_so(store, root):
     """--shard 7/8 over 6 Zarr shards: exit 0 (a job array may be larger than the work), one warning line."""

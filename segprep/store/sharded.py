@@ -202,6 +202,32 @@ def hold_for_reading(store: str | Path, name: str) -> FileLock | None:
     return lock
 
 
+def hold_every_group(store: str | Path) -> list[FileLock]:
+    """Exclusive holds on the use locks of all the store's groups, for replacing the whole store (calib
+    --overwrite): InputError naming a group that a segprep process is writing or reading. Release them after.
+    Lock files that cannot be opened or locked (a read-only store, no flock) guard nothing and are passed over."""
+    path = Path(store) / WORK_DIR / "locks"
+    holds: list[FileLock] = []
+    try:
+        for f in sorted(path.glob("*.use.lock")) if path.is_dir() else ():
+            lock = FileLock(f)
+            try:
+                free = lock.acquire(exclusive=True, blocking=False)
+            except (InputError, OSError):
+                continue
+            if not free:
+                lock.release()
+                raise InputError(Path(store) / f.name.removesuffix(".use.lock"), "is in use by another segprep "
+                                 "process (a masks / rays job writing it, or a train run reading it); not replacing "
+                                 "the store (stop that job first)")
+            holds.append(lock)
+    except BaseException:
+        for h in holds:
+            h.release()
+        raise
+    return holds
+
+
 # --------------------------------------------------------------------------------------------
 # The group
 # --------------------------------------------------------------------------------------------

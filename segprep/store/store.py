@@ -18,6 +18,7 @@ import zarr
 from segprep import __version__
 from segprep.errors import InputError, write_error
 from segprep.store.schema import SCHEMA_VERSION, describe_group, has_schema, schema_errors
+from segprep.store.sharded import hold_every_group
 
 ROW_CHUNK = 4096  # rows per chunk of the per-view / per-scan tables
 
@@ -97,6 +98,8 @@ def atomic_store(path: str | Path, overwrite: bool):
     path = Path(path)
     if path.exists() and not overwrite:
         raise InputError(path, "already exists (use --overwrite to replace it)")
+    for hold in hold_every_group(path):  # fail fast, before the new store is built; held again for the swap
+        hold.release()
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
@@ -107,9 +110,14 @@ def atomic_store(path: str | Path, overwrite: bool):
     try:
         yield group
         old = path.with_name(f".{path.name}.old-{os.getpid()}")
-        if path.exists():
-            os.replace(path, old)
-        os.replace(tmp, path)
+        holds = hold_every_group(path)  # no masks / rays job or train run is using the store being replaced
+        try:
+            if path.exists():
+                os.replace(path, old)
+            os.replace(tmp, path)
+        finally:
+            for hold in holds:
+                hold.release()
         shutil.rmtree(old, ignore_errors=True)
     except OSError as e:
         shutil.rmtree(tmp, ignore_errors=True)
