@@ -177,8 +177,12 @@ class AtomicLocalStore(LocalStore):
 # Locks
 # --------------------------------------------------------------------------------------------
 
+def _lock_path(store: str | Path) -> Path:
+    return Path(store) / WORK_DIR / "locks"
+
+
 def _lock_dir(store: Path) -> Path:
-    path = store / WORK_DIR / "locks"
+    path = _lock_path(store)
     try:
         path.mkdir(parents=True, exist_ok=True)
     except OSError as e:
@@ -191,7 +195,7 @@ def hold_for_reading(store: str | Path, name: str) -> FileLock | None:
     while it lasts, an --overwrite that would replace the group is refused (release() ends it). None where the
     group was never written here (no lock directory), or the lock file cannot be opened (a read-only store,
     which cannot be replaced either) or locked (no flock)."""
-    path = Path(store) / WORK_DIR / "locks"
+    path = _lock_path(store)
     if not path.is_dir():
         return None
     lock = FileLock(path / f"{name}.use.lock")
@@ -206,7 +210,7 @@ def hold_every_group(store: str | Path) -> list[FileLock]:
     """Exclusive holds on the use locks of all the store's groups, for replacing the whole store (calib
     --overwrite): InputError naming a group that a segprep process is writing or reading. Release them after.
     Lock files that cannot be opened or locked (a read-only store, no flock) guard nothing and are passed over."""
-    path = Path(store) / WORK_DIR / "locks"
+    path = _lock_path(store)
     holds: list[FileLock] = []
     try:
         for f in sorted(path.glob("*.use.lock")) if path.is_dir() else ():

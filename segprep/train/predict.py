@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import time
 from pathlib import Path
 
@@ -30,6 +29,7 @@ import numpy as np
 
 from segprep.errors import InputError, write_error
 from segprep.labels import train_to_raw
+from segprep.store.sharded import atomic_write
 
 __all__ = ["LAYOUTS", "prediction_path", "predict_run", "submission_meta", "write_prediction"]
 
@@ -54,22 +54,10 @@ def prediction_values(dataset: str, classes: np.ndarray, layout: str = "dataset"
     return raw.astype(np.uint8) if dataset == "nuscenes" else raw.astype(np.uint32)
 
 
-def _write_atomic(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        with open(tmp, "wb") as f:  # (not ndarray.tofile, whose short writes carry no errno)
-            f.write(data)
-        os.replace(tmp, path)
-    except OSError as e:
-        tmp.unlink(missing_ok=True)
-        raise write_error(path, e) from None
-
-
 def write_prediction(path: Path, dataset: str, classes: np.ndarray, layout: str = "dataset") -> np.ndarray:
     """Write training-class predictions (N,) in `layout`'s values; returns what was written."""
     data = prediction_values(dataset, classes, layout)
-    _write_atomic(path, data.tobytes())
+    atomic_write(path, data.tobytes(), durable=False)
     return data
 
 
@@ -120,7 +108,7 @@ def predict_run(run_dir, dataset: str, root, out, version: str | None = None, sp
         points += len(pred)
     if dataset == "nuscenes" and layout == "challenge":  # last: a folder with it holds every scan's file
         path = out / split / "submission.json"
-        _write_atomic(path, (json.dumps(submission_meta(meta.get("mode")), indent=2) + "\n").encode())
+        atomic_write(path, (json.dumps(submission_meta(meta.get("mode")), indent=2) + "\n").encode())
         files.append(str(path))
     return {"dataset": dataset, "split": split, "version": reader.version, "scans": len(scans), "points": points,
             "out": str(out), "files": files, "seconds": time.perf_counter() - t0}
