@@ -275,23 +275,26 @@ class VoxelGrid:
     def trilinear_corners(self, cyl: np.ndarray, clip: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """Trilinear interpolation over voxel centres (numpy reference of segprep/nerf/interpolate.py).
 
-        Ray samples: `clip=False` (positions as they are); LiDAR points: `clip=True`. Returns
+        Ray samples: `clip=False` (positions as they are). LiDAR points: `clip=True`, binned as Cylinder3D bins
+        them, so on the clipped axes (rho, z; phi unless periodic) a point beyond its edge voxel's centre takes
+        that voxel's value: at or past `hi` the last voxel's (which only clipped values reach), below the first
+        centre the first voxel's. Returns
         ((..., 8, 3) int64 corner bins, (..., 8) float64 weights summing to 1). Corners outside
         0 .. size-1 (no features there) have index -1 on that axis; with a periodic phi whose turn
         spans a whole number of bins P (179 for the presets) phi corners wrap modulo P.
         """
         cyl = np.asarray(cyl, dtype=np.float64)
-        if clip:
-            q = self.clip_cylindrical(cyl)
-        else:
-            q = cyl.copy()
-            q[..., 1] = self.wrap_phi(cyl[..., 1])
+        period = self.phi_period_bins
+        size = np.array(self.size)
+        q = cyl.copy()
+        q[..., 1] = self.wrap_phi(cyl[..., 1])
         g = (q - self.lo_arr) / self.interval - 0.5  # centres sit at integer coordinates
+        if clip:  # on clipped axes a point outside its voxel's centre range takes that voxel's value
+            axes = np.array([True, not self.periodic_phi, True])
+            g = np.where(axes & (q >= self.hi_arr), size - 1.0, np.where(axes, np.maximum(g, 0.0), g))
         i0 = np.floor(g).astype(np.int64)
         f = g - i0
         corners, weights = [], []
-        period = self.phi_period_bins
-        size = np.array(self.size)
         for bits in np.ndindex(2, 2, 2):
             b = np.array(bits)
             c = i0 + b

@@ -285,13 +285,24 @@ def test_outside_range_fades_to_zero_and_points_are_clipped():
     torch.testing.assert_close(far, torch.zeros_like(far))  # one voxel past the last centre: nothing
     half = interpolate_features(sp, cyl_to_xyz([c_top + [0, 0, 0.5 * IV[2]]]))[0]
     torch.testing.assert_close(half, 0.5 * top, atol=1e-9, rtol=0)
-    # points beyond the grid are clipped into it (as Cylinder3D voxelises them): rho 60 -> rho 50
-    edge = make_sparse([[0, 239, 20, 10]], channels=2)
+    # points beyond the grid are clipped into it as Cylinder3D voxelises them (rho 60 -> voxel 239, whose cell
+    # lies past rho 50: only clipped points reach it) and take that voxel's value, not a blend with voxel 238
+    edge = make_sparse([[0, 238, 20, 10], [0, 239, 20, 10], [0, 7, 20, 0], [0, 7, 20, 1]], channels=2)
+    f238, f239, f_bottom = edge.features[2], edge.features[3], edge.features[0]
     c = centre([239, 20, 10])
-    pt = interpolate_features(edge, cyl_to_xyz([[60.0, c[1], c[2]]]), clip=True)[0]
-    u_rho = 50.0 / IV[0] - 0.5  # 238.5: half way between voxel 238 (absent) and 239
-    torch.testing.assert_close(pt, (1 - (239 - u_rho)) * edge.features[0], atol=1e-9, rtol=0)
+    for rho in (50.0, 50.1, 60.0):
+        pt = interpolate_features(edge, cyl_to_xyz([[rho, c[1], c[2]]]), clip=True)[0]
+        torch.testing.assert_close(pt, f239, atol=1e-9, rtol=0)
     assert bool((interpolate_features(edge, cyl_to_xyz([[60.0, c[1], c[2]]])) == 0).all())  # ray samples: not clipped
+    # below the first z centre (and below the grid, z -4.5): the bottom voxel's value, not half of it
+    c0 = centre([7, 20, 0])
+    for z in (-4.5, -4.0, c0[2] - 0.1):
+        pt = interpolate_features(edge, cyl_to_xyz([[c0[0], c0[1], z]]), clip=True)[0]
+        torch.testing.assert_close(pt, f_bottom, atol=1e-9, rtol=0)
+    # inside the grid points interpolate as samples do: a quarter of the way from voxel 238's centre to 239's
+    rho = centre([238, 20, 10])[0] + 0.25 * IV[0]
+    pt = interpolate_features(edge, cyl_to_xyz([[rho, c[1], c[2]]]), clip=True)[0]
+    torch.testing.assert_close(pt, 0.75 * f238 + 0.25 * f239, atol=1e-9, rtol=0)
 
 
 def test_batches_are_separate_and_hash_fallback_matches(monkeypatch):
@@ -427,7 +438,7 @@ def test_rendering_matches_direct_formula_on_one_ray():
 def test_predict_points_is_the_field_at_points():
     sp, field, *_ = _setup_render(seed=6)
     ind = sp.indices.numpy()
-    sel = (ind[:, 0] == 1) & (ind[:, 1] < 239) & (ind[:, 3] < 19)  # outermost layers hold clipped points only
+    sel = ind[:, 0] == 1  # the outermost layers too (their centres lie past hi: clipped there)
     pts = cyl_to_xyz(centre(ind[sel, 1:]))
     out = predict_points(field, sp, pts, torch.ones(len(pts), dtype=torch.int64))
     ref = field(sp.features[torch.as_tensor(sel)])

@@ -22,7 +22,9 @@ voxel past the outermost centres and are zero (the field then predicts MLP(0), a
 samples more than one voxel outside. Clipping ray samples into the grid (as Cylinder3D clips points)
 would smear the outermost voxel layer along every ray leaving the grid (all upward rays leave through
 z = 2), so ray samples are never clipped. Labeled LiDAR points are clipped (`clip=True`) so that a point
-interpolates at the coordinate Cylinder3D binned it by.
+interpolates around the voxel Cylinder3D binned it in: on rho and z, a point at or past `hi` sits at the
+last voxel's centre (that voxel holds only clipped points: the (size - 1) interval puts its cell past
+`hi`), and one below the first centre at the first voxel's.
 
 Agreement with the rays module (segprep.voxel_grid / segprep.rays.cover): a ray sample TRAVERSES the
 voxel of its unclipped bin index when that index is inside the grid (`VoxelGrid.sample_ids`); that
@@ -158,15 +160,13 @@ def _continuous(grid: VoxelGrid, positions: torch.Tensor, clip: bool):
     q = to_cylindrical(positions.to(dtype))
     lo = torch.tensor(grid.lo, dtype=dtype, device=positions.device)
     iv = torch.tensor(np.asarray(grid.interval), dtype=dtype, device=positions.device)
-    if clip:  # as Cylinder3D bins points; a periodic phi needs no clip (corners wrap)
-        hi = torch.tensor(grid.hi, dtype=dtype, device=positions.device)
-        if grid.periodic_phi:
-            lo_c, hi_c = lo.clone(), hi.clone()
-            lo_c[1], hi_c[1] = -torch.inf, torch.inf
-            q = torch.minimum(torch.maximum(q, lo_c), hi_c)
-        else:
-            q = torch.minimum(torch.maximum(q, lo), hi)
     u = (q - lo) / iv - 0.5
+    if clip:  # as Cylinder3D bins points: past hi the last voxel (only clipped values reach it), below the
+        # first centre the first; a periodic phi needs no clip (corners wrap)
+        hi = torch.tensor(grid.hi, dtype=dtype, device=positions.device)
+        last = torch.tensor(grid.size, dtype=dtype, device=positions.device) - 1
+        axes = torch.tensor([True, not grid.periodic_phi, True], device=positions.device)
+        u = torch.where(axes & (q >= hi), last, torch.where(axes, u.clamp(min=0), u))
     base = torch.floor(u)
     return base.to(torch.int64), u - base
 
