@@ -108,6 +108,21 @@ def test_every_loss_term_decreases_on_a_fixed_batch(data, tmp_path):
         assert hist[-1][term] < hist[0][term], (term, [h[term] for h in hist])
 
 
+def test_vox_loss_on_points_is_its_own_term_and_goes_down(data, tmp_path):
+    """vox_loss "points" (ScribbleKITTI's default) trains the vox head on the points' logits: same init and
+    batch, another value than on voxel labels, and it decreases."""
+    from segprep.train.engine import Trainer
+
+    hist = {}
+    for on in ("voxels", "points"):
+        tr = Trainer(tiny(data, mode="sup-only", vox_loss=on, schedule="constant", lr=3e-3, max_points=2000),
+                     tmp_path / on)
+        batch = _fixed_batch(tr)
+        hist[on] = [tr.train_step(batch)["vox3d"] for _ in range(4)]
+    assert hist["points"][-1] < hist["points"][0], hist
+    assert abs(hist["points"][0] - hist["voxels"][0]) > 1e-4, hist
+
+
 # ---- modes --------------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("mode", ["sup-only", "no-sam", "perspective"])
@@ -1052,6 +1067,11 @@ def test_config_files_and_presets(tmp_path, data):
     cfg = tiny(data)
     assert (cfg.beta, cfg.lam, cfg.mu, cfg.nu, cfg.gamma_start, cfg.gamma_end) == (0.5, 0.1, 3.0, 1.0, 1.0, 0.0)
     assert cfg.threshold == 1.6 and dataclasses.replace(cfg, dataset="semantickitti").threshold == 1.8
+    # L3D_vox on voxel labels, but on points for ScribbleKITTI (scribbles: most voxels vote ignore); a setting wins
+    assert [dataclasses.replace(cfg, dataset=d).vox_loss_on for d in ("nuscenes", "semantickitti", "scribblekitti")] \
+        == ["voxels", "voxels", "points"]
+    assert dataclasses.replace(cfg, dataset="scribblekitti", vox_loss="voxels").vox_loss_on == "voxels"
+    assert dataclasses.replace(cfg, vox_loss="points").vox_loss_on == "points"
     cfg.save(tmp_path / "c.json")
     assert TrainConfig.load(tmp_path / "c.json") == cfg
     (tmp_path / "bad.json").write_text('{"widht": 3}')

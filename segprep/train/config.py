@@ -1,6 +1,6 @@
 """Every training setting in one dataclass, loaded from / saved to a JSON or YAML file.
 
-Resolution order (later wins): the dataclass defaults, the dataset preset (`H_th`), a config file
+Resolution order (later wins): the dataclass defaults, the dataset preset (`H_th`, `vox_loss`), a config file
 (`--config FILE`, JSON or YAML; keys are the field names below), then the options given on the
 command line. The resolved config is saved as RUN_DIR/config.json and a resumed run reads it back.
 
@@ -28,6 +28,9 @@ MODES = ("nerf", "sup-only", "no-sam", "perspective")
 NEEDS_RAYS = ("nerf", "no-sam")
 NEEDS_MASKS = ("nerf", "perspective")
 HAS_NERF_HEAD = ("nerf", "no-sam")
+# ScribbleKITTI labels ~8 % of the points (scribbles), so a voxel's majority vote is mostly ignore: its
+# authors' Cylinder3D (ouenal/scribblekitti) computes the loss on the points' logits instead
+VOX_LOSS_PRESETS = {"scribblekitti": "points"}
 CONFIG_NAME = "config.json"
 
 # settings a resumed run may change (everything else must equal the saved config)
@@ -77,7 +80,8 @@ class TrainConfig:
     nu: float = 1.0  # Lovasz weight in every term
     gamma_start: float = 1.0  # L3D_nerf weight, linear per epoch from gamma_start ...
     gamma_end: float = 0.0  # ... to gamma_end at the last epoch
-    vox_loss: str = "voxels"  # L3D_vox on voxel labels by majority vote ("voxels", Cylinder3D) or on points
+    vox_loss: str | None = None  # L3D_vox on voxel labels by majority vote ("voxels", Cylinder3D) or on points;
+    # None = the dataset preset (VOX_LOSS_PRESETS)
     entropy_threshold: float | None = None  # H_th; None = the dataset preset
     entropy_log_base: float = math.e
     perspective_entropy_filter: bool = False  # perspective mode: also require H_S < H_th (the paper's ablation: no)
@@ -117,6 +121,11 @@ class TrainConfig:
         if self.entropy_threshold is not None:
             return float(self.entropy_threshold)
         return ENTROPY_THRESHOLDS[self.dataset]
+
+    @property
+    def vox_loss_on(self) -> str:
+        """"voxels" or "points": `vox_loss`, or the dataset preset."""
+        return self.vox_loss or VOX_LOSS_PRESETS.get(self.dataset, "voxels")
 
     @property
     def uses_rays(self) -> bool:
@@ -188,7 +197,7 @@ class TrainConfig:
             bad("--width and nerf_hidden must be positive")
         if self.workers < 0:
             bad("--workers must be >= 0")
-        if self.vox_loss not in ("voxels", "points"):
+        if self.vox_loss not in (None, "voxels", "points"):
             bad(f"vox_loss must be 'voxels' or 'points', got {self.vox_loss!r}")
         if self.schedule not in ("onecycle", "constant"):
             bad(f"schedule must be 'onecycle' or 'constant', got {self.schedule!r}")

@@ -4,9 +4,9 @@ One step. The labeled and unlabeled scans of a batch go through Cylinder3D toget
 tensor; the batch index tells them apart; labeled scans first). Then, per mode:
 
 - L3D_vox (every mode): the vox3D head against the labeled scans' ground truth. With
-  vox_loss="voxels" (the default, Cylinder3D's) on voxel labels by majority vote of the voxel's points
-  (ignore counts as a vote, so a voxel most of whose points are unlabeled is ignored; ties go to the
-  lowest class index); with vox_loss="points" on each point's voxel logits.
+  vox_loss="voxels" (Cylinder3D's; the default but for ScribbleKITTI) on voxel labels by majority vote of the
+  voxel's points (ignore counts as a vote, so a voxel most of whose points are unlabeled is ignored; ties
+  go to the lowest class index); with vox_loss="points" on each point's voxel logits.
 - L3D_nerf (nerf, no-sam): the NeRF field evaluated at the labeled points (trilinear interpolation of
   the voxel features at each point's clipped position) against their labels, weighted gamma (linear
   per epoch from gamma_start to gamma_end).
@@ -584,7 +584,7 @@ class Trainer:
         values = {}
 
         def vox_term(labels):
-            if cfg.vox_loss == "voxels":
+            if cfg.vox_loss_on == "voxels":
                 vl = voxel_majority(row, labels, V, C)
                 keep = vl != IGNORE
                 return vox_logits[keep], vl[keep]
