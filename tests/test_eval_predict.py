@@ -208,6 +208,32 @@ def test_eval_and_predict_refuse_bad_input(data, run, tmp_path):
     assert num_classes("nuscenes") == 16
 
 
+def test_predict_refuses_to_write_over_the_datasets_labels(data, run, tmp_path):
+    """nuScenes predictions go where its ground truth lives (lidarseg/<version>/): --out ROOT, or an --out whose
+    lidarseg/ is the root's (a link), is one line, exit 2, every label file unchanged."""
+    import shutil
+
+    root = tmp_path / "root"
+    shutil.copytree(data["n_root"], root)
+    labels = {p: p.read_bytes() for p in (root / "lidarseg").rglob("*.bin")}
+    assert labels
+    linked = tmp_path / "linked"
+    linked.mkdir()
+    (linked / "lidarseg").symlink_to(root / "lidarseg")
+    for out, problem in ((root, "is the dataset root"), (linked, "is a label file of the dataset")):
+        r = segprep_cli("predict", "--run", run, "--dataset", "nuscenes", "--root", root, "--out", out,
+                        "--split", "val")
+        assert r.returncode == 2 and r.stderr.count("\n") == 1 and problem in r.stderr, r.stderr
+    assert {p: p.read_bytes() for p in (root / "lidarseg").rglob("*.bin")} == labels
+    # KITTI's predictions/ beside labels/ is that dataset's own layout: --out ROOT is fine there
+    k = tmp_path / "k"
+    shutil.copytree(data["k_root"], k)
+    from segprep.datasets import open_dataset
+    from segprep.train.predict import refuse_label_targets
+
+    refuse_label_targets(open_dataset("semantickitti", k, split="all", cameras=False), k, "dataset", "all")
+
+
 def test_scan_loader_threads_read_ahead_in_order_and_raise_a_bad_scan_at_its_turn(data, tmp_path):
     """eval / predict / validation read scans in threads (no fork mid-run): the scans come in order, as read
     inline; a scan that cannot be read raises its InputError when its turn comes, after the ones before it;

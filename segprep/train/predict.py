@@ -31,7 +31,8 @@ from segprep.errors import InputError, write_error
 from segprep.labels import train_to_raw
 from segprep.store.sharded import atomic_write
 
-__all__ = ["LAYOUTS", "prediction_path", "predict_run", "submission_meta", "write_prediction"]
+__all__ = ["LAYOUTS", "prediction_path", "predict_run", "refuse_label_targets", "submission_meta",
+           "write_prediction"]
 
 LAYOUTS = ("dataset", "challenge")
 SAM_MODES = ("nerf", "perspective")  # the modes whose training read SAM masks
@@ -67,6 +68,23 @@ def submission_meta(mode: str | None) -> dict:
                      "use_external": mode in SAM_MODES}}
 
 
+def refuse_label_targets(reader, out: Path, layout: str, split: str) -> None:
+    """InputError where predictions into `out` would replace the dataset's own labels: nuScenes' layout puts
+    them where its ground truth lives (ROOT/lidarseg/<version>/), so --out ROOT is refused, as is any
+    prediction file that is a scan's label file. (KITTI's predictions/ beside labels/ is its own convention.)"""
+    root = Path(reader.root).resolve()
+    if reader.name == "nuscenes" and out.resolve() == root:
+        raise InputError(out, "is the dataset root, whose lidarseg/ files are the ground truth the predictions "
+                              "would replace; pick another --out")
+    for info in reader.scans:
+        if info.label is None:
+            continue
+        path = prediction_path(out, reader.name, info.id, reader.version, layout, split)
+        if path.resolve() == (root / info.label).resolve():
+            raise InputError(path, "is a label file of the dataset, which the prediction would replace; pick "
+                                   "another --out")
+
+
 def predict_run(run_dir, dataset: str, root, out, version: str | None = None, split: str = "val",
                 device: str = "auto", workers: int = 0, backend: str = "auto", progress=lambda it: it,
                 layout: str = "dataset") -> dict:
@@ -85,11 +103,12 @@ def predict_run(run_dir, dataset: str, root, out, version: str | None = None, sp
     if dataset == "nuscenes" and layout == "challenge" and reader.version == "v1.0-mini" and split not in ("mini_train", "mini_val"):
         raise InputError(None, f"the challenge layout of v1.0-mini is per mini split: the devkit's {split} set "
                                "names scenes v1.0-mini lacks (pass --split mini_val or mini_train)")
+    if not reader.scans:
+        raise InputError(root, f"no scans in split {split!r}")
+    refuse_label_targets(reader, Path(out), layout, split)
     # the LiDAR files only: predictions need no ground truth (a test split has none, a broken label file is
     # not predict's concern)
     scans = [dataclasses.replace(info, label=None) for info in reader.scans]
-    if not scans:
-        raise InputError(root, f"no scans in split {split!r}")
     for info in scans:  # file sizes (cheap): a truncated scan is refused before anything is written
         reader.verify(info)
     out = Path(out)
