@@ -151,3 +151,38 @@ def test_bad_input_is_one_line_exit_2_and_writes_nothing(datasets, tmp_path, cas
     assert lines[0].startswith("error: ") and str(named) in lines[0], lines[0]
     assert re.search(problem, lines[0]), lines[0]
     assert not store.exists() and not list(tmp_path.glob(".s.zarr*"))
+
+
+def test_calib_never_replaces_the_dataset_or_a_folder_that_is_not_a_store(datasets, tmp_path):
+    """--store equal to the root, or a folder holding it, and an existing folder or Zarr store that is not
+    segprep's: one line, exit 2, with or without --overwrite, and every file stays. A segprep store and an empty
+    folder are replaced."""
+    import json
+
+    data = tmp_path / "data"
+    root = data / "nuscenes"
+    shutil.copytree(datasets / "nuscenes", root)
+    other = tmp_path / "mine"
+    other.mkdir()
+    (other / "thesis.tex").write_text("t")
+    zarr_other = tmp_path / "other.zarr"
+    zarr_other.mkdir()
+    (zarr_other / "zarr.json").write_text(json.dumps({"zarr_format": 3, "node_type": "group", "attributes": {}}))
+
+    def files():
+        return sorted((p, p.read_bytes()) for p in tmp_path.rglob("*") if p.is_file())
+
+    before = files()
+    for store, problem in ((root, "is or holds the dataset root"), (data, "is or holds the dataset root"),
+                           (other, "is not a segprep store"), (zarr_other, "is not a segprep store")):
+        for extra in ((), ("--overwrite",)):
+            r = segprep("calib", "--dataset", "nuscenes", "--root", root, "--store", store, *extra)
+            assert r.returncode == 2 and r.stderr.count("\n") == 1, r.stderr
+            assert r.stderr.startswith(f"error: {store}: ") and problem in r.stderr, r.stderr
+    assert files() == before
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    for store in (empty, empty):  # an empty folder, then the segprep store it became
+        r = segprep("calib", "--dataset", "nuscenes", "--root", root, "--store", store, "--overwrite")
+        assert r.returncode == 0, r.stderr
+    assert (empty / "scans").is_dir()

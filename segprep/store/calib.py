@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from collections.abc import Callable, Iterable
 from pathlib import Path
 
@@ -22,6 +23,29 @@ def check_view_calibration(view, root: Path) -> None:
     for T in (view.T_lidar_cam, view.T_lidar_cam_lidar_time):
         if not rigid_mask(T):
             raise InputError(where, f"camera-to-LiDAR transform of {view.camera} is not a rigid transform")
+
+
+def is_segprep_store(path: Path) -> bool:
+    """Whether `path` is a store segprep may replace: its zarr.json names a segprep store, or is unreadable
+    (a damaged one). Another Zarr store, or any other folder, is not."""
+    meta = path / "zarr.json"
+    if not meta.is_file():
+        return False
+    try:
+        return "segprep" in json.loads(meta.read_bytes()).get("attributes", {})
+    except (ValueError, AttributeError, OSError):
+        return True
+
+
+def check_store_target(store: Path, root: Path) -> None:
+    """Refuse a --store that calib must not create or replace: the dataset root or a folder holding it, and an
+    existing path that is neither a segprep store nor an empty folder (its files are somebody's)."""
+    s, r = Path(store).resolve(), Path(root).resolve()
+    if s == r or s in r.parents:
+        raise InputError(store, f"is or holds the dataset root {root}; put the store elsewhere")
+    if s.exists() and not is_segprep_store(s) and not (s.is_dir() and not any(s.iterdir())):
+        raise InputError(store, "exists and is not a segprep store; not replacing it (pick another --store, or "
+                                "remove it yourself)")
 
 
 def read_view_calibration(top, store: str | Path, rows=slice(None),
@@ -96,6 +120,7 @@ def write_calibration(
     An existing store is left alone when it already holds exactly this calibration, refused when
     it holds another one (or another dataset or schema version), and replaced with `overwrite`.
     """
+    check_store_target(store, reader.root)
     scans = reader.scans
     if not scans:
         raise InputError(reader.root, f"no scans in split {reader.split!r}")
