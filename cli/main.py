@@ -92,7 +92,8 @@ def interrupted_line(argv: list[str], what: str = "interrupted") -> str:
     if command in RESUMABLE:
         return f"error: {what}; what is finished is kept: rerun with --resume to continue"
     if command == "demo":
-        return f"error: {what}; rerun the same command to continue the demo"
+        again = "rerun it without --overwrite" if "--overwrite" in argv else "rerun the same command"
+        return f"error: {what}; {again} to continue the demo"
     return f"error: {what}"
 
 

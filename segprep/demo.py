@@ -31,8 +31,8 @@ dominate the demo). With a real checkpoint (`segprep export-sam --checkpoint`) o
 **Reruns.** DIR/demo.json records the settings and every finished step, written after each step. A
 rerun on a DIR whose demo is unfinished continues it (finished steps skipped; masks and rays resume
 their groups view by view, training resumes from its checkpoint). A finished demo, a demo with other
-settings or a non-empty directory that is not a demo is refused unless `overwrite`, which removes the
-demo's own outputs (the names above; nothing else in DIR) and starts again.
+settings is refused unless `overwrite`, which removes the demo's own outputs (the names above; nothing else
+in DIR) and starts again. A non-empty directory without DIR/demo.json is refused even with `overwrite`.
 
 The library never prints: `report(event, info)` receives "start" / "done" / "skip" events (the CLI
 prints them) and `progress(desc, unit)` makes progress wrappers for iterables (the CLI's tqdm).
@@ -413,6 +413,9 @@ def _prepare(out: Path, settings: DemoSettings, overwrite: bool) -> tuple[dict, 
         if not overwrite:
             raise InputError(out, "exists and is not empty (use --overwrite to replace the demo's outputs in it, "
                                   "or another --out)")
+        if not (out / RECORD_NAME).is_file():  # its data/, runs/ ... are somebody else's
+            raise InputError(out, f"is not empty and holds no demo ({RECORD_NAME}); not replacing anything in it "
+                                  "(use an empty or new --out)")
         for name in OWNED:
             p = out / name
             if p.is_dir() and not p.is_symlink():

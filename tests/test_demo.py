@@ -100,6 +100,22 @@ def test_not_a_demo_directory_is_refused(tmp_path):
     with pytest.raises(InputError, match="not empty"):
         run_demo(tmp_path, DemoSettings())
     assert sorted(p.name for p in tmp_path.iterdir()) == ["keep.txt"]
+    # --overwrite replaces a demo's outputs only: folders that happen to carry its names are somebody's
+    (tmp_path / "data").mkdir()
+    (tmp_path / "data" / "thesis.tex").write_text("mine")
+    (tmp_path / "runs").mkdir()
+    with pytest.raises(InputError, match="holds no demo"):
+        run_demo(tmp_path, DemoSettings(), overwrite=True)
+    assert sorted(str(p.relative_to(tmp_path)) for p in tmp_path.rglob("*")) == [
+        "data", "data/thesis.tex", "keep.txt", "runs"]
+
+
+def test_the_interrupted_demo_line_says_how_to_continue():
+    from segprep.cli.main import interrupted_line
+
+    assert interrupted_line(["demo", "--out", "d"]).endswith("rerun the same command to continue the demo")
+    assert interrupted_line(["demo", "--out", "d", "--overwrite"]).endswith(
+        "rerun it without --overwrite to continue the demo")
 
 
 def test_bad_setting_is_exit_2(tmp_path):
