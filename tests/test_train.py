@@ -14,6 +14,7 @@ import dataclasses
 import json
 import math
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -1127,6 +1128,37 @@ def test_bad_input_is_one_line_exit_2(data, tmp_path):
         r = segprep_cli("train", *argv, "--out", tmp_path / "cli", "--width", 4, "--max-steps", 1)
         assert r.returncode == 2, r.stderr
         assert r.stderr.startswith("error: ") and r.stderr.count("\n") == 1 and msg in r.stderr, r.stderr
+
+
+@pytest.mark.parametrize("setting,value,msg", [
+    ("lr", -1, "lr must be positive, got -1"), ("lr", float("nan"), "lr must be a finite number"),
+    ("epochs", 2.5, "epochs must be an integer, got 2.5"), ("density_bias", "x", "density_bias must be a finite number or null"),
+    ("threads", 0, "threads must be at least 1"), ("grad_clip", 0, "grad_clip must be positive"),
+    ("entropy_threshold", -1, "entropy_threshold must be positive"), ("augment", "yes", "augment must be true or false"),
+    ("pct_start", 1.0, "pct_start must be in (0, 1)")])
+def test_a_bad_setting_is_refused_before_the_run_directory_is_written(data, tmp_path, setting, value, msg):
+    from segprep.train.config import resolve_config
+
+    base = tiny(data).to_dict()
+    with pytest.raises(InputError, match=re.escape(msg)):
+        resolve_config({**base, setting: value})
+
+
+def test_settings_are_coerced_where_a_config_file_is_loose(data):
+    from segprep.train.config import resolve_config
+
+    cfg = resolve_config({**tiny(data).to_dict(), "epochs": 3.0, "lr": "1e-3"})  # YAML 1.1 reads 1e-3 as a string
+    assert cfg.epochs == 3 and type(cfg.epochs) is int and cfg.lr == 1e-3
+
+
+def test_a_bad_setting_through_the_cli_writes_no_run(data, tmp_path):
+    conf = tmp_path / "c.json"
+    conf.write_text(json.dumps({"epochs": 2.5}))
+    run = tmp_path / "run"
+    r = segprep_cli("train", "--dataset", "nuscenes", "--root", data["n_root"], "--store", data["n_store"],
+                    "--config", conf, "--lr", -1, "--out", run)
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "must be" in r.stderr, r.stderr
+    assert not run.exists()
 
 
 # ---- geometry end to end, no learning (issue 5 section 6) ------------------------------------------

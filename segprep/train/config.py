@@ -173,6 +173,7 @@ class TrainConfig:
         def bad(problem):
             raise InputError(None, problem)
 
+        self._check_types()
         if not self.dataset:
             bad("--dataset is required")
         if self.dataset not in DATASETS:
@@ -213,11 +214,55 @@ class TrainConfig:
             bad(f"lidar_rays needs a NeRF head (modes nerf, no-sam), not mode {self.mode}")
         if self.val_every < 0:
             bad("--val-every must be >= 0 (0: no validation)")
-        for name in ("max_points", "rays_per_view", "log_every", "checkpoint_every", "samples"):
+        for name in ("max_points", "rays_per_view", "log_every", "checkpoint_every", "samples", "threads",
+                     "prefetch_factor"):
             v = getattr(self, name)
             if v is not None and int(v) < 1:
                 bad(f"{name} must be at least 1")
+        for name in ("lr", "div_factor", "final_div_factor", "grad_clip", "entropy_threshold"):  # 0 would learn nothing
+            v = getattr(self, name)
+            if v is not None and v <= 0:
+                bad(f"{name} must be positive, got {v}")
+        for name in ("weight_decay", "beta", "lam", "mu", "nu", "gamma_start", "gamma_end", "rotate_deg",
+                     "translate_std"):
+            if getattr(self, name) < 0:
+                bad(f"{name} must be >= 0, got {getattr(self, name)}")
+        if not 0 < self.pct_start < 1:
+            bad(f"pct_start must be in (0, 1), got {self.pct_start}")
+        if self.entropy_log_base <= 1:
+            bad(f"entropy_log_base must be above 1, got {self.entropy_log_base}")
+        if self.labeled_fraction is not None and not 0 < self.labeled_fraction <= 1:
+            bad(f"--labeled-fraction must be in (0, 1], got {self.labeled_fraction}")
         return self
+
+    def _check_types(self) -> None:
+        """Each setting of its annotated type (a config file can hold anything); finite numbers; an integral float
+        where an int is due becomes that int."""
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            kinds = [k.strip() for k in str(f.type).split("|")]
+            if v is None and "None" in kinds:
+                continue
+            kind = kinds[0]
+            if kind == "int" and isinstance(v, float) and v.is_integer():
+                v = int(v)
+                setattr(self, f.name, v)
+            if kind == "float" and isinstance(v, str):  # YAML 1.1 reads 1e-3 (no dot) as a string
+                try:
+                    v = float(v)
+                    setattr(self, f.name, v)
+                except ValueError:
+                    pass
+            ok = {"bool": lambda: isinstance(v, bool),
+                  "int": lambda: isinstance(v, int) and not isinstance(v, bool),
+                  "float": lambda: isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v),
+                  "str": lambda: isinstance(v, str),
+                  "dict": lambda: isinstance(v, dict)}[kind]()
+            if not ok:
+                want = {"bool": "true or false", "int": "an integer", "float": "a finite number", "str": "a string",
+                        "dict": "a mapping"}[kind]
+                raise InputError(None, f"{f.name} must be {want}" + (" or null" if "None" in kinds else "")
+                                       + f", got {v!r}")
 
 
 def load_config_file(path: str | Path) -> dict:
