@@ -199,6 +199,10 @@ def test_eval_and_predict_refuse_bad_input(data, run, tmp_path):
     (tmp_path / "empty").mkdir()
     r = segprep_cli("eval", "--run", tmp_path / "empty", "--dataset", "nuscenes", "--root", data["n_root"])
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "no inference model" in r.stderr, r.stderr
+    for name in ("checkpoint.pt", "config.json"):  # a run's other files: torch's message would run on for lines
+        r = segprep_cli("eval", "--run", run / name, "--dataset", "nuscenes", "--root", data["n_root"])
+        assert r.returncode == 2 and r.stderr.count("\n") == 1, r.stderr
+        assert r.stderr == f"error: {run / name}: is not an inference model: pass the run directory or its model.pt\n"
     with pytest.raises(InputError, match="trained on nuscenes"):
         evaluate(run, "semantickitti", data["k_root"], split="train")
     with pytest.raises(InputError, match="no inference model"):

@@ -1115,6 +1115,15 @@ def test_bad_input_is_one_line_exit_2(data, tmp_path):
     train(tiny(data, store=str(no_masks), mode="no-sam", max_steps=1, max_points=500, rays_per_view=10),
           tmp_path / "nosam")  # needs rays only
     refused("holds dataset 'semantickitti', not 'nuscenes'", store=str(data["k_store"]))
+    import zarr
+
+    stale = _store_without(data, tmp_path / "stale")  # rays computed before these masks: no segment ids
+    src = zarr.open_group(str(stale / "rays"), mode="r+")["masks_source"]
+    src[...] = 999  # another masks job's
+    refused(r"\d+ views' rays carry mask segment ids of other masks than the store's \(run `segprep rays "
+            r"--segments-only`\)", store=str(stale))
+    src[::2] = 0  # (not all: a shard of fill values only is not written)
+    refused(r"\d+ views' rays carry no mask segment ids \(run `segprep rays --segments-only`\)", store=str(stale))
     (tmp_path / "empty.txt").write_text("")
     refused("labeled subset is empty", labeled_list=str(tmp_path / "empty.txt"))
     refused("needs unlabeled train scans", labeled_fraction=1.0)

@@ -165,10 +165,17 @@ def test_render_view_arrays(vdata):
 
 
 def test_render_refuses_a_run_without_nerf_head(vdata, tmp_path):
-    from segprep.viz.render import render_figure
+    from segprep.viz.render import render_figure, render_view
 
     with pytest.raises(InputError, match="no NeRF head"):
         render_figure(tmp_path / "x.png", vdata["runs"]["sup-only"], store=vdata["store"], root=vdata["root"], view=0)
+    H, W = _hw(vdata, 1)
+    with pytest.raises(InputError, match=f"--stride {2 * H + 1} leaves no pixel of view 1's {W} x {H} image"):
+        render_view(vdata["runs"]["nerf"], store=vdata["store"], root=vdata["root"], view=1, stride=2 * H + 1,
+                    device="cpu")
+    r = render_view(vdata["runs"]["nerf"], store=vdata["store"], root=vdata["root"], view=1, stride=2 * H - 1,
+                    device="cpu")  # the widest grid that still has a row: one pixel centre per column block
+    assert r["classes"].shape == (1, len(range(H - 1, W, 2 * H - 1)))
 
 
 def test_masks_and_rays_figures_do_not_import_torch(vdata, tmp_path):

@@ -218,8 +218,8 @@ def build_index(cfg: TrainConfig) -> DataIndex:
             bad = [v for v in uviews if src[v] != source]
             if bad:
                 zero = sum(1 for v in bad if src[v] == 0)
-                raise InputError(store_path / "rays", f"{len(bad)} views' rays carry {'no' if zero else 'other'} "
-                                                      "mask segment ids than the store's masks (run "
+                what = "no mask segment ids" if zero else "mask segment ids of other masks than the store's"
+                raise InputError(store_path / "rays", f"{len(bad)} views' rays carry {what} (run "
                                                       "`segprep rays --segments-only`)")
     return index
 

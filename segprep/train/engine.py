@@ -96,6 +96,7 @@ from segprep.train.data import MixedBatchSampler, ScanDataset, build_index, make
 from segprep.train.distributed import DistInfo, any_process, collective_device, failing_together
 from segprep.train.losses import combined_loss, semantic_loss
 from segprep.train.model import (
+    CHECKPOINT_NAME,
     MODEL_NAME,
     SegmentationModel,
     atomic_torch_save,
@@ -107,7 +108,6 @@ from segprep.train.validation import BEST_MODEL_NAME, VAL_NAME, ValidationSet, a
 
 __all__ = ["CHECKPOINT_NAME", "METRICS_NAME", "Trainer", "resolve_device", "train", "voxel_majority"]
 
-CHECKPOINT_NAME = "checkpoint.pt"
 LOCK_NAME = ".segprep-train.lock"  # flock'ed by the run's rank 0 (a second train on the directory is refused)
 METRICS_NAME = "metrics.jsonl"
 CHECKPOINT_FORMAT = "segprep-train-checkpoint-1"

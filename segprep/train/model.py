@@ -30,6 +30,7 @@ __all__ = ["MODEL_FORMAT", "MODEL_NAME", "SegmentationModel", "atomic_torch_save
            "remove_stale_temporaries", "save_inference_model"]
 
 MODEL_NAME = "model.pt"
+CHECKPOINT_NAME = "checkpoint.pt"  # the training state beside it (segprep.train.engine)
 MODEL_FORMAT = "segprep-inference-model-1"
 
 
@@ -131,7 +132,10 @@ def load_inference_model(run_dir: str | Path, device: str | torch.device = "cpu"
     try:
         doc = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:
-        raise InputError(path, f"cannot read the model ({type(e).__name__}: {e})") from None
+        if path.name == CHECKPOINT_NAME or path.suffix == ".json":  # a run's other files
+            raise InputError(path, f"is not an inference model: pass the run directory or its {MODEL_NAME}") from None
+        first = str(e).strip().splitlines()[0] if str(e).strip() else ""  # torch's advice runs on for lines
+        raise InputError(path, f"cannot read the model ({type(e).__name__}: {first})") from None
     if not isinstance(doc, dict) or doc.get("format") != MODEL_FORMAT:
         fmt = doc.get("format") if isinstance(doc, dict) else None
         raise InputError(path, f"not a segprep inference model (format {fmt!r})")

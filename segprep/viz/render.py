@@ -114,6 +114,8 @@ def render_view(run_dir: str | Path, *, store: str | Path, root: str | Path, dat
     top = open_viz_store(store, dataset)
     i = resolve_view(top, store, view, camera, scan)
     v = view_info(top, store, i)
+    if (stride - 1) // 2 >= min(v.hw):  # the first pixel centre of the grid lies outside the image
+        raise InputError(None, f"--stride {stride} leaves no pixel of view {i}'s {v.hw[1]} x {v.hw[0]} image")
     ds = top.attrs["segprep"]["dataset"]
     dev = resolve_device(device)
     model, cfg = load_run_model(run_dir, dev)
