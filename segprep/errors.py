@@ -6,6 +6,7 @@ and an OSError (the environment failing: disk full, I/O error) into one line nam
 
 from __future__ import annotations
 
+import codecs
 import errno
 from pathlib import Path
 
@@ -57,6 +58,25 @@ class CarriedInputError:
 
     def error(self) -> InputError:
         return InputError(self.path, self.problem)
+
+
+def read_text(path: str | Path, what: str = "file") -> str:
+    """The text of the UTF-8 file `path` (a leading byte-order mark dropped), for every reader of a text input.
+
+    A file that cannot be read or is not UTF-8 is bad input: InputError naming `path`, with "cannot read the
+    {what} (reason)" or "not UTF-8 text (byte 0xNN at offset N, line L)"; the offset counts from the file's
+    start, so a hex dump finds the byte.
+    """
+    try:
+        data = Path(path).read_bytes()
+    except OSError as e:
+        raise InputError(path, f"cannot read the {what} ({e.strerror or e})") from None
+    try:
+        return data.decode("utf-8-sig")  # -sig: drops the byte-order mark some Windows editors write
+    except UnicodeDecodeError as e:
+        at = e.start + (len(codecs.BOM_UTF8) if data.startswith(codecs.BOM_UTF8) else 0)  # counted after a BOM
+        line = data.count(b"\n", 0, at) + 1
+        raise InputError(path, f"not UTF-8 text (byte 0x{data[at]:02x} at offset {at}, line {line})") from None
 
 
 # a location this user cannot write (permission, read-only file system), or one a file or directory is in the

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import re
 import shutil
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -385,3 +386,99 @@ def test_scribble_train_sequence_without_scribbles(scribble, tmp_path):
         ScribbleKittiReader(root)
     assert e.value.path == str(root / "sequences/00/scribbles")
     assert len(ScribbleKittiReader(root, split="val").scans) == 2
+
+
+# --- numbers and encodings of the text files -----------------------------------------------------
+def _replace_value(path: Path, line: int, col: int, text: str) -> None:
+    """Put `text` in place of number `col` of (1-based) `line` of a whitespace-separated text file."""
+    lines = path.read_text().splitlines()
+    v = lines[line - 1].split()
+    v[col] = text
+    lines[line - 1] = " ".join(v)
+    path.write_text("\n".join(lines) + "\n")
+
+
+@pytest.mark.parametrize(
+    "rel, line, col, value, match",
+    [
+        ("times.txt", 1, 0, "nan", r"line 1: time is not finite \('nan'\)"),
+        ("times.txt", 2, 0, "inf", r"line 2: time is not finite \('inf'\)"),
+        ("times.txt", 2, 0, "-Infinity", r"line 2: time is not finite \('-Infinity'\)"),
+        ("times.txt", 1, 0, "1e400", r"line 1: time is not finite \('1e400'\)"),  # past float64
+        ("times.txt", 1, 0, "1e30", r"line 1: time is out of range \('1e30' s; \|t\| must be below 4.61e\+12 s\)"),
+        ("times.txt", 2, 0, "-4.7e12", r"line 2: time is out of range \('-4.7e12' s"),  # int64 us would fit: not 2^62
+        ("times.txt", 1, 0, "0.1s", r"line 1: not a number \('0.1s'\)"),
+        ("poses.txt", 2, 4, "nan", r"line 2: pose is not finite \('nan'\)"),
+        ("poses.txt", 1, 11, "1e999", r"line 1: pose is not finite \('1e999'\)"),
+        ("calib.txt", 3, 1, "nan", r"line 3: P2 has a non-finite value \('nan'\)"),
+        ("calib.txt", 5, 12, "-inf", r"line 5: Tr has a non-finite value \('-inf'\)"),
+    ],
+)
+def test_non_finite_or_absurd_numbers_refused(copy, rel, line, col, value, match):
+    path = copy / "sequences/00" / rel
+    _replace_value(path, line, col, value)
+    with pytest.raises(InputError, match=match) as e:
+        SemanticKittiReader(copy)
+    assert e.value.path == str(path)
+
+
+def test_huge_tr_is_one_message_without_warnings(copy):
+    path = copy / "sequences/00/calib.txt"
+    _replace_value(path, 5, 1, "1e300")  # R R^T overflows
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a RuntimeWarning would be a second stderr line
+        with pytest.raises(InputError, match=r"Tr rotation is not orthonormal \(max \|R R\^T - I\| = inf, det = "
+                                             r"[-0-9.e+]+\)$") as e:
+            SemanticKittiReader(copy)
+    assert e.value.path == str(path)
+
+
+def test_times_kept_in_any_sign_or_order_and_blank_lines_counted(copy):
+    d = copy / "sequences/00"
+    # nothing relies on the order (every scan's time is its own and its camera's): kept as given, rounded to
+    # microseconds exactly as before (round(), half to even)
+    for times in (["5.5e-06", "-2.5e-06"], ["0.0000045", "0.0000045"], ["1.0000005", "-3"]):
+        (d / "times.txt").write_text(times[0] + "\n\n" + times[1] + "\n\n")
+        r = SemanticKittiReader(copy, split="train")
+        assert [s.timestamp_us for s in r.scans] == [round(float(t) * 1e6) for t in times]
+        assert all(type(s.timestamp_us) is int for s in r.scans)
+        assert all(v.t_cam_us == v.t_lidar_us == s.timestamp_us for s in r.scans for v in s.views)
+    # the largest accepted time (just under 2^62 us) and the line numbers of the file, blank lines included
+    (d / "times.txt").write_text("4.6e12\n\n\n0.1 0.2\n")
+    with pytest.raises(InputError, match=r"line 4: expected 1 number\(s\), found 2"):
+        SemanticKittiReader(copy)
+    (d / "times.txt").write_text("4.6e12\n0\n")
+    assert SemanticKittiReader(copy, split="train").scans[0].timestamp_us == 4_600_000_000_000_000_000
+
+
+def test_real_kitti_times_parse_exactly(copy):
+    d = copy / "sequences/00"
+    (d / "times.txt").write_text("0.000000e+00\n1.036594e-01\n")  # sequence 00's first lines
+    assert [s.timestamp_us for s in SemanticKittiReader(copy, split="train").scans] == [0, 103659]
+
+
+@pytest.mark.parametrize("rel, where", [("calib.txt", "end"), ("times.txt", "end"), ("poses.txt", "middle")])
+def test_text_files_that_are_not_utf8_refused(copy, rel, where):
+    path = copy / "sequences/00" / rel
+    data = path.read_bytes()
+    at = len(data) if where == "end" else data.index(b"\n") + 3  # line 2, 3 bytes in
+    path.write_bytes(data[:at] + b"\xff" + data[at:])
+    line = data[:at].count(b"\n") + 1
+    with pytest.raises(InputError) as e:
+        SemanticKittiReader(copy)
+    assert e.value.path == str(path)
+    assert e.value.problem == f"not UTF-8 text (byte 0xff at offset {at}, line {line})"
+
+
+def test_text_files_with_a_byte_order_mark_read(copy):
+    before = SemanticKittiReader(copy, split="train")
+    for rel in ("calib.txt", "times.txt", "poses.txt"):
+        path = copy / "sequences/00" / rel
+        path.write_bytes(b"\xef\xbb\xbf" + path.read_bytes())  # what some Windows editors save
+    r = SemanticKittiReader(copy, split="train")
+    assert [(s.id, s.timestamp_us) for s in r.scans] == [(s.id, s.timestamp_us) for s in before.scans]
+    np.testing.assert_array_equal(r.scans[0].views[0].T_lidar_cam, before.scans[0].views[0].T_lidar_cam)
+    assert r.calib("00").keys() == before.calib("00").keys()
+    for key, m in before.calib("00").items():
+        np.testing.assert_array_equal(r.calib("00")[key], m)
+    np.testing.assert_array_equal(r.lidar_poses("00"), before.lidar_poses("00"))

@@ -412,3 +412,80 @@ def test_unlabelled_without_lidarseg(tmp_path, ds):
     r = NuScenesReader(root)
     scan = r.load(r.scans[0])
     assert r.scans[0].label is None and scan.raw_labels is None and scan.labels is None
+
+
+# --- numbers and encodings of the tables ---------------------------------------------------------
+
+def _edit_keyframe(root: Path, table: str, field: str, value) -> tuple[Path, str]:
+    """Set `field` of the first keyframe record (sample_data: of a LiDAR keyframe for a timestamp, of a camera
+    keyframe for a height) to `value`, written as Python's json writes it (NaN, Infinity, 1e+30 ...)."""
+    path = root / "v1.0-mini" / f"{table}.json"
+    rows = json.loads(path.read_text())
+    if table == "sample":
+        rec = rows[0]
+    else:
+        want = "samples/LIDAR_TOP/" if field == "timestamp" else "samples/CAM_"
+        rec = next(r for r in rows if r["is_key_frame"] and r["filename"].startswith(want))
+    rec[field] = value
+    path.write_text(json.dumps(rows))
+    return path, rec["token"]
+
+
+@pytest.mark.parametrize(
+    "table, field, value, problem",
+    [
+        ("sample", "timestamp", float("inf"), "timestamp inf is not an integer (microseconds)"),
+        ("sample", "timestamp", float("nan"), "timestamp nan is not an integer (microseconds)"),
+        ("sample", "timestamp", 1e30, "timestamp 1e+30 is out of range (|t| must be below 2^62 microseconds)"),
+        ("sample_data", "timestamp", float("-inf"), "timestamp -inf is not an integer (microseconds)"),
+        ("sample_data", "timestamp", 1e30, "timestamp 1e+30 is out of range (|t| must be below 2^62 microseconds)"),
+        ("sample_data", "timestamp", 2**62, f"timestamp {2**62} is out of range (|t| must be below 2^62 microseconds)"),
+        ("sample_data", "timestamp", 1532402927647951.5, "timestamp 1532402927647951.5 is not an integer (microseconds)"),
+        ("sample_data", "timestamp", True, "timestamp True is not an integer (microseconds)"),
+        ("sample_data", "height", float("inf"), "lacks a valid height / width (inf, "),
+        ("sample_data", "height", 225.5, "lacks a valid height / width (225.5, "),
+        ("sample_data", "height", 1e30, "has image size "),
+        ("sample_data", "height", 65536, "has image size "),
+    ],
+)
+def test_non_integer_or_absurd_numbers_refused(tmp_path, ds, table, field, value, problem):
+    root = _copy(ds, tmp_path / "d")
+    path, tok = _edit_keyframe(root, table, field, value)
+    with pytest.raises(InputError) as e:
+        NuScenesReader(root)
+    assert e.value.path == str(path)
+    assert f"{table} {tok}" in e.value.problem and problem in e.value.problem, e.value.problem
+    if field == "height":
+        assert "1..65535" in e.value.problem or "lacks" in e.value.problem
+
+
+@pytest.mark.parametrize("value", [2**62 - 1, -(2**62 - 1), "1532402927647951", 1532402927647951.0])
+def test_integer_timestamps_in_range_accepted(tmp_path, ds, value):
+    root = _copy(ds, tmp_path / "d")
+    _, tok = _edit_keyframe(root, "sample_data", "timestamp", value)
+    scan = next(s for s in NuScenesReader(root).scans if s.id == tok)
+    assert scan.timestamp_us == int(value) and type(scan.timestamp_us) is int
+    assert all(v.t_lidar_us == int(value) for v in scan.views)
+
+
+def test_table_that_is_not_utf8_refused_naming_the_byte(tmp_path, ds):
+    root = _copy(ds, tmp_path / "d")
+    path = root / "v1.0-mini" / "sample.json"
+    data = path.read_bytes()
+    data = data.replace(b"}, {", b"},\n{")  # one record a line, so that the line number means something
+    at = data.index(b"\n", len(data) // 2) + 5
+    path.write_bytes(data[:at] + b"\xfe" + data[at:])
+    line = data[:at].count(b"\n") + 1
+    assert line > 1
+    with pytest.raises(InputError) as e:
+        NuScenesReader(root)
+    assert e.value.path == str(path)
+    assert e.value.problem == f"not UTF-8 text (byte 0xfe at offset {at}, line {line})"
+
+
+def test_table_with_a_byte_order_mark_read(tmp_path, ds, reader):
+    root = _copy(ds, tmp_path / "d")
+    for name in ("sample", "sample_data", "scene"):
+        path = root / "v1.0-mini" / f"{name}.json"
+        path.write_bytes(b"\xef\xbb\xbf" + path.read_bytes())
+    assert [(s.id, s.timestamp_us) for s in NuScenesReader(root).scans] == [(s.id, s.timestamp_us) for s in reader.scans]

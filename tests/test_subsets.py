@@ -62,3 +62,28 @@ def test_bad_fraction_and_both_options(tmp_path):
         labeled_ids(_scans(), fraction=1.5)
     with pytest.raises(InputError, match="not both"):
         labeled_ids(_scans(), fraction=0.1, list_file=tmp_path / "x")
+
+
+def test_list_that_is_not_utf8_is_refused_naming_the_byte(tmp_path):
+    f = tmp_path / "latin1.txt"
+    f.write_bytes("sample0003\nsample0007 # réf\n".encode("latin-1"))  # é is 0xe9 in Latin-1
+    at = f.read_bytes().index(b"\xe9")
+    with pytest.raises(InputError) as e:
+        labeled_ids(_scans(), list_file=f)
+    assert e.value.path == str(f)
+    assert e.value.problem == f"not UTF-8 text (byte 0xe9 at offset {at}, line 2)"
+
+
+def test_list_with_a_byte_order_mark_and_crlf(tmp_path):
+    f = tmp_path / "windows.txt"
+    f.write_bytes(b"\xef\xbb\xbfsequences\\00\\velodyne\\000002.bin\r\n00/000011\r\n")
+    assert labeled_ids(_scans(kitti=True), list_file=f) == {"00/000002", "00/000011"}
+
+
+def test_missing_or_unreadable_list(tmp_path):
+    with pytest.raises(InputError) as e:
+        labeled_ids(_scans(), list_file=tmp_path / "none.txt")
+    assert e.value.path == str(tmp_path / "none.txt")
+    assert e.value.problem == "cannot read the labeled list (No such file or directory)"
+    with pytest.raises(InputError, match=r"cannot read the labeled list \(Is a directory\)"):
+        labeled_ids(_scans(), list_file=tmp_path)

@@ -15,8 +15,9 @@
   (int64 category index) and training labels (labels.raw_to_train).
 
 Every problem with the input raises `segprep.errors.InputError(path, problem)`: a missing or empty
-root, no or several table folders, a missing / unparsable / malformed table (the file is named), a
-camera_intrinsic with a non-positive focal length, a non-unit rotation quaternion, a .pcd.bin whose
+root, no or several table folders, a missing / non-UTF-8 / unparsable / malformed table (the file is named),
+a timestamp that is not an integer (a fraction, NaN, Infinity) or not below 2^62 µs, an image height / width
+outside 1..65535, a camera_intrinsic with a non-positive focal length, a non-unit rotation quaternion, a .pcd.bin whose
 size is not a multiple of 20 bytes, a lidarseg file whose length differs from the point count, a
 missing data file, a camera image that is not a JPEG, is cut short or has another size than its
 sample_data (`verify`), and points with non-finite coordinates or intensity: such scans are refused (not
@@ -33,8 +34,8 @@ from pathlib import Path
 import numpy as np
 
 from segprep.datasets.image_files import jpeg_size
-from segprep.datasets.records import Scan, ScanInfo, View
-from segprep.errors import InputError
+from segprep.datasets.records import MAX_ABS_TIME_US, Scan, ScanInfo, View
+from segprep.errors import InputError, read_text
 from segprep.geometry import invert_T, pose_T
 from segprep.labels import NUSCENES_CATEGORIES, raw_to_train
 
@@ -48,6 +49,7 @@ LIDAR = "LIDAR_TOP"
 CAMERAS = ("CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT")
 POINT_BYTES = 5 * 4  # float32 x, y, z, intensity, ring
 QUAT_TOL = 1e-3
+MAX_IMAGE_SIDE = 65535  # a JPEG frame header holds 16-bit sizes
 
 
 @lru_cache(maxsize=1)
@@ -104,13 +106,12 @@ class NuScenesReader:
             if required:
                 raise InputError(path, f"missing nuScenes table {name}.json")
             return None
+        text = read_text(path, f"nuScenes table {name}.json")
         try:
-            with open(path, encoding="utf-8") as f:
-                rows = json.load(f)
-        except (json.JSONDecodeError, UnicodeDecodeError) as e:
+            rows = json.loads(text)
+        except json.JSONDecodeError as e:
             raise InputError(path, f"not valid JSON ({e})") from None
-        except OSError as e:
-            raise InputError(path, f"cannot read ({e.strerror})") from None
+        del text  # the tables of v1.0-trainval run to hundreds of MB
         if not isinstance(rows, list) or not all(isinstance(r, dict) and "token" in r for r in rows):
             raise InputError(path, "not a nuScenes table (expected a JSON list of records, each with a token)")
         return rows
@@ -141,10 +142,7 @@ class NuScenesReader:
         channel_of_sensor = {r["token"]: r["channel"] for r in sensors}
         cs_by_token = {r["token"]: r for r in calibrated}
         scene_by_token = {r["token"]: r for r in scenes}
-        try:
-            sample_list = [(r["token"], r["scene_token"], int(r["timestamp"])) for r in samples]
-        except (TypeError, ValueError):
-            raise InputError(paths["sample"], "a timestamp is not an integer") from None
+        sample_list = [(r["token"], r["scene_token"], _timestamp(r, paths["sample"], "sample")) for r in samples]
         # keyframe sample_data of each sample, by channel
         data_of: dict[str, dict[str, dict]] = {}
         for r in sample_data:
@@ -157,10 +155,7 @@ class NuScenesReader:
             if channel is None:
                 raise InputError(paths["calibrated_sensor"], f"calibrated_sensor {cs['token']} points to an unknown sensor")
             if channel == LIDAR or channel in CAMERAS:
-                try:
-                    int(r["timestamp"])
-                except (TypeError, ValueError):
-                    raise InputError(paths["sample_data"], f"sample_data {r['token']}: timestamp is not an integer") from None
+                _timestamp(r, paths["sample_data"], "sample_data")  # checked here: int() below cannot fail
                 data_of.setdefault(r["sample_token"], {})[channel] = r
         pose_by_token = {r["token"]: r for r in ego_poses}
         label_of = {} if lidarseg is None else {r["sample_data_token"]: r["filename"] for r in lidarseg}
@@ -202,12 +197,13 @@ class NuScenesReader:
                 K = self._intrinsic(cs, paths["calibrated_sensor"])
                 T_ego_cam = self._sensor_T(cs, paths["calibrated_sensor"])
                 T_g_ego_c = self._pose_T(pose_by_token, sd, paths)
-                try:
-                    hw = (int(sd["height"]), int(sd["width"]))
-                except (KeyError, TypeError, ValueError):
-                    raise InputError(paths["sample_data"], f"sample_data {sd['token']} lacks a valid height / width") from None
-                if hw[0] <= 0 or hw[1] <= 0:
-                    raise InputError(paths["sample_data"], f"sample_data {sd['token']} has image size {hw[1]}x{hw[0]}")
+                hw = (_integer(sd.get("height")), _integer(sd.get("width")))
+                if None in hw:
+                    raise InputError(paths["sample_data"], f"sample_data {sd['token']} lacks a valid height / width "
+                                                           f"({sd.get('height')!r}, {sd.get('width')!r})")
+                if not (0 < hw[0] <= MAX_IMAGE_SIDE and 0 < hw[1] <= MAX_IMAGE_SIDE):
+                    raise InputError(paths["sample_data"], f"sample_data {sd['token']} has image size "
+                                                           f"{sd['width']!r}x{sd['height']!r} (each side must be 1..{MAX_IMAGE_SIDE})")
                 views.append(View(
                     camera=cam, image=sd["filename"], hw=hw, K=K,
                     T_lidar_cam=T_lidar_global @ T_g_ego_c @ T_ego_cam,
@@ -331,6 +327,29 @@ class NuScenesReader:
                 raise InputError(self.root / info.label, f"has {raw.size} labels but {info.lidar} has {n} points")
             labels = raw_to_train("nuscenes", raw)
         return Scan(info=info, points=points, raw_labels=raw, labels=labels)
+
+
+def _integer(v) -> int | None:
+    """A JSON number or numeric string as an int; None for anything else: a fraction (no silent truncation),
+    NaN / Infinity (JSON literals Python's json accepts, or 1e400), a bool, a list ..."""
+    if isinstance(v, bool):
+        return None
+    try:
+        i = int(v)
+    except (TypeError, ValueError, OverflowError):
+        return None
+    return None if isinstance(v, float) and i != v else i
+
+
+def _timestamp(rec: dict, path: Path, what: str) -> int:
+    """The record's timestamp (microseconds): an integer within records.MAX_ABS_TIME_US."""
+    t = _integer(rec["timestamp"])
+    if t is None:
+        raise InputError(path, f"{what} {rec['token']}: timestamp {rec['timestamp']!r} is not an integer (microseconds)")
+    if abs(t) >= MAX_ABS_TIME_US:
+        raise InputError(path, f"{what} {rec['token']}: timestamp {rec['timestamp']!r} is out of range "
+                               f"(|t| must be below 2^62 microseconds)")
+    return t
 
 
 def _require(rows: list[dict], fields: tuple[str, ...], path: Path) -> None:

@@ -6,6 +6,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+# The bound on a timestamp readers accept (|t| < 2^62 µs, ~146,000 years): the store keeps int64 microseconds,
+# and the difference of two timestamps (parallax's dt_us) must fit int64 too.
+MAX_ABS_TIME_US = 2**62
+
 
 @dataclass(frozen=True)
 class View:

@@ -14,6 +14,10 @@
   (H, W) come from the first PNG header of each sequence (verify() checks every image's header).
 - poses.txt is optional (not needed by the records); when present its line count must match the
   scans. `lidar_poses(sequence)` returns LiDAR-frame poses Tr^-1 · P · Tr.
+- times.txt: seconds per scan (KITTI's 0.000000e+00, 1.036594e-01, ...), stored as int64 microseconds; any
+  sign or order is accepted (nothing relies on it), |t| must be below records.MAX_ABS_TIME_US. The values
+  of calib.txt, poses.txt and times.txt must be finite (NaN, inf, or past float64 like 1e400, is refused
+  with its line); the text files must be UTF-8 (segprep.errors.read_text).
 - Bad input raises segprep.errors.InputError(path, problem). Points that are not finite (NaN or
   inf) are refused by load(), not dropped: dropping would silently misalign them with the labels.
 """
@@ -26,11 +30,11 @@ from pathlib import Path
 
 import numpy as np
 
-from segprep.errors import InputError
+from segprep.errors import InputError, read_text
 from segprep.geometry import RIGID_TOL, invert_T, is_rotation, make_T
 from segprep.labels import raw_to_train
 from segprep.datasets.image_files import png_size
-from segprep.datasets.records import Scan, ScanInfo, View
+from segprep.datasets.records import MAX_ABS_TIME_US, Scan, ScanInfo, View
 
 TRAIN_SEQUENCES = ("00", "01", "02", "03", "04", "05", "06", "07", "09", "10")
 VAL_SEQUENCES = ("08",)
@@ -53,7 +57,7 @@ def read_calib(path: Path) -> dict[str, np.ndarray]:
     if not path.is_file():
         raise InputError(path, "calibration file missing")
     out = {}
-    for n, line in enumerate(path.read_text().splitlines(), 1):
+    for n, line in enumerate(read_text(path, "calibration file").splitlines(), 1):
         if not line.strip():
             continue
         key, sep, rest = line.partition(":")
@@ -70,7 +74,8 @@ def read_calib(path: Path) -> dict[str, np.ndarray]:
             if vals.size != 12:
                 raise InputError(path, f"{key} has {vals.size} numbers, expected 12 (3x4 row-major)")
             if not np.all(np.isfinite(vals)):
-                raise InputError(path, f"{key} has non-finite values")
+                bad = rest.split()[int(np.argmin(np.isfinite(vals)))]
+                raise InputError(path, f"line {n}: {key} has a non-finite value ({bad!r})")
         out[key] = vals.reshape(3, 4) if vals.size == 12 else vals
     return out
 
@@ -124,9 +129,9 @@ class SemanticKittiReader:
 
         calib = self._read_sequence_calib(d / "calib.txt")
         self._calib[seq] = calib
-        times = self._read_lines(d / "times.txt", len(names), 1)[:, 0]
+        times_us = self._read_times(d / "times.txt", len(names))
         if (d / "poses.txt").exists():
-            self._read_lines(d / "poses.txt", len(names), 12)
+            self._read_lines(d / "poses.txt", len(names), 12, "pose")
 
         if self.cameras:
             img_dir = d / CAMERA
@@ -144,8 +149,7 @@ class SemanticKittiReader:
         ldir = self._label_dir(seq)
         labels = set(os.listdir(d / ldir)) if ldir and (d / ldir).is_dir() else set()
         out = []
-        for n, t in zip(names, times):
-            t_us = int(round(float(t) * 1e6))
+        for n, t_us in zip(names, times_us.tolist()):
             views = (View(camera=CAMERA, image=f"{rel}/{CAMERA}/{n}.png", hw=hw, K=K, T_lidar_cam=T_lidar_cam,
                           T_lidar_cam_lidar_time=T_lidar_cam, t_cam_us=t_us, t_lidar_us=t_us),) if self.cameras else ()
             label = f"{rel}/{ldir}/{n}.label" if f"{n}.label" in labels else None
@@ -162,26 +166,60 @@ class SemanticKittiReader:
         P2, Tr = calib["P2"], calib["Tr"]
         if P2[0, 0] == 0 or P2[1, 1] == 0 or P2[2, 2] == 0 or abs(np.linalg.det(P2[:, :3])) < 1e-12:
             raise InputError(path, f"P2 is not a camera matrix (fx={P2[0, 0]:g}, fy={P2[1, 1]:g}, P2[2,2]={P2[2, 2]:g})")
-        if not is_rotation(Tr[:, :3], tol=RIGID_TOL):  # as the store checks T_lidar_cam
-            err = np.abs(Tr[:, :3] @ Tr[:, :3].T - np.eye(3)).max()
-            raise InputError(path, f"Tr rotation is not orthonormal (max |R R^T - I| = {err:.2e}, det = {np.linalg.det(Tr[:, :3]):.4f})")
+        with np.errstate(over="ignore", invalid="ignore"):  # a huge Tr: the message says inf, not a RuntimeWarning
+            if not is_rotation(Tr[:, :3], tol=RIGID_TOL):  # as the store checks T_lidar_cam
+                err = np.abs(Tr[:, :3] @ Tr[:, :3].T - np.eye(3)).max()
+                det = np.linalg.det(Tr[:, :3])
+                det_text = f"{det:.4f}" if abs(det) < 1e4 else f"{det:.3g}"  # not 300 digits for a Tr of 1e300
+                raise InputError(path, f"Tr rotation is not orthonormal (max |R R^T - I| = {err:.2e}, det = {det_text})")
         return calib
 
     @staticmethod
-    def _read_lines(path: Path, n_scans: int, n_cols: int) -> np.ndarray:
+    def _read_table(path: Path, n_scans: int, n_cols: int, what: str) -> tuple[np.ndarray, np.ndarray, list[int]]:
+        """(n_scans, n_cols) finite float64 values of a one-row-per-scan text file, their text, and the file's
+        line number of each row (blank lines are skipped, so messages count the file's lines, not the rows)."""
         if not path.is_file():
             raise InputError(path, "file missing")
-        rows = [ln.split() for ln in path.read_text().splitlines() if ln.strip()]
+        rows = [(n, ln.split()) for n, ln in enumerate(read_text(path).splitlines(), 1) if ln.strip()]
         if len(rows) != n_scans:
             raise InputError(path, f"{len(rows)} line(s) for {n_scans} scan(s) in velodyne/")
+        line_of = [n for n, _ in rows]
+        for n, r in rows:
+            if len(r) != n_cols:
+                raise InputError(path, f"line {n}: expected {n_cols} number(s), found {len(r)}")
+        text = np.array([r for _, r in rows], dtype=str)
         try:
-            arr = np.array([[float(v) for v in r] for r in rows if len(r) == n_cols], dtype=np.float64)
+            arr = text.astype(np.float64)
         except ValueError:
+            for n, r in rows:  # only to name the line (numpy parses text with float(): the same values)
+                for v in r:
+                    try:
+                        float(v)
+                    except ValueError:
+                        raise InputError(path, f"line {n}: not a number ({v!r})") from None
             raise InputError(path, "not a table of numbers") from None
-        if arr.shape != (n_scans, n_cols):
-            bad = next(i for i, r in enumerate(rows, 1) if len(r) != n_cols)
-            raise InputError(path, f"line {bad}: expected {n_cols} numbers")
-        return arr
+        bad = np.argwhere(~np.isfinite(arr))  # NaN / inf, or a value past float64 (1e400): nothing to place a scan by
+        if bad.size:
+            i, j = bad[0]
+            raise InputError(path, f"line {line_of[i]}: {what} is not finite ({str(text[i, j])!r})")
+        return arr, text, line_of
+
+    @classmethod
+    def _read_lines(cls, path: Path, n_scans: int, n_cols: int, what: str) -> np.ndarray:
+        return cls._read_table(path, n_scans, n_cols, what)[0]
+
+    @classmethod
+    def _read_times(cls, path: Path, n_scans: int) -> np.ndarray:
+        """times.txt (seconds, one per scan) -> (n_scans,) int64 microseconds. Only the range is checked: nothing
+        relies on the times' sign or order (each is its scan's timestamp, and its camera's: the same)."""
+        arr, text, line_of = cls._read_table(path, n_scans, 1, "time")
+        us = arr[:, 0] * 1e6
+        far = np.flatnonzero(np.abs(us) >= MAX_ABS_TIME_US)
+        if far.size:
+            i = far[0]
+            raise InputError(path, f"line {line_of[i]}: time is out of range ({str(text[i, 0])!r} s; |t| must be "
+                                   f"below {MAX_ABS_TIME_US / 1e6:.3g} s)")
+        return np.rint(us).astype(np.int64)  # rint rounds half to even, as round() did
 
     # --- data --------------------------------------------------------------------------------
     def calib(self, sequence: str) -> dict[str, np.ndarray]:
@@ -192,7 +230,7 @@ class SemanticKittiReader:
         """(n, 4, 4) LiDAR-frame poses T_lidar0<-lidar_k = Tr^-1 · P_k · Tr from poses.txt."""
         d = self.root / "sequences" / sequence
         n = sum(1 for s in self.scans if s.id.startswith(sequence + "/"))
-        P = self._read_lines(d / "poses.txt", n, 12).reshape(n, 3, 4)
+        P = self._read_lines(d / "poses.txt", n, 12, "pose").reshape(n, 3, 4)
         Tr = self._calib[sequence]["Tr"]
         Tr4 = make_T(Tr[:, :3], Tr[:, 3])
         P4 = np.tile(np.eye(4), (n, 1, 1))

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from segprep.datasets.records import ScanInfo
-from segprep.errors import InputError
+from segprep.errors import InputError, read_text
 
 _KITTI_ENTRY = re.compile(r"(\d{2})/(?:velodyne/)?(\d{6})(?:\.bin)?$")
 
@@ -37,10 +37,7 @@ def _entry_key(entry: str) -> str:
 def read_labeled_list(path: Path, train_scans: list[ScanInfo]) -> set[str]:
     """Scan ids named by a LaserMix-style list file; every entry must be a train scan."""
     path = Path(path)
-    try:
-        entries = [ln.strip() for ln in path.read_text().splitlines() if ln.strip()]
-    except OSError as e:
-        raise InputError(path, f"cannot read labeled list ({e.strerror})") from None
+    entries = [ln.strip() for ln in read_text(path, "labeled list").splitlines() if ln.strip()]
     by_key = {s.token or s.id: s.id for s in train_scans}
     unknown = [e for e in entries if _entry_key(e) not in by_key]
     if unknown:
