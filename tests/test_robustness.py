@@ -467,6 +467,49 @@ for _fault, (_fmt, _corrupt, _problem) in CALIB_INPUT.items():
     case("calib", _fault)(lambda ctx, f=_fmt, c=_corrupt, p=_problem: calib_case(ctx, f, c, p))
 
 
+@case("calib", "non-finite time (KITTI times.txt)")
+def _(ctx):
+    root = ctx.copy(ctx.data.k, "root")
+    times = root / "sequences/00/times.txt"
+    times.write_text("nan\n" + "".join(times.read_text().splitlines(keepends=True)[1:]))
+    return Expect(("calib", "--dataset", "semantickitti", "--root", root, "--store", ctx.tmp / "s.zarr"), 2, times,
+                  r"line 1: time is not finite \('nan'\)", [ctx.tmp])
+
+
+@case("calib", "calib.txt not UTF-8")
+def _(ctx):
+    root = ctx.copy(ctx.data.k, "root")
+    calib = root / "sequences/00/calib.txt"
+    calib.write_bytes(calib.read_bytes() + b"\xff")
+    return Expect(("calib", "--dataset", "semantickitti", "--root", root, "--store", ctx.tmp / "s.zarr"), 2, calib,
+                  r"not UTF-8 text \(byte 0xff at offset \d+, line \d+\)", [ctx.tmp])
+
+
+@case("calib", "labeled list not UTF-8")
+def _(ctx):
+    listing = ctx.tmp / "list.txt"
+    listing.write_bytes(b"\xff\n")
+    return Expect(("calib", "--dataset", "nuscenes", "--root", ctx.data.n, "--store", ctx.tmp / "s.zarr",
+                   "--labeled-list", listing), 2, listing, r"not UTF-8 text \(byte 0xff at offset 0, line 1\)",
+                  [ctx.tmp])
+
+
+@case("calib", "--store is the dataset root (--overwrite)")
+def _(ctx):
+    root = ctx.copy(ctx.data.n, "root")
+    return Expect(("calib", "--dataset", "nuscenes", "--root", root, "--store", root, "--overwrite"), 2, root,
+                  "is or holds the dataset root", [ctx.tmp])
+
+
+@case("calib", "--overwrite of a folder that is not a store")
+def _(ctx):
+    (ctx.tmp / "mine").mkdir()
+    (ctx.tmp / "mine" / "thesis.tex").write_text("mine\n")
+    return Expect(("calib", "--dataset", "nuscenes", "--root", ctx.data.n, "--store", ctx.tmp / "mine",
+                   "--overwrite"), 2, ctx.tmp / "mine", "exists and is not a segprep store; not replacing it",
+                  [ctx.tmp])
+
+
 @case("calib", "store of another dataset")
 def _(ctx):
     store = other_dataset(ctx)
@@ -837,6 +880,25 @@ def train_args(store, root, out):
     return ("train", "--dataset", "nuscenes", "--root", root, "--store", store, "--out", out, *TRAIN)
 
 
+@case("train", "bad setting in --config (grad_clip 0: nothing would be learned)")
+def _(ctx):
+    conf = ctx.tmp / "c.json"
+    conf.write_text('{"grad_clip": 0}\n')
+    run = ctx.tmp / "out" / "run"
+    (ctx.tmp / "out").mkdir()
+    return Expect((*train_args(ctx.data.n_store, ctx.data.n, run), "--config", conf), 2, conf,
+                  r"grad_clip must be positive, got 0", [ctx.tmp])
+
+
+@case("train", "--config not UTF-8")
+def _(ctx):
+    conf = ctx.tmp / "c.json"
+    conf.write_bytes(b'{"epochs": 2}\xff')
+    (ctx.tmp / "out").mkdir()
+    return Expect((*train_args(ctx.data.n_store, ctx.data.n, ctx.tmp / "out" / "run"), "--config", conf), 2, conf,
+                  r"not UTF-8 text \(byte 0xff at offset 13, line 1\)", [ctx.tmp])
+
+
 @case("train", "store of another dataset")
 def _(ctx):
     store = other_dataset(ctx)
@@ -975,6 +1037,20 @@ def _(ctx):
 def _(ctx):
     run = ctx.copy(ctx.data.run)
     return Expect(eval_args(run, ctx.data.n), 1, run, r"File too large|No space", [run], fsize=1_000)
+
+
+@case("eval", "--run names the run's checkpoint.pt")
+def _(ctx):
+    run = ctx.copy(ctx.data.run)
+    return Expect(eval_args(run / "checkpoint.pt", ctx.data.n), 2, run / "checkpoint.pt",
+                  "is not an inference model: pass the run directory or its model.pt", [run])
+
+
+@case("predict", "--out is the dataset root (its labels)")
+def _(ctx):
+    root = ctx.copy(ctx.data.n, "root")
+    return Expect(predict_args(ctx.data.run, root, root), 2, root, "is the dataset root, whose lidarseg/ files are "
+                  "the ground truth", [root])
 
 
 @case("predict", "truncated scan")

@@ -1165,8 +1165,15 @@ def test_a_bad_setting_through_the_cli_writes_no_run(data, tmp_path):
     conf.write_text(json.dumps({"epochs": 2.5}))
     run = tmp_path / "run"
     r = segprep_cli("train", "--dataset", "nuscenes", "--root", data["n_root"], "--store", data["n_store"],
-                    "--config", conf, "--lr", -1, "--out", run)
-    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "must be" in r.stderr, r.stderr
+                    "--config", conf, "--out", run)  # the file's value: told with the file
+    assert r.returncode == 2 and r.stderr == f"error: {conf}: epochs must be an integer, got 2.5\n", r.stderr
+    r = segprep_cli("train", "--dataset", "nuscenes", "--root", data["n_root"], "--store", data["n_store"],
+                    "--config", conf, "--epochs", 2, "--lr", -1, "--out", run)  # an option's: told alone
+    assert r.returncode == 2 and r.stderr == "error: lr must be positive, got -1.0\n", r.stderr
+    conf.write_bytes(b'{"epochs": 2}\xff')
+    r = segprep_cli("train", "--dataset", "nuscenes", "--root", data["n_root"], "--store", data["n_store"],
+                    "--config", conf, "--out", run)
+    assert r.returncode == 2 and r.stderr == f"error: {conf}: not UTF-8 text (byte 0xff at offset 13, line 1)\n"
     assert not run.exists()
 
 

@@ -18,7 +18,7 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from segprep.errors import InputError
+from segprep.errors import InputError, read_text
 from segprep.train.losses import LossConfig
 from segprep.train.pseudo_labels import ENTROPY_THRESHOLDS
 
@@ -170,8 +170,8 @@ class TrainConfig:
         """Refuse impossible settings (InputError); returns self."""
         from segprep.datasets import DATASETS
 
-        def bad(problem):
-            raise InputError(None, problem)
+        def bad(problem, setting=None):
+            raise _setting_error(problem, setting)
 
         self._check_types()
         if not self.dataset:
@@ -218,19 +218,19 @@ class TrainConfig:
                      "prefetch_factor"):
             v = getattr(self, name)
             if v is not None and int(v) < 1:
-                bad(f"{name} must be at least 1")
+                bad(f"{name} must be at least 1", name)
         for name in ("lr", "div_factor", "final_div_factor", "grad_clip", "entropy_threshold"):  # 0 would learn nothing
             v = getattr(self, name)
             if v is not None and v <= 0:
-                bad(f"{name} must be positive, got {v}")
+                bad(f"{name} must be positive, got {v}", name)
         for name in ("weight_decay", "beta", "lam", "mu", "nu", "gamma_start", "gamma_end", "rotate_deg",
                      "translate_std"):
             if getattr(self, name) < 0:
-                bad(f"{name} must be >= 0, got {getattr(self, name)}")
+                bad(f"{name} must be >= 0, got {getattr(self, name)}", name)
         if not 0 < self.pct_start < 1:
-            bad(f"pct_start must be in (0, 1), got {self.pct_start}")
+            bad(f"pct_start must be in (0, 1), got {self.pct_start}", "pct_start")
         if self.entropy_log_base <= 1:
-            bad(f"entropy_log_base must be above 1, got {self.entropy_log_base}")
+            bad(f"entropy_log_base must be above 1, got {self.entropy_log_base}", "entropy_log_base")
         if self.labeled_fraction is not None and not 0 < self.labeled_fraction <= 1:
             bad(f"--labeled-fraction must be in (0, 1], got {self.labeled_fraction}")
         return self
@@ -261,17 +261,14 @@ class TrainConfig:
             if not ok:
                 want = {"bool": "true or false", "int": "an integer", "float": "a finite number", "str": "a string",
                         "dict": "a mapping"}[kind]
-                raise InputError(None, f"{f.name} must be {want}" + (" or null" if "None" in kinds else "")
-                                       + f", got {v!r}")
+                raise _setting_error(f"{f.name} must be {want}" + (" or null" if "None" in kinds else "")
+                                     + f", got {v!r}", f.name)
 
 
 def load_config_file(path: str | Path) -> dict:
     """A config file's mapping: JSON (.json) or YAML (.yaml / .yml, needs PyYAML)."""
     path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as e:
-        raise InputError(path, f"cannot read the config file ({e.strerror})") from None
+    text = read_text(path, "config file")
     if path.suffix.lower() in (".yaml", ".yml"):
         try:
             import yaml
@@ -302,13 +299,26 @@ def _absolute_paths(doc: dict) -> dict:
     return {k: (str(Path(v).expanduser().resolve()) if k in PATH_SETTINGS and v else v) for k, v in doc.items()}
 
 
+def _setting_error(problem: str, setting: str | None) -> InputError:
+    e = InputError(None, problem)
+    e.setting = setting  # so that a value from a config file is told with the file's name
+    return e
+
+
 def resolve_config(overrides: dict, config_file: str | Path | None = None) -> TrainConfig:
     """Defaults <- config file <- `overrides` (None values are ignored), validated."""
     doc = {}
     if config_file is not None:
         doc.update(load_config_file(config_file))
-    doc.update({k: v for k, v in overrides.items() if v is not None})
-    return TrainConfig.from_dict(_absolute_paths(doc), config_file).validate()
+    given = {k: v for k, v in overrides.items() if v is not None}
+    from_file = set(doc) - set(given)
+    doc.update(given)
+    try:
+        return TrainConfig.from_dict(_absolute_paths(doc), config_file).validate()
+    except InputError as e:
+        if getattr(e, "setting", None) in from_file:
+            raise InputError(config_file, e.problem) from None
+        raise
 
 
 def resume_config(saved: TrainConfig, overrides: dict, config_file: str | Path | None = None) -> TrainConfig:
