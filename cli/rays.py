@@ -103,7 +103,7 @@ def parallax(
     store: Path = typer.Option(..., "--store", help="Store written by `segprep calib`."),
     near: float = typer.Option(2.3, help="Points nearer to the camera than this (m) are left out."),
     far: float = typer.Option(50.0, help="Points farther than this (m) are left out."),
-    per_view: bool = typer.Option(True, "--per-view/--summary-only", help="Print the per-view table too."),
+    per_view: bool = typer.Option(True, "--per-view/--summary-only", help="Print the per-view table (JSON: views) too."),
     json_out: bool = typer.Option(False, "--json", help="Print the report as JSON."),
     plot: Optional[Path] = typer.Option(None, "--plot", help="Also write a PNG plot of it."),
 ) -> None:
@@ -122,7 +122,8 @@ def parallax(
         views = [{"camera": report["camera"][i], "scan": report["scan"][i], "dt_us": int(report["dt_us"][i]),
                   "displacement_m": float(report["displacement_m"][i]), "shift_px": float(report["shift_px"][i]),
                   "points": int(report["points"][i])} for i in range(len(report["camera"]))]
-        typer.echo(json.dumps({"views": views, "cameras": camera_summary(report)}, indent=1))
+        doc = {"views": views, "cameras": camera_summary(report)} if per_view else {"cameras": camera_summary(report)}
+        typer.echo(json.dumps(doc, indent=1))
     else:
         typer.echo(format_parallax(report, per_view=per_view))
     if plot is not None:

@@ -512,3 +512,10 @@ def test_parallax_report(nus, kitti):
     r = cli("parallax", "--dataset", "nuscenes", "--root", nus[0], "--store", nus[1], "--summary-only")
     assert r.returncode == 0, r.stderr
     assert "CAM_BACK" in r.stdout and "shift median (px)" in r.stdout
+    import json
+
+    for extra, keys in ((), ["cameras", "views"]), (("--summary-only",), ["cameras"]):
+        r = cli("parallax", "--dataset", "nuscenes", "--root", nus[0], "--store", nus[1], "--json", *extra)
+        assert r.returncode == 0, r.stderr
+        doc = json.loads(r.stdout)
+        assert sorted(doc) == keys and len(doc["cameras"]) == 6 and len(doc.get("views", [None] * 12)) == 12
