@@ -124,6 +124,19 @@ def test_vox_loss_on_points_is_its_own_term_and_goes_down(data, tmp_path):
     assert abs(hist["points"][0] - hist["voxels"][0]) > 1e-4, hist
 
 
+def test_max_steps_past_the_schedule_is_told(data, tmp_path):
+    """The schedule (epochs x steps per epoch) ends a run, and --epochs cannot change on --resume: a --max-steps
+    beyond it says where the run will stop, instead of a silent 0-step resume."""
+    from segprep.errors import SegprepWarning
+    from segprep.train.engine import Trainer
+
+    with pytest.warns(SegprepWarning, match=r"--max-steps 50 lies past the schedule's end: 1 epoch\(s\) x 2 step"
+                                            r"\(s\) = 2; the run stops at step 2"):
+        tr = Trainer(tiny(data, mode="sup-only", epochs=1, max_steps=50), tmp_path / "run")
+    assert tr.planned_steps == 2
+    tr.close()
+
+
 # ---- modes --------------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("mode", ["sup-only", "no-sam", "perspective"])

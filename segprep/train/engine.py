@@ -337,6 +337,11 @@ class Trainer:
                                          cfg.unlabeled_per_batch, cfg.seed, self.dist.rank, self.dist.world_size)
         self.steps_per_epoch = self.sampler.steps_per_epoch
         self.total_steps = cfg.epochs * self.steps_per_epoch
+        if cfg.max_steps is not None and cfg.max_steps > self.total_steps and self.dist.main:
+            warnings.warn(SegprepWarning(
+                f"--max-steps {cfg.max_steps} lies past the schedule's end: {cfg.epochs} epoch(s) x "
+                f"{self.steps_per_epoch} step(s) = {self.total_steps}; the run stops at step {self.total_steps} "
+                "(a longer run needs more --epochs, set when it starts)"), stacklevel=2)
         self.dataset = ScanDataset(cfg, self.index)
         self.loader = make_loader(self.dataset, self.sampler, cfg.workers, pin_memory=self.device.type == "cuda",
                                   prefetch_factor=cfg.prefetch_factor)
