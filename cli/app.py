@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sys
+from pathlib import Path
 from enum import Enum
 
 import typer
@@ -63,3 +64,10 @@ def shard_option(value: str) -> tuple[int, int]:
         return parse_shard(value)
     except ValueError as e:
         raise typer.BadParameter(str(e)) from None
+
+
+def png_path(value: Path | None) -> Path | None:
+    """Typer callback of a figure's path: the figures are PNG files, so the name must say so."""
+    if value is not None and value.suffix.lower() != ".png":
+        raise typer.BadParameter(f"{value}: figures are PNG files; give a name ending in .png")
+    return value

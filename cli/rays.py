@@ -6,7 +6,7 @@ from pathlib import Path
 from typing import Optional
 
 import typer
-from segprep.cli.app import Format, app, progress, shard_option
+from segprep.cli.app import Format, app, png_path, progress, shard_option
 
 
 @app.command()
@@ -105,7 +105,7 @@ def parallax(
     far: float = typer.Option(50.0, help="Points farther than this (m) are left out."),
     per_view: bool = typer.Option(True, "--per-view/--summary-only", help="Print the per-view table (JSON: views) too."),
     json_out: bool = typer.Option(False, "--json", help="Print the report as JSON."),
-    plot: Optional[Path] = typer.Option(None, "--plot", help="Also write a PNG plot of it."),
+    plot: Optional[Path] = typer.Option(None, "--plot", help="Also write a PNG plot of it.", callback=png_path),
 ) -> None:
     """Parallax report: per view the LiDAR-camera time offset, the camera's motion and the pixel shift of plain projection.
 

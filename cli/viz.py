@@ -6,7 +6,7 @@ from pathlib import Path
 from typing import Optional
 
 import typer
-from segprep.cli.app import Format, app, progress
+from segprep.cli.app import Format, app, png_path, progress
 
 viz = typer.Typer(help="PNG figures: masks, rays, rendered semantics, BEV error maps, parallax.",
                   no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False)
@@ -15,7 +15,7 @@ app.add_typer(viz, name="viz")
 _DATASET = typer.Option(..., "--dataset", help="Dataset format of --root (must match the store).")
 _ROOT = typer.Option(..., "--root", help="Dataset root (images and scans are read from it).")
 _STORE = typer.Option(..., "--store", help="Store written by `segprep calib` (+ masks, rays).")
-_OUT = typer.Option(..., "--out", help="PNG file to write.")
+_OUT = typer.Option(..., "--out", help="PNG file to write.", callback=png_path)
 _VIEW = typer.Option(None, "--view", help="Views row of the store (see `segprep inspect`).")
 _CAMERA = typer.Option(None, "--camera", help="Instead of --view: camera name, with --scan.")
 _SCAN = typer.Option(None, "--scan", help="Scan: store scan row or scan id (with --camera: the view's scan).")

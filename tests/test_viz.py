@@ -222,6 +222,16 @@ def test_cli_commands_write_their_figures(vdata, tmp_path):
     assert bev.shape[1] == 2 * 300 and bev.shape[0] > 200  # ground truth + one run, 200 px + 1 in each
 
 
+def test_a_figure_name_that_is_not_png_is_refused(vdata, tmp_path):
+    common = ["--dataset", "nuscenes", "--root", str(vdata["root"]), "--store", str(vdata["store"])]
+    for args in (["viz", "masks", *common, "--view", "3", "--out", tmp_path / "x.jpg"],
+                 ["parallax", *common, "--summary-only", "--plot", tmp_path / "x.jpeg"]):
+        r = segprep_cli(*args, timeout=120)
+        assert r.returncode == 2 and r.stderr.count("\n") == 1, r.stderr
+        assert "figures are PNG files; give a name ending in .png" in r.stderr, r.stderr
+    assert not list(tmp_path.iterdir())
+
+
 @pytest.mark.parametrize("case", ["masks", "rays", "render", "bev", "parallax"])
 def test_cli_bad_input_is_one_line_exit_2(vdata, tmp_path, case):
     root, store = str(vdata["root"]), str(vdata["store"])
