@@ -55,6 +55,11 @@ def calib(
 
     reader = open_dataset(dataset.value, root, version=version, split=split.value)
     labeled = labeled_ids(reader.scans, labeled_fraction, split_seed, labeled_list)
+    train = [s for s in reader.scans if s.split == "train"]
+    unlabeled = [s for s in train if s.label is None]
+    if unlabeled:  # every train scan of these datasets has labels: a partial download or copy
+        typer.echo(f"warning: {root}: {len(unlabeled)} of {len(train)} train scans have no label file (first: scan "
+                   f"{unlabeled[0].id}, {unlabeled[0].lidar}); they can only be unlabeled", err=True)
     params = {"labeled_fraction": labeled_fraction, "split_seed": split_seed,
               "labeled_list": None if labeled_list is None else labeled_list.name}
     summary = write_calibration(reader, store, labeled, params, overwrite=overwrite, check_points=check_points,

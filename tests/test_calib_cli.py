@@ -186,3 +186,18 @@ def test_calib_never_replaces_the_dataset_or_a_folder_that_is_not_a_store(datase
         r = segprep("calib", "--dataset", "nuscenes", "--root", root, "--store", store, "--overwrite")
         assert r.returncode == 0, r.stderr
     assert (empty / "scans").is_dir()
+
+
+def test_train_scans_without_labels_are_told(datasets, tmp_path):
+    """Every train scan of these datasets has labels, so a missing label file (a partial download) is a
+    warning naming the first such scan; the scan joins the unlabeled pool."""
+    root = tmp_path / "k"
+    shutil.copytree(datasets / "semantickitti", root)
+    r = segprep("calib", "--dataset", "semantickitti", "--root", root, "--store", tmp_path / "a.zarr")
+    assert r.returncode == 0 and r.stderr == "", r.stderr
+    (root / "sequences/00/labels/000001.label").unlink()
+    r = segprep("calib", "--dataset", "semantickitti", "--root", root, "--store", tmp_path / "b.zarr")
+    assert r.returncode == 0, r.stderr
+    assert r.stderr == (f"warning: {root}: 1 of 2 train scans have no label file (first: scan 00/000001, "
+                        "sequences/00/velodyne/000001.bin); they can only be unlabeled\n"), r.stderr
+    assert "1 in the labeled subset" in r.stdout
