@@ -1140,6 +1140,9 @@ def test_bad_input_is_one_line_exit_2(data, tmp_path):
     (tmp_path / "empty.txt").write_text("")
     refused("labeled subset is empty", labeled_list=str(tmp_path / "empty.txt"))
     refused("needs unlabeled train scans", labeled_fraction=1.0)
+    val_only = tmp_path / "val.zarr"
+    _check(segprep_cli("calib", "--dataset", "nuscenes", "--root", data["n_root"], "--store", val_only, "--split", "val"))
+    refused(r"holds no train scans \(its split is 'val'\)", store=str(val_only), mode="sup-only")
     # through the CLI: one line on stderr, exit code 2
     for args, msg in [(("--mode", "foo"), "unknown mode 'foo'"), (("--store", no_rays), "no rays group")]:
         base = {"--dataset": "nuscenes", "--root": data["n_root"], "--store": data["n_store"]}

@@ -130,6 +130,9 @@ def build_index(cfg: TrainConfig) -> DataIndex:
         raise InputError(cfg.root, f"{len(missing)} train scans of the store are not in this dataset root "
                                    f"(first: {missing[0]}): the store was made from another dataset")
     train_rows = [r for r, s in enumerate(splits) if s == "train"]
+    if not train_rows:
+        raise InputError(store_path, f"holds no train scans (its split is {split!r}): training needs a store "
+                                     "whose split has train scans (segprep calib --split all, train or mini_train)")
     stored_points = np.asarray(scans["num_points"][...], dtype=np.int64)
     for r in train_rows:  # file sizes only (cheap, no image opened): refuse bad scans before training
         n = reader.verify(by_id[ids[r]])
