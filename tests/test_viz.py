@@ -40,7 +40,7 @@ def vdata(tmp_path_factory):
     _check(segprep_cli("rays", "--dataset", "nuscenes", "--root", n, "--store", s, "--min-cover"))
     runs = {}
     for mode in ("nerf", "sup-only"):
-        cfg = TrainConfig(dataset="nuscenes", root=str(n), store=str(s), mode=mode, width=4, max_steps=2, epochs=1,
+        cfg = TrainConfig(dataset="nuscenes", root=str(n), store=str(s), mode=mode, width=4, epochs=1,
                           max_points=1500, rays_per_view=100, threads=1).validate()
         train(cfg, base / mode)
         runs[mode] = base / mode
