@@ -590,6 +590,37 @@ def _(ctx):
     return Expect(("inspect", store), 2, store / "masks", r"corrupt|cannot read|cannot decode", [store])
 
 
+@case("inspect", "store without its scans group")
+def _(ctx):
+    store = ctx.copy(ctx.data.n_store)
+    shutil.rmtree(store / "scans")
+    return Expect(("inspect", store), 2, store, "the store has no 'scans' group", [store])
+
+
+@case("inspect", "lost table chunk file (an incomplete copy)")
+def _(ctx):
+    store = ctx.copy(ctx.data.n_store)
+    (store / "scans" / "num_points" / "c" / "0").unlink()
+    return Expect(("inspect", store), 2, store / "scans" / "num_points" / "c" / "0",
+                  r"missing \(1 data file of group scans is absent: copied incompletely\?", [store])
+
+
+@case("rays", "lost masks shard file (an incomplete copy)")
+def _(ctx):
+    store = ctx.copy(ctx.data.masks_store)
+    lost = store / "masks" / "segments" / "c" / "1" / "0" / "0"
+    lost.unlink()
+    return Expect(rays_args(store, ctx.data.n), 2, lost, r"missing \(1 data file of group masks is absent", [store])
+
+
+@case("masks", "group without its zarr.json (--resume)")
+def _(ctx):
+    store = ctx.copy(ctx.data.masks_store)
+    (store / "masks" / "zarr.json").unlink()
+    return Expect(masks_args(store, ctx.data.n, "--resume"), 2, store / "masks",
+                  r"is incomplete \(its zarr.json is missing\); recompute it with `segprep masks --overwrite`", [store])
+
+
 # ---- export-sam --------------------------------------------------------------------------------------
 
 EXPORT = ("export-sam", "--tiny", "--variant", "sam", "--seed", 0)

@@ -1,6 +1,7 @@
 """The store contract: calib tables, schema checks on open, atomic and deterministic writes."""
 
 import hashlib
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -171,3 +172,29 @@ def test_summary_reports_groups_and_completeness(tmp_path):
     assert "dataset   nuscenes  version v1.0-mini  split all" in text
     assert "views           6 rows  complete 6/6 (100.0 %)" in text
     assert "scans     train 2, val 1; with labels 2; labeled subset 1" in text
+
+
+@pytest.mark.parametrize("table", ["scans", "views"])
+def test_a_store_without_a_calib_table_is_refused_naming_it(tmp_path, table):
+    store = tmp_path / "s.zarr"
+    write_calibration(FakeReader(tmp_path), store, set(), PARAMS)
+    shutil.rmtree(store / table)
+    with pytest.raises(InputError) as e:
+        open_store(store)
+    assert e.value.message == (f"{store}: the store has no {table!r} group (was it created by segprep calib? rerun "
+                               "calib with --overwrite)")
+
+
+def test_table_chunks_of_fill_values_are_stored_and_a_lost_one_is_refused(tmp_path):
+    """No scan in the labeled subset: scans/labeled is all False, its fill value, and still has its chunk file,
+    so an absent chunk file is lost data, refused on open (zarr alone would read it as False)."""
+    store = tmp_path / "s.zarr"
+    write_calibration(FakeReader(tmp_path), store, set(), PARAMS)
+    lost = store / "scans" / "labeled" / "c" / "0"
+    assert lost.is_file()
+    lost.unlink()
+    with pytest.raises(InputError) as e:
+        open_store(store)
+    assert e.value.message == (f"{lost}: missing (1 data file of group scans is absent: copied incompletely? copy the "
+                               "store again, or rerun `segprep calib` with --overwrite, which also deletes the masks "
+                               "and rays)")

@@ -99,7 +99,7 @@ def run_masks(
     """
     store, root = Path(store), Path(root)
     t_start = time.perf_counter()
-    top = open_store(store, mode="r", dataset=dataset)
+    top = open_store(store, mode="r", dataset=dataset, reads=())  # its own group: open_masks checks it
     images = top["views"]["image"][...].tolist()
     hw = np.asarray(top["views"]["hw"][...], dtype=np.int64)
     delay = float(os.environ.get(SHARD_DELAY_ENV, "0") or 0)

@@ -127,7 +127,7 @@ def run_rays(
     store, root = Path(store), Path(root)
     t_start = time.perf_counter()
     check_parameters(method, stride, near, far, samples, margin)
-    top = open_store(store, mode="r", dataset=dataset)
+    top = open_store(store, mode="r", dataset=dataset, reads=("masks",))  # rays: ShardedGroup.open checks it
     dataset = top.attrs["segprep"]["dataset"]
     grid = grid or VoxelGrid.preset(dataset)
     views = top["views"]
@@ -255,7 +255,7 @@ def run_segments_only(
     """(Re)fill the segment ids of finished rays from the store's masks; the rays stay as they are."""
     store = Path(store)
     t_start = time.perf_counter()
-    top = open_store(store, mode="r", dataset=dataset)
+    top = open_store(store, mode="r", dataset=dataset, reads=("masks", GROUP))
     if GROUP not in top:
         raise InputError(store, "has no rays group (run `segprep rays` first)")
     masks, masks_id = check_masks(store, top)

@@ -139,7 +139,7 @@ def write_calibration(
     attrs = root_attributes(reader.name, reader.version, reader.split, parameters)
     summary = {"scans": len(scans), "views": len(views["scan"]), "labeled": len(labeled), "unchanged": False}
     if Path(store).exists() and not overwrite:
-        existing = open_store(store, dataset=reader.name)  # refuses other datasets and schema versions
+        existing = open_store(store, dataset=reader.name, reads=())  # refuses other datasets and schema versions
         if not _same_calibration(existing, attrs, table, views):
             raise InputError(store, "already holds a different calibration (use --overwrite to replace the store, "
                                     "which deletes its masks and rays; for another labeled subset only, pass "

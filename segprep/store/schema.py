@@ -32,10 +32,12 @@ def dtype_name(array: zarr.Array) -> str:
     return "str" if getattr(dt, "kind", "") in ("T", "U", "O") else dt.name
 
 
-def describe_group(group: zarr.Group) -> dict:
-    """The document a group schema validates: attributes plus each array's dtype and shape."""
-    arrays = {name: {"dtype": dtype_name(a), "shape": list(a.shape)} for name, a in group.arrays()}
-    return {"attributes": dict(group.attrs), "arrays": arrays}
+def describe_group(group: zarr.Group, arrays: dict[str, zarr.Array] | None = None) -> dict:
+    """The document a group schema validates: attributes plus each array's dtype and shape (of `arrays`, the
+    group's arrays when the caller has listed them already: a listing reads every array's zarr.json)."""
+    arrays = dict(group.arrays()) if arrays is None else arrays
+    described = {name: {"dtype": dtype_name(a), "shape": list(a.shape)} for name, a in arrays.items()}
+    return {"attributes": dict(group.attrs), "arrays": described}
 
 
 def schema_errors(name: str, document: dict) -> list[str]:

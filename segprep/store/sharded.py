@@ -8,7 +8,9 @@ Layout
     per shard (`views_per_shard`): shard j holds views j*S .. min((j+1)*S, V) - 1 of every array,
     one file per array and shard (`<array>/c/<j>/0/...`). A boolean array `done` (same sharding)
     says which views are complete. Attributes: `count` (V), `views_per_shard` (S),
-    `views_fingerprint` (sha256 of the views' image paths and sizes), plus the caller's.
+    `views_fingerprint` (sha256 of the views' image paths and sizes), `every_chunk_stored` (each
+    written shard has a file in every array, even one of fill values only, so an absent file is lost
+    data: segprep/store/integrity.py), plus the caller's.
 
 Work split (`shard=(K, N)`)
     Process K of N owns the shards j with j % N == K (round robin, so every process gets early
@@ -68,6 +70,7 @@ from zarr.storage import LocalStore
 
 from segprep.errors import InputError, SegprepWarning, write_error
 from segprep.file_lock import FileLock
+from segprep.store.integrity import EVERY_CHUNK_STORED, STORE_EVERY_CHUNK, missing_files_error, missing_shard_files
 
 WORK_DIR = ".segprep"  # under the store root: locks/ and tmp/ (staging and trash of whole groups)
 TMP_MARK = ".segprep-tmp-"  # infix of the temporary files of atomic writes
@@ -305,7 +308,8 @@ class ShardedGroup:
         self.rows = int(group.attrs["count"])
         self.views_per_shard = int(group.attrs["views_per_shard"])
         self._use_lock = use_lock
-        self._arrays = {c.name: group[c.name] for c in columns}
+        # every shard file is written, fill values only or not: an absent one is then lost data (integrity.py)
+        self._arrays = {c.name: group[c.name].with_config(STORE_EVERY_CHUNK) for c in columns}
 
     # ---- opening --------------------------------------------------------------------------
 
@@ -345,29 +349,32 @@ class ShardedGroup:
             tmp = store / WORK_DIR / "tmp"
             _remove_stale(tmp, name)  # staging or trash a killed process left behind
             exists = (gpath / "zarr.json").is_file()
+            broken = not exists and os.path.lexists(gpath)  # e.g. its zarr.json lost in a copy
+            if broken and mode != "overwrite":
+                raise incomplete_error(gpath)
             if views_per_shard is None:
                 views_per_shard = DEFAULT_VIEWS_PER_SHARD
                 if exists and (mode != "overwrite" or n > 1):  # N > 1: the siblings' group
                     views_per_shard = int(root[name].attrs.get("views_per_shard", views_per_shard))
             wanted = _normal({"count": rows, "views_per_shard": int(views_per_shard),
                               "views_fingerprint": fingerprint, **attributes})
+            if broken:  # nothing to compare its attributes with: replaced, whatever N
+                cls._replace(gpath, tmp, use_lock)
             if exists:
                 if mode == "create" and n == 1:
                     raise InputError(gpath, "already exists (use --resume to continue it, or --overwrite to "
                                             "recompute it)")
                 problem = cls._mismatch(root, name, wanted, columns, rows)
                 if mode == "overwrite" and (n == 1 or problem):
-                    if not use_lock.acquire(exclusive=True, blocking=False):
-                        raise InputError(gpath, "is in use by another segprep process (a masks / rays job writing "
-                                                "it, or a train run reading it); not replacing it (stop that job "
-                                                "first)")
-                    _move_away(gpath, tmp / f"trash-{name}-{os.getpid()}-{uuid.uuid4().hex[:8]}")
+                    cls._replace(gpath, tmp, use_lock)
                     exists = False
                 elif problem:
                     raise InputError(gpath, f"{problem}; run with the same parameters to continue it, or use "
                                             "--overwrite to recompute it")
                 elif mode == "overwrite":
                     recompute = True  # N > 1, same attributes: keep the others' shards, redo ours
+                elif lost := missing_shard_files(gpath, root[name]):  # a continued group must have its files
+                    raise missing_files_error(gpath, name, lost, f"copy it again, or {recompute_hint(name)}")
                 elif mode == "create":  # N > 1: join the group the other processes share, if ours are undone
                     done = np.asarray(root[name]["done"][...], dtype=bool)
                     mine = [i for j in _owned(rows, views_per_shard, shard) for i in
@@ -397,6 +404,14 @@ class ShardedGroup:
         return opened
 
     @staticmethod
+    def _replace(gpath: Path, tmp: Path, use_lock: FileLock) -> None:
+        """Move the group away (it is recreated after), unless a writer or reader holds it."""
+        if not use_lock.acquire(exclusive=True, blocking=False):
+            raise InputError(gpath, "is in use by another segprep process (a masks / rays job writing it, or a "
+                                    "train run reading it); not replacing it (stop that job first)")
+        _move_away(gpath, tmp / f"trash-{gpath.name}-{os.getpid()}-{uuid.uuid4().hex[:8]}")
+
+    @staticmethod
     def _mismatch(root: zarr.Group, name: str, wanted: dict, columns: list[Column], rows: int) -> str | None:
         """Why the existing group cannot be continued by this run, or None when it can."""
         try:
@@ -404,6 +419,9 @@ class ShardedGroup:
             have = _normal(dict(group.attrs))
         except Exception as e:  # noqa: BLE001 - any unreadable metadata
             return f"cannot be read ({type(e).__name__}: {e})"
+        # how the group's files were written, not what it holds: a group from before the attribute continues
+        have.pop(EVERY_CHUNK_STORED, None)
+        wanted = {k: v for k, v in wanted.items() if k != EVERY_CHUNK_STORED}
         diff = _first_difference(have, wanted)
         if diff:
             key, old, new = diff
@@ -428,7 +446,7 @@ class ShardedGroup:
         staging.parent.mkdir(parents=True, exist_ok=True)
         try:
             group = zarr.open_group(store=AtomicLocalStore(staging, durable=durable), mode="w-", zarr_format=3,
-                                    attributes=attrs)
+                                    attributes={**attrs, EVERY_CHUNK_STORED: True})
             for c in columns:
                 group.create_array(c.name, shape=(rows, *c.shape), dtype=c.dtype, chunks=(1, *c.shape),
                                    shards=(per_shard, *c.shape), fill_value=c.fill_value,
@@ -558,6 +576,17 @@ class ShardedGroup:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def recompute_hint(name: str) -> str:
+    """How to recompute group `name`: its command's --overwrite (masks and rays are named as theirs)."""
+    return f"recompute it with `segprep {name} --overwrite`" if name in ("masks", "rays") else \
+        "recompute it with --overwrite"
+
+
+def incomplete_error(gpath: Path) -> InputError:
+    """A group directory without its metadata: unreadable, and nothing shows what made it."""
+    return InputError(gpath, f"is incomplete (its zarr.json is missing); {recompute_hint(gpath.name)}")
 
 
 def _rows(rows: int, per_shard: int, j: int) -> range:

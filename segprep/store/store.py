@@ -9,6 +9,7 @@ from __future__ import annotations
 import os
 import shutil
 import warnings
+from collections.abc import Iterable
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -17,13 +18,18 @@ import zarr
 
 from segprep import __version__
 from segprep.errors import InputError, write_error
+from segprep.store.integrity import (
+    EVERY_CHUNK_STORED, STORE_EVERY_CHUNK, missing_files_error, missing_shard_files, missing_table_files)
 from segprep.store.schema import SCHEMA_VERSION, describe_group, has_schema, schema_errors
-from segprep.store.sharded import hold_every_group
+from segprep.store.sharded import WORK_DIR, hold_every_group, incomplete_error, recompute_hint
 
 ROW_CHUNK = 4096  # rows per chunk of the per-view / per-scan tables
+TABLES = ("views", "scans")  # the groups calib writes, which store.schema.json requires
+RECALIB = "rerun `segprep calib` with --overwrite, which also deletes the masks and rays"
 
-# Writers keep their locks in S/.segprep/; zarr warns about any unknown entry when it lists a group.
-warnings.filterwarnings("ignore", message=r"Object at \.segprep is not recognized", category=UserWarning)
+# zarr warns (3 lines) about every entry of a group it cannot read when it lists the group: the writers' lock
+# directory S/.segprep, and a group that lost its zarr.json, which the store check reports itself (one line)
+warnings.filterwarnings("ignore", message=r"Object at .* is not recognized", category=UserWarning)
 
 
 def root_attributes(dataset: str, version: str | None, split: str, parameters: dict) -> dict:
@@ -40,7 +46,15 @@ def root_attributes(dataset: str, version: str | None, split: str, parameters: d
 
 
 def check_store(path: Path, group: zarr.Group) -> None:
-    """Refuse a store whose layout does not match the schemas in `segprep.schemas`."""
+    """Refuse a store whose layout does not match the schemas in `segprep.schemas`, or that lost data files
+    (segprep.store.integrity), naming the first problem."""
+    for error in _check(path, group).values():
+        raise error
+
+
+def _check(path: Path, group: zarr.Group, reads: Iterable[str] | None = None) -> dict[str, InputError]:
+    """Raise the store's problems that concern it as a whole or its calib tables; return those of the per-view
+    groups in `reads` (None: all), by group name."""
     meta = dict(group.attrs).get("segprep")
     if not isinstance(meta, dict):
         raise InputError(path, "not a segprep store (no 'segprep' root attribute)")
@@ -48,23 +62,83 @@ def check_store(path: Path, group: zarr.Group) -> None:
     if version != SCHEMA_VERSION:
         raise InputError(path, f"store schema version {version} is not supported (this segprep writes "
                                f"version {SCHEMA_VERSION}); re-create it with --overwrite")
-    doc = {"attributes": dict(group.attrs), "groups": sorted(name for name, _ in group.groups())}
-    problems = schema_errors("store", doc)
-    for name, child in group.groups():
-        if has_schema(name):
-            problems += [f"{name}/{p}" for p in schema_errors(name, describe_group(child))]
-    for name in ("views", "scans"):
-        if name in doc["groups"]:
-            count = group[name].attrs.get("count")
-            bad = [a for a, arr in group[name].arrays() if arr.shape[0] != count]
-            problems += [f"{name}/{a}: {group[name][a].shape[0]} rows, expected {count}" for a in bad]
+    children, unusable = _children(path, group)
+    for name in TABLES:
+        if name in unusable:
+            raise unusable[name]
+        if name not in children:
+            raise InputError(path, f"the store has no {name!r} group (was it created by segprep calib? rerun "
+                                   "calib with --overwrite)")
+    _raise_first(path, schema_errors("store", {"attributes": dict(group.attrs), "groups": sorted(children)}))
+    for name in TABLES:
+        table = children[name]
+        arrays = dict(table.arrays())
+        count = table.attrs.get("count")
+        _raise_first(path, _schema_problems(name, table, arrays) + [
+            f"{name}/{a}: {arr.shape[0]} rows, expected {count}" for a, arr in arrays.items() if arr.shape[0] != count])
+        lost = missing_table_files(path / name, table, arrays)
+        if lost:
+            raise missing_files_error(path / name, name, lost, f"copy the store again, or {RECALIB}")
+    for name, child in children.items():
+        if name not in TABLES and (reads is None or name in reads):
+            problem = _group_problem(path, name, child)
+            if problem:
+                unusable[name] = problem
+    return dict(sorted(unusable.items()))
+
+
+def _children(path: Path, group: zarr.Group) -> tuple[dict[str, zarr.Group], dict[str, InputError]]:
+    """The store's child groups, and an error for each directory that should be one and cannot be read:
+    one lacking its zarr.json (a calib table's name, a schema's, or a view-sharded group's, which has `done`)."""
+    groups, unusable = {}, {}
+    with os.scandir(path) as entries:
+        folders = sorted(e.name for e in entries if e.is_dir() and e.name != WORK_DIR)
+    for name in folders:
+        if (path / name / "zarr.json").is_file():
+            try:
+                child = group[name]
+            except Exception as e:  # noqa: BLE001 - zarr raises assorted types for corrupt metadata
+                unusable[name] = InputError(path / name, f"cannot read the group ({type(e).__name__}: {e})")
+                continue
+            if isinstance(child, zarr.Group):
+                groups[name] = child
+        elif name in TABLES:
+            unusable[name] = InputError(path / name, f"is incomplete (its zarr.json is missing); {RECALIB}")
+        elif (name != "store" and has_schema(name)) or (path / name / "done").is_dir():
+            unusable[name] = incomplete_error(path / name)
+    return groups, unusable
+
+
+def _schema_problems(name: str, group: zarr.Group, arrays: dict[str, zarr.Array]) -> list[str]:
+    return [f"{name}/{p}" for p in schema_errors(name, describe_group(group, arrays))] if has_schema(name) else []
+
+
+def _raise_first(path: Path, problems: list[str]) -> None:
     if problems:
         raise InputError(path, f"store does not match its schema: {problems[0]}"
                                + (f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""))
 
 
-def open_store(path: str | Path, mode: str = "r", dataset: str | None = None) -> zarr.Group:
-    """Open an existing store and check its layout; with `dataset`, refuse a store of another one."""
+def _group_problem(path: Path, name: str, group: zarr.Group) -> InputError | None:
+    """What makes a per-view group unusable: its schema, or lost data files; None when it is fine."""
+    try:
+        arrays = dict(group.arrays())
+        _raise_first(path, _schema_problems(name, group, arrays))
+        lost = missing_shard_files(path / name, group, arrays)
+    except InputError as e:
+        return e
+    except Exception as e:  # noqa: BLE001 - an array's corrupt metadata
+        return InputError(path / name, f"cannot read the group ({type(e).__name__}: {e})")
+    return missing_files_error(path / name, name, lost, f"copy it again, or {recompute_hint(name)}") if lost else None
+
+
+def open_store(path: str | Path, mode: str = "r", dataset: str | None = None,
+               reads: Iterable[str] | None = None) -> zarr.Group:
+    """Open an existing store and check its layout and files; with `dataset`, refuse a store of another one.
+
+    A problem of the store or its calib tables is always raised; one of a per-view group (masks, rays) only
+    when the caller `reads` it (None: every group). So a job goes on beside a group it does not use, and
+    `segprep masks / rays` leave their own group to ShardedGroup.open, which replaces it under --overwrite."""
     path = Path(path)
     if not (path / "zarr.json").is_file():
         raise InputError(path, "no segprep store here (run `segprep calib` first)")
@@ -72,10 +146,14 @@ def open_store(path: str | Path, mode: str = "r", dataset: str | None = None) ->
         group = zarr.open_group(str(path), mode=mode, zarr_format=3)
     except Exception as e:  # zarr raises assorted types for corrupt metadata
         raise InputError(path, f"cannot open the store ({type(e).__name__}: {e})") from None
-    check_store(path, group)
+    reads = None if reads is None else tuple(reads)
+    unusable = _check(path, group, reads)
     found = group.attrs["segprep"]["dataset"]
     if dataset is not None and found != dataset:
         raise InputError(path, f"store holds dataset {found!r}, not {dataset!r}")
+    for name, error in unusable.items():
+        if reads is None or name in reads:
+            raise error
     return group
 
 
@@ -86,9 +164,9 @@ def write_table(group: zarr.Group, name: str, columns: dict[str, np.ndarray]) ->
     for col, values in columns.items():
         dtype = str if values.dtype.kind in ("U", "O", "T") else values.dtype
         chunks = (ROW_CHUNK,) + values.shape[1:]
-        arr = table.create_array(col, shape=values.shape, dtype=dtype, chunks=chunks)
+        arr = table.create_array(col, shape=values.shape, dtype=dtype, chunks=chunks, config=STORE_EVERY_CHUNK)
         arr[...] = values
-    table.attrs["count"] = count
+    table.attrs.update({"count": count, EVERY_CHUNK_STORED: True})  # so an absent chunk file is lost data
     return table
 
 

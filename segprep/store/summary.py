@@ -8,6 +8,7 @@ import numpy as np
 import zarr
 
 from segprep.errors import InputError
+from segprep.store.integrity import EVERY_CHUNK_STORED
 
 
 def group_summary(group: zarr.Group) -> dict:
@@ -19,7 +20,7 @@ def group_summary(group: zarr.Group) -> dict:
     count = int(group.attrs.get("count", 0))
     arrays = {name: (a.shape, str(a.dtype)) for name, a in sorted(group.arrays())}
     done = int(np.count_nonzero(group["done"][...])) if "done" in arrays else count
-    params = {k: v for k, v in group.attrs.items() if k not in ("count",)}
+    params = {k: v for k, v in group.attrs.items() if k not in ("count", EVERY_CHUNK_STORED)}  # what, not how
     out = {"count": count, "done": done, "arrays": arrays, "attributes": params}
     if "visible_voxels" in arrays and "covered_voxels" in arrays:  # rays: coverage over the finished views
         finished = group["done"][...]

@@ -110,7 +110,8 @@ def build_index(cfg: TrainConfig) -> DataIndex:
     from segprep.voxel_grid import VoxelGrid
 
     store_path = Path(cfg.store)
-    top = open_store(store_path, dataset=cfg.dataset)
+    top = open_store(store_path, dataset=cfg.dataset,
+                     reads=("rays",) * cfg.uses_rays + ("masks",) * cfg.uses_masks)
     meta = dict(top.attrs["segprep"])
     version = cfg.version if cfg.version is not None else meta.get("version")
     split = meta.get("split", "all")
@@ -298,7 +299,7 @@ class ScanDataset(torch.utils.data.Dataset):
         if self._store is None:
             from segprep.store import open_store
 
-            self._store = open_store(self.index.store, dataset=self.index.dataset)
+            self._store = open_store(self.index.store, dataset=self.index.dataset, reads=())  # checked by build_index
         return self._store
 
     def __getstate__(self):

@@ -1,0 +1,114 @@
+"""Missing data files of a store, found from directory listings and zarr metadata alone (no data is read).
+
+Zarr reads a chunk (or shard) file that is not there as fill values, so a file lost on the way (an
+interrupted rsync, a partial restore) would pass unnoticed: a checksum catches a corrupt file, not an
+absent one. segprep therefore stores every chunk it writes, even one of fill values only
+(`write_empty_chunks`), and marks the groups written that way with attribute `EVERY_CHUNK_STORED`; in
+those, an absent file is lost data:
+
+- calib tables (views, scans): every chunk of every array;
+- view-sharded groups (masks, rays; segprep/store/sharded.py): a shard's `done` file is written last, after
+  the shard's file of every other array, so each array's file of each shard whose `done` file exists.
+  A shard without a `done` file has nothing done (never written, or a writer still at it): not a loss.
+
+Groups written before the marker existed may lack all-fill files legitimately and are not checked.
+"""
+
+from __future__ import annotations
+
+import itertools
+import os
+from collections.abc import Iterable
+from pathlib import Path
+
+import numpy as np
+import zarr
+
+from segprep.errors import InputError
+
+EVERY_CHUNK_STORED = "every_chunk_stored"  # group attribute: an absent chunk file is lost data
+STORE_EVERY_CHUNK = {"write_empty_chunks": True}  # zarr array config of segprep's writes
+_MARK = 918273645546372819  # an axis-0 index no array reaches: encoded, then cut out
+
+
+def _rows_per_file(array: zarr.Array) -> int:
+    return (array.shards or array.chunks)[0]
+
+
+def key_templates(array: zarr.Array) -> list[tuple[str, str]]:
+    """(head, tail) per index of the axes after the first: the key (path relative to the array's directory)
+    of its storage file i along axis 0 -- shard i of a sharded array, else chunk i -- is head + str(i) + tail.
+    From the array's own chunk key encoding."""
+    per_file = array.shards or array.chunks
+    grid = [-(-n // c) for n, c in zip(array.shape, per_file)]
+    encode = array.metadata.chunk_key_encoding.encode_chunk_key
+    return [tuple(encode((_MARK, *rest)).split(str(_MARK))) for rest in itertools.product(*map(range, grid[1:]))]
+
+
+def absent(folder: str, head: str, tail: str, indices: Iterable[int]) -> list[int]:
+    """The indices i with no file folder/head<i>tail. With the index in a directory name (a sharded array:
+    one file per shard directory) each file is stat'ed; with it in the file name, the directory is listed once."""
+    if "/" in tail:
+        return [i for i in indices if not os.path.isfile(f"{folder}/{head}{i}{tail}")]
+    parent, _, stem = head.rpartition("/")
+    present = _files_in(f"{folder}/{parent}")
+    return [i for i in indices if f"{stem}{i}{tail}" not in present]
+
+
+def _files_in(folder: str) -> frozenset[str]:
+    try:
+        with os.scandir(folder) as entries:
+            return frozenset(e.name for e in entries if e.is_file())
+    except (FileNotFoundError, NotADirectoryError):
+        return frozenset()
+
+
+def _absent_files(path: Path, name: str, array: zarr.Array, indices: Iterable[int] | None = None) \
+        -> list[tuple[int, str]]:
+    """(first row, path relative to the group) of the absent files of array `name` of the group at `path`:
+    all its files, or those of `indices` along axis 0."""
+    rows = _rows_per_file(array)
+    indices = range(-(-array.shape[0] // rows)) if indices is None else list(indices)
+    return [(i * rows, f"{name}/{head}{i}{tail}") for head, tail in key_templates(array)
+            for i in absent(f"{path}/{name}", head, tail, indices)]
+
+
+def missing_table_files(path: Path, table: zarr.Group, arrays: dict[str, zarr.Array] | None = None) \
+        -> list[tuple[int, str]]:
+    """(first row, file path) of every absent chunk file of a calib table at `path` (`arrays`: its arrays,
+    if listed already), in row order."""
+    if not table.attrs.get(EVERY_CHUNK_STORED):
+        return []
+    arrays = dict(table.arrays()) if arrays is None else arrays
+    return sorted(f for name, array in arrays.items() for f in _absent_files(path, name, array))
+
+
+def missing_shard_files(path: Path, group: zarr.Group, arrays: dict[str, zarr.Array] | None = None) \
+        -> list[tuple[int, str]]:
+    """(first row, file path) of every absent file of the shards with a `done` file of the view-sharded
+    group at `path` (`arrays`: its arrays, if listed already), in row order. `done` is listed before the
+    other arrays: a writer at work writes a shard's data files before its done file, so a shard seen done
+    here already has all its files."""
+    arrays = dict(group.arrays()) if arrays is None else arrays
+    done = arrays.get("done")
+    if not group.attrs.get(EVERY_CHUNK_STORED) or done is None:
+        return []
+    per_shard = _rows_per_file(done)
+    written = np.ones(-(-done.shape[0] // per_shard), dtype=bool)
+    written[[row // per_shard for row, _ in _absent_files(path, "done", done)]] = False
+    views = np.arange(done.shape[0])
+    found = []
+    for name, array in arrays.items():
+        if name != "done" and array.shape[:1] == done.shape:
+            per_file = _rows_per_file(array)  # segprep's writer: per_shard
+            files = np.flatnonzero(written) if per_file == per_shard else \
+                np.unique(views[written[views // per_shard]] // per_file)
+            found += _absent_files(path, name, array, files.tolist())
+    return sorted(found)
+
+
+def missing_files_error(path: Path, name: str, found: list[tuple[int, str]], remedy: str) -> InputError:
+    """The one-line error for the absent files `found` of group `name` at `path` (the first one named)."""
+    n = len(found)
+    return InputError(path / found[0][1], f"missing ({n} data file{'s' if n != 1 else ''} of group {name} "
+                                          f"{'are' if n != 1 else 'is'} absent: copied incompletely? {remedy})")

@@ -1,0 +1,294 @@
+"""The open check against incomplete stores: a missing calib table, a group directory without its zarr.json, and
+data files lost on the way (zarr would read them as fill values). Every command that opens the store refuses one
+in one line (exit 2); `--overwrite` replaces a broken masks / rays group; writers at work are never refused.
+
+A synthetic nuScenes dataset (2 scans x 6 cameras = 12 views) is calibrated, masked (SLIC) and rayed once, with
+4 views per Zarr shard (3 shards); each test damages a copy of that store.
+"""
+
+import hashlib
+import os
+import shutil
+import time
+from pathlib import Path
+
+import cli_process
+import numpy as np
+import pytest
+import zarr
+
+from segprep.errors import InputError
+from segprep.store import open_store
+from segprep.store.integrity import EVERY_CHUNK_STORED
+from segprep.store.sharded import Column, ShardedGroup
+from segprep.store.summary import store_summary
+
+PER_SHARD = 4
+TRAIN = ("--mode", "no-sam", "--max-steps", 1, "--epochs", 1, "--width", 4, "--max-points", 1500, "--threads", 1)
+
+
+def segprep(*args, **kw):
+    return cli_process.run([str(a) for a in args], **kw)
+
+
+def ok(r):
+    assert r.returncode == 0, r.stdout + r.stderr
+    return r
+
+
+def one_line(r, code: int = 2) -> str:
+    """The single stderr line of a refused command, checked: exit code, `error: `, no traceback, no warning."""
+    assert "Traceback" not in r.stderr + r.stdout, r.stderr
+    assert r.returncode == code, f"exit {r.returncode}, expected {code}: {r.stderr}"
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), r.stderr
+    return lines[0]
+
+
+def masks(store, root, *extra, **kw):
+    return segprep("masks", "--dataset", "nuscenes", "--root", root, "--store", store, "--generator", "slic",
+                   "--views-per-shard", PER_SHARD, *extra, **kw)
+
+
+def rays(store, root, *extra):
+    return segprep("rays", "--dataset", "nuscenes", "--root", root, "--store", store, "--views-per-shard", PER_SHARD,
+                   *extra)
+
+
+def readers(store, root, out):
+    """Every command that reads the store (train: a mode that uses only rays)."""
+    return {
+        "inspect": ("inspect", store),
+        "parallax": ("parallax", "--dataset", "nuscenes", "--root", root, "--store", store, "--summary-only"),
+        "train": ("train", "--dataset", "nuscenes", "--root", root, "--store", store, "--out", out, *TRAIN),
+    }
+
+
+def digest(path: Path) -> str:
+    """sha256 of every file (relative path and bytes) under `path`, the writers' lock files left out."""
+    h = hashlib.sha256()
+    for f in sorted(p for p in path.rglob("*") if p.is_file() and ".segprep" not in p.relative_to(path).parts):
+        h.update(str(f.relative_to(path)).encode() + b"\0" + f.read_bytes())
+    return h.hexdigest()
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    base = tmp_path_factory.mktemp("integrity")
+    root, store = base / "ds", base / "s.zarr"
+    ok(segprep("synth", "--format", "nuscenes", "--out", root, "--scans", 2, "--image-scale", 0.25))
+    ok(segprep("calib", "--dataset", "nuscenes", "--root", root, "--store", store, "--labeled-fraction", 0.5))
+    ok(masks(store, root))
+    ok(rays(store, root))
+    return {"root": root, "store": store, "masks": digest(store / "masks"), "rays": digest(store / "rays")}
+
+
+@pytest.fixture
+def store(data, tmp_path):
+    shutil.copytree(data["store"], tmp_path / "e.zarr")
+    return tmp_path / "e.zarr"
+
+
+# ---- 7: a store without a calib table ------------------------------------------------------
+
+@pytest.mark.parametrize("table", ["scans", "views"])
+def test_a_store_without_a_calib_table_is_refused_by_every_command(data, store, tmp_path, table):
+    shutil.rmtree(store / table)
+    line = (f"error: {store}: the store has no {table!r} group (was it created by segprep calib? rerun calib "
+            "with --overwrite)")
+    with pytest.raises(InputError) as e:
+        open_store(store)
+    assert f"error: {e.value.message}" == line
+    runs = [segprep(*args) for args in readers(store, data["root"], tmp_path / "run").values()]
+    runs += [masks(store, data["root"], "--resume"), rays(store, data["root"], "--resume")]
+    for r in runs:  # before: rays, parallax, train crashed (KeyError: 'scans', exit 1)
+        assert one_line(r) == line, r.args
+    ok(segprep("calib", "--dataset", "nuscenes", "--root", data["root"], "--store", store, "--overwrite"))
+    assert table in open_store(store)
+
+
+def test_a_calib_table_without_its_zarr_json_is_refused(data, store):
+    (store / "scans" / "zarr.json").unlink()
+    assert one_line(segprep("inspect", store)) == (
+        f"error: {store}/scans: is incomplete (its zarr.json is missing); rerun `segprep calib` with --overwrite, "
+        "which also deletes the masks and rays")
+
+
+# ---- 8: a per-view group directory without its zarr.json -----------------------------------
+
+@pytest.mark.parametrize("group", ["masks", "rays"])
+def test_a_group_without_its_zarr_json_is_refused_by_its_readers_and_continuers(data, store, tmp_path, group):
+    (store / group / "zarr.json").unlink()
+    line = (f"error: {store}/{group}: is incomplete (its zarr.json is missing); recompute it with "
+            f"`segprep {group} --overwrite`")
+    before = digest(store)
+    for name, args in readers(store, data["root"], tmp_path / "run").items():
+        if name == "inspect" or group == "rays" and name == "train":  # parallax reads neither group, train rays only
+            assert one_line(segprep(*args)) == line, name
+        else:  # goes on beside a group it does not read
+            ok(segprep(*args))
+    write = masks if group == "masks" else rays
+    for extra in ((), ("--resume",), ("--shard", "1/2")):
+        assert one_line(write(store, data["root"], *extra)) == line, extra
+    if group == "masks":  # the rays job reads the masks
+        assert one_line(rays(store, data["root"], "--overwrite")) == line
+    assert digest(store) == before
+
+
+@pytest.mark.parametrize("group", ["masks", "rays"])
+@pytest.mark.parametrize("n", [1, 2])
+def test_overwrite_recomputes_a_group_without_its_zarr_json(data, store, group, n):
+    (store / group / "zarr.json").unlink()
+    write = masks if group == "masks" else rays
+    for k in range(n):
+        ok(write(store, data["root"], "--overwrite", *(("--shard", f"{k}/{n}") if n > 1 else ())))
+    assert digest(store / group) == data[group]  # as the uninterrupted run wrote it
+    assert not list((store / ".segprep" / "tmp").iterdir())  # the broken group is gone, not kept aside
+    ok(segprep("inspect", store))
+
+
+COLUMNS = [Column("value", "float32", (3,), float("nan"))]
+
+
+def demo_group(store: Path) -> None:
+    """A generic view-sharded group (not masks or rays), 3 shards of 5, 5 and 2 views, all written."""
+    with ShardedGroup.open(store, "demo", COLUMNS, {}, views_per_shard=5) as g:
+        for j in g.owned_shards():
+            with g.claim(j):
+                g.write(j, {"value": np.ones((len(g.shard_rows(j)), 3))})
+
+
+def test_sharded_group_open_replaces_a_broken_group_only_on_overwrite(store):
+    """The writer itself: a group without its zarr.json is never continued or joined, and replaced whatever N."""
+    cols = COLUMNS
+    demo_group(store)
+    (store / "demo" / "zarr.json").unlink()
+    for mode, shard in (("create", (0, 1)), ("resume", (0, 1)), ("create", (1, 2))):
+        with pytest.raises(InputError, match=r"demo: is incomplete \(its zarr.json is missing\); recompute it with "
+                                             r"--overwrite$"):
+            ShardedGroup.open(store, "demo", cols, {}, mode=mode, shard=shard)
+    with pytest.raises(InputError, match="demo: is incomplete"):
+        open_store(store)["demo"]
+    with ShardedGroup.open(store, "demo", cols, {}, mode="overwrite", shard=(1, 2), views_per_shard=5) as g:
+        assert not g.done().any() and not g.recompute
+    assert "demo" in open_store(store)
+
+
+# ---- 9: lost data files ---------------------------------------------------------------------
+
+def test_sharded_group_open_continues_a_group_with_lost_files_only_to_recompute_it(store):
+    demo_group(store)
+    (store / "demo" / "value" / "c" / "2" / "0").unlink()
+    lost = f"{store}/demo/value/c/2/0: missing (1 data file of group demo is absent: copied incompletely? "
+    for mode, shard in (("resume", (0, 1)), ("resume", (1, 2)), ("create", (1, 2))):
+        with pytest.raises(InputError) as e:
+            ShardedGroup.open(store, "demo", COLUMNS, {}, mode=mode, shard=shard)
+        assert e.value.message == lost + "copy it again, or recompute it with --overwrite)"
+    with pytest.raises(InputError) as e:
+        open_store(store)  # reads every group
+    assert e.value.message == lost + "copy it again, or recompute it with --overwrite)"
+    open_store(store, reads=())  # a job that reads no per-view group goes on
+    with ShardedGroup.open(store, "demo", COLUMNS, {}, mode="overwrite", shard=(0, 2)) as g:  # its shards: 0, 2
+        assert g.recompute and not g.done()[[0, 10]].any() and g.done()[5]
+        for j in g.owned_shards():
+            with g.claim(j):
+                g.write(j, g.blank(j))
+    assert "demo" in open_store(store)
+
+
+def test_lost_rays_files_are_refused_until_recomputed(data, store, tmp_path):
+    (store / "rays" / "direction" / "c" / "0" / "0" / "0").unlink()
+    (store / "rays" / "count" / "c" / "1").unlink()
+    line = (f"error: {store}/rays/direction/c/0/0/0: missing (2 data files of group rays are absent: copied "
+            "incompletely? copy it again, or recompute it with `segprep rays --overwrite`)")
+    for name, args in readers(store, data["root"], tmp_path / "run").items():
+        if name != "parallax":
+            assert one_line(segprep(*args)) == line, name
+    for extra in (("--resume",), ("--segments-only",)):  # would keep, or rewrite, fill values as data
+        assert one_line(rays(store, data["root"], *extra)) == line, extra
+    ok(masks(store, data["root"], "--resume"))  # a job that does not read the rays goes on
+    ok(rays(store, data["root"], "--overwrite"))
+    assert digest(store / "rays") == data["rays"]
+    ok(segprep("inspect", store))
+
+
+def test_a_lost_masks_file_is_refused_by_the_rays_job_too(data, store):
+    (store / "masks" / "segments" / "c" / "2" / "0" / "0").unlink()
+    line = (f"error: {store}/masks/segments/c/2/0/0: missing (1 data file of group masks is absent: copied "
+            "incompletely? copy it again, or recompute it with `segprep masks --overwrite`)")
+    assert one_line(segprep("inspect", store)) == line
+    before = digest(store / "rays")
+    assert one_line(rays(store, data["root"], "--overwrite")) == line
+    assert digest(store / "rays") == before
+    ok(masks(store, data["root"], "--overwrite"))
+    assert digest(store / "masks") == data["masks"]
+
+
+@pytest.mark.parametrize("lost", ["scans/num_points/c/0", "views/K/c/0/0/0"])
+def test_a_lost_table_chunk_is_refused(data, store, tmp_path, lost):
+    (store / lost).unlink()
+    table = lost.split("/")[0]
+    line = (f"error: {store}/{lost}: missing (1 data file of group {table} is absent: copied incompletely? copy the "
+            "store again, or rerun `segprep calib` with --overwrite, which also deletes the masks and rays)")
+    for name, args in readers(store, data["root"], tmp_path / "run").items():
+        assert one_line(segprep(*args)) == line, name
+    assert one_line(masks(store, data["root"], "--resume")) == line
+    assert one_line(segprep("calib", "--dataset", "nuscenes", "--root", data["root"], "--store", store)) == line
+    ok(segprep("calib", "--dataset", "nuscenes", "--root", data["root"], "--store", store, "--overwrite"))
+    ok(segprep("inspect", store))
+
+
+def test_files_of_fill_values_only_are_stored(data, tmp_path):
+    """What makes an absent file lost data: SLIC's iou / stability are NaN (their fill value) in every view,
+    and with an empty labeled subset scans/labeled is all False, yet their files exist."""
+    store = data["store"]
+    for name in ("iou", "stability"):
+        assert sorted(p.name for p in (store / "masks" / name / "c").iterdir()) == ["0", "1", "2"], name
+        assert np.isnan(zarr.open_array(str(store / "masks" / name), mode="r")[...]).all()
+    empty = tmp_path / "z.zarr"
+    ok(segprep("calib", "--dataset", "nuscenes", "--root", data["root"], "--store", empty, "--labeled-fraction", 0.4))
+    assert not zarr.open_array(str(empty / "scans" / "labeled"), mode="r")[...].any()
+    assert (empty / "scans" / "labeled" / "c" / "0").is_file()
+    for group in ("views", "scans", "masks", "rays"):
+        assert zarr.open_group(str(store / group), mode="r").attrs[EVERY_CHUNK_STORED] is True
+
+
+def test_shards_not_done_need_no_files(data, store):
+    """A shard without its done file is one a writer has not finished: its other files may be absent, or some of
+    them present (a writer between its data files and its done file)."""
+    for key in ("done/c/1", "segments/c/1/0/0", "iou/c/1/0"):
+        (store / "masks" / key).unlink()
+    summary = store_summary(open_store(store))
+    assert summary["groups"]["masks"]["done"] == 8
+
+
+def test_a_writer_at_work_is_never_refused(data, tmp_path):
+    """Readers opening the store again and again while a masks job writes its shards (slowed down) see no
+    lost files: the check lists a shard's done file before its data files, which are written first."""
+    shutil.copytree(data["store"], tmp_path / "w.zarr", ignore=shutil.ignore_patterns("masks"))
+    store = tmp_path / "w.zarr"
+    p = cli_process.start(["masks", "--dataset", "nuscenes", "--root", str(data["root"]), "--store", str(store),
+                           "--generator", "slic", "--views-per-shard", "1"],
+                          env={**os.environ, "SEGPREP_MASKS_SHARD_DELAY": "0.05"})
+    seen = set()
+    while p.poll() is None:
+        if (store / "masks" / "zarr.json").is_file():
+            seen.add(store_summary(open_store(store))["groups"]["masks"]["done"])
+        time.sleep(0.005)
+    out, err = p.communicate()
+    assert p.returncode == 0, err
+    assert len(seen - {0, 12}) >= 3, seen  # the readers saw the job part-way, several times
+    assert store_summary(open_store(store))["groups"]["masks"]["done"] == 12
+
+
+def test_groups_from_before_the_check_are_not_checked_and_continue(data, store):
+    """A group written before `every_chunk_stored` may lack files of fill values only (SLIC's iou): not
+    refused, and a run continues it (the attribute is not compared) without marking it."""
+    m = zarr.open_group(str(store / "masks"), mode="r+")
+    del m.attrs[EVERY_CHUNK_STORED]
+    for name in ("iou", "stability"):
+        shutil.rmtree(store / "masks" / name / "c")
+    open_store(store)["masks"]
+    r = ok(masks(store, data["root"], "--resume"))
+    assert "12 skipped" in r.stdout
+    assert EVERY_CHUNK_STORED not in zarr.open_group(str(store / "masks"), mode="r").attrs
