@@ -43,7 +43,7 @@ def calib(
     version: Optional[str] = typer.Option(None, help="nuScenes version (v1.0-mini, v1.0-trainval); default: the one present."),
     split: Split = typer.Option(Split.all, help="Official split to include."),
     labeled_fraction: Optional[float] = typer.Option(None, help="Labeled subset: floor(p * N) train scans drawn uniformly."),
-    split_seed: int = typer.Option(0, help="Seed of the labeled-subset draw."),
+    split_seed: Optional[int] = typer.Option(None, help="Seed of the --labeled-fraction draw (default 0)."),
     labeled_list: Optional[Path] = typer.Option(None, help="Labeled subset from a LaserMix-style list file."),
     check_points: bool = typer.Option(True, help="Read every scan to refuse corrupt or non-finite points (else check file sizes only)."),
     overwrite: bool = typer.Option(False, help="Replace an existing store."),
@@ -53,6 +53,11 @@ def calib(
     from segprep.datasets.subsets import labeled_ids
     from segprep.store.calib import write_calibration
 
+    from segprep.errors import InputError
+
+    if split_seed is not None and labeled_fraction is None:  # it would be ignored, silently
+        raise InputError(None, "--split-seed seeds the --labeled-fraction draw: give --labeled-fraction too")
+    split_seed = 0 if split_seed is None else split_seed
     reader = open_dataset(dataset.value, root, version=version, split=split.value)
     labeled = labeled_ids(reader.scans, labeled_fraction, split_seed, labeled_list)
     train = [s for s in reader.scans if s.split == "train"]

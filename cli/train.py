@@ -85,6 +85,10 @@ def train(
         cfg = resume_config(TrainConfig.load(out / CONFIG_NAME), overrides, config)
     else:
         cfg = resolve_config(overrides, config)
+    if split_seed is not None and cfg.labeled_fraction is None:  # it would be ignored, silently
+        from segprep.errors import InputError
+
+        raise InputError(None, "--split-seed seeds the --labeled-fraction draw: give --labeled-fraction too")
 
     rank0 = DistInfo.from_env().main  # torchrun's process 0 shows progress and the summary
     bar = None

@@ -201,3 +201,11 @@ def test_train_scans_without_labels_are_told(datasets, tmp_path):
     assert r.stderr == (f"warning: {root}: 1 of 2 train scans have no label file (first: scan 00/000001, "
                         "sequences/00/velodyne/000001.bin); they can only be unlabeled\n"), r.stderr
     assert "1 in the labeled subset" in r.stdout
+
+
+def test_split_seed_without_a_fraction_is_refused(datasets, tmp_path):
+    r = segprep("calib", "--dataset", "nuscenes", "--root", datasets / "nuscenes", "--store", tmp_path / "s.zarr",
+                "--split-seed", 3)
+    assert r.returncode == 2 and r.stderr == ("error: --split-seed seeds the --labeled-fraction draw: give "
+                                              "--labeled-fraction too\n"), r.stderr
+    assert not (tmp_path / "s.zarr").exists()

@@ -1144,7 +1144,8 @@ def test_bad_input_is_one_line_exit_2(data, tmp_path):
     _check(segprep_cli("calib", "--dataset", "nuscenes", "--root", data["n_root"], "--store", val_only, "--split", "val"))
     refused(r"holds no train scans \(its split is 'val'\)", store=str(val_only), mode="sup-only")
     # through the CLI: one line on stderr, exit code 2
-    for args, msg in [(("--mode", "foo"), "unknown mode 'foo'"), (("--store", no_rays), "no rays group")]:
+    for args, msg in [(("--mode", "foo"), "unknown mode 'foo'"), (("--store", no_rays), "no rays group"),
+                      (("--split-seed", 3), "--split-seed seeds the --labeled-fraction draw")]:
         base = {"--dataset": "nuscenes", "--root": data["n_root"], "--store": data["n_store"]}
         argv = []
         given = dict(zip(args[::2], args[1::2]))
