@@ -161,6 +161,12 @@ def test_bad_inputs_are_input_errors(tmp_path):
     with pytest.raises(InputError, match="unknown variant"):
         export_sam(tmp_path / "x", "mobile", tiny=True)
     assert not (tmp_path / "x").exists()
+    mine = tmp_path / "mine"  # --overwrite replaces a model directory only: not a folder of somebody's files
+    mine.mkdir()
+    (mine / "notes.txt").write_text("mine")
+    with pytest.raises(InputError, match=r"mine: is not a model directory \(no model.json\); not replacing it"):
+        export_sam(mine, "sam", tiny=True, overwrite=True)
+    assert [p.name for p in mine.iterdir()] == ["notes.txt"] and not list(tmp_path.glob(".mine.*"))
     with pytest.raises(InputError, match="unknown provider 'gpu'"):
         select_providers("gpu")
     assert select_providers("cpu") == ["CPUExecutionProvider"]

@@ -372,8 +372,12 @@ def export_sam(out: str | Path, variant: str, model_type: str | None = None, che
     _package(variant)
     if tiny == (checkpoint is not None):
         raise InputError(None, "give exactly one of --checkpoint FILE and --tiny")
-    if out.exists() and not overwrite and (not out.is_dir() or any(out.iterdir())):
-        raise InputError(out, "exists and is not empty (use --overwrite)")
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        if not overwrite:
+            raise InputError(out, "exists and is not empty (use --overwrite)")
+        if not (out / MODEL_JSON).is_file():  # --overwrite replaces a model directory, nothing else
+            raise InputError(out, f"is not a model directory (no {MODEL_JSON}); not replacing it (pick another --out, "
+                                  "or remove it yourself)")
     from segprep.errors import os_error_in, write_error
 
     try:
