@@ -457,7 +457,13 @@ def test_bad_options(nus, store):
         run_rays(store, root, dataset="semantickitti")
     with pytest.raises(InputError, match="does not exist"):
         run_rays(store, store)  # not a dataset root
+    with pytest.raises(InputError, match=r"--stride 100000 leaves no pixel of view \d+'s 400 x 225 image"):
+        run_rays(store, root, method="stride", stride=100000)
     assert not (store / "rays").exists()
+    # sampling the user chose too coarse for the voxels (samples 24 m apart; all beyond the grid): one line, exit 2
+    for extra in (("--samples", 3), ("--near", 60, "--far", 70, "--overwrite")):
+        line = one_error_line(rays_cli(store, root, *extra))
+        assert "cannot be traversed by any ray of the image" in line and "miss it; sample the voxels' range" in line
 
 
 # ---- sharding, interruption, determinism ----------------------------------------------------

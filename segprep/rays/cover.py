@@ -48,7 +48,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from segprep.errors import InputError
 from segprep.rays.bundle import (
+    DEFAULT_FAR,
+    DEFAULT_NEAR,
+    DEFAULT_SAMPLES,
     apply_matrix,
     sample_distances,
     stored_rays,
@@ -537,9 +541,14 @@ def aimed_rays(voxels: np.ndarray, points: np.ndarray, point_ids: np.ndarray, ca
         pending = pending[~reached]
     if len(pending):
         lin = int(pending[0])
-        raise RuntimeError(f"visible voxel {tuple(grid.unravel(np.array([lin]))[0].tolist())} (id {lin}) cannot be "
-                           f"traversed by any ray of the image (camera at {cam.origin.round(3).tolist()}; "
-                           f"{len(pending)} such voxels): a bug in the visibility or sampling definitions")
+        what = (f"visible voxel {tuple(grid.unravel(np.array([lin]))[0].tolist())} (id {lin}) cannot be traversed by "
+                f"any ray of the image (camera at {cam.origin.round(3).tolist()}; {len(pending)} such voxels)")
+        s = sampling
+        if (s.near, s.far, s.samples) != (DEFAULT_NEAR, DEFAULT_FAR, DEFAULT_SAMPLES):  # the user's sampling
+            raise InputError(None, f"{what}: the samples of --near {s.near:g} --far {s.far:g} --samples {s.samples} "
+                                   f"({(s.far - s.near) / (s.samples - 1):.3g} m apart) miss it; sample the voxels' "
+                                   "range more densely")
+        raise RuntimeError(f"{what}: a bug in the visibility or sampling definitions")
     return np.concatenate(out_uv), np.concatenate(out_d)
 
 

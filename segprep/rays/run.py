@@ -134,6 +134,9 @@ def run_rays(
     calib = read_view_calibration(top, store, names=("K", "T_lidar_cam"))
     K, T = calib["K"], calib["T_lidar_cam"]
     hw = np.asarray(views["hw"][...], dtype=np.int64)
+    if method == "stride" and len(hw) and (int(stride) - 1) // 2 >= hw.min():  # the grid's first pixel centre
+        i = int(np.argmin(hw.min(1)))
+        raise InputError(None, f"--stride {stride} leaves no pixel of view {i}'s {hw[i, 1]} x {hw[i, 0]} image")
     scan_index = np.asarray(views["scan_index"][...], dtype=np.int64)
     scans = StoreScans(top, root, dataset)
     masks, masks_id = check_masks(store, top)
