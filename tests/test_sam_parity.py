@@ -175,3 +175,23 @@ def test_torch_backend_equals_numpy(setup):
     assert (best_iou(a.masks, b.masks) >= 0.99).all()
     np.testing.assert_array_equal(a.box, b.box)
     np.testing.assert_allclose(a.iou, b.iou, atol=1e-5)
+
+
+@pytest.mark.parametrize("name,value", [("pred_iou_thresh", float("nan")), ("pred_iou_thresh", -1.0),
+                                        ("stability_score_thresh", 2.0), ("box_nms_thresh", 1.5),
+                                        ("crop_overlap_ratio", -0.5), ("crop_nms_thresh", float("nan")),
+                                        ("stability_score_offset", float("inf"))])
+def test_a_threshold_out_of_range_is_refused(setup, name, value):
+    """A NaN threshold filters nothing (no comparison holds) and an infinite one is stored as Infinity, which
+    strict JSON readers refuse: every threshold is a finite number in its range."""
+    from segprep.errors import InputError
+
+    with pytest.raises(InputError, match=rf"{name} must be a number in \[0, "):
+        SamMaskGenerator(setup["sam"][0], provider="cpu", **{**BASE, name: value})
+
+
+def test_a_prompt_grid_past_the_segment_ids_is_refused_before_it_is_built(setup):
+    from segprep.errors import InputError
+
+    with pytest.raises(InputError, match="points_per_side 100000 gives 10000000000 prompts per image"):
+        SamMaskGenerator(setup["sam"][0], provider="cpu", **{**BASE, "points_per_side": 100000})

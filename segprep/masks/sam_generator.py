@@ -16,6 +16,8 @@ TensorRT provider when torch is importable). Both call the same functions in `am
 
 from __future__ import annotations
 
+import math
+
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -109,6 +111,16 @@ class SamMaskGenerator:
                                  ("crop_n_points_downscale_factor", crop_n_points_downscale_factor, 1)]:
             if int(value) != value or value < low:
                 raise InputError(None, f"{name} must be an integer >= {low}, got {value}")
+        for name, value, high in [("pred_iou_thresh", pred_iou_thresh, 1.0),
+                                  ("stability_score_thresh", stability_score_thresh, 1.0),
+                                  ("box_nms_thresh", box_nms_thresh, 1.0), ("crop_nms_thresh", crop_nms_thresh, 1.0),
+                                  ("crop_overlap_ratio", crop_overlap_ratio, 1.0),
+                                  ("stability_score_offset", stability_score_offset, math.inf)]:
+            if not (math.isfinite(float(value)) and 0.0 <= value <= high):  # NaN would pass as "no filter"
+                raise InputError(None, f"{name} must be a number in [0, {high:g}], got {value}")
+        if int(points_per_side) ** 2 > 65535:  # before its prompt grid is built: at least one mask per prompt
+            raise InputError(None, f"points_per_side {points_per_side} gives {int(points_per_side) ** 2} prompts per "
+                                   "image, more masks than uint16 segment ids hold (65535): use at most 255")
         if backend not in ("auto", "numpy", "torch"):
             raise InputError(None, f"unknown backend '{backend}' (choose auto, numpy or torch)")
         self.model = load_model_dir(model_dir, provider, threads)
