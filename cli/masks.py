@@ -48,7 +48,8 @@ def masks(
                                                     "j % N == K, so N processes can fill one store at once."),
     resume: bool = typer.Option(False, "--resume", help="Continue an existing masks group, skipping finished views."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Recompute: replace the masks group (with --shard "
-                                                              "K/N, N > 1: this process's views)."),
+                                                              "K/N, N > 1: this process's views if the group has "
+                                                              "these parameters, else the whole group)."),
     views_per_shard: Optional[int] = typer.Option(None, min=1, hidden=True,
                                                   help="Views per Zarr shard file (default: the group's, or 16)."),
     prefetch: int = typer.Option(4, min=1, hidden=True, help="Images read ahead in background threads."),

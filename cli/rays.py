@@ -28,8 +28,9 @@ def rays(
     shard: str = typer.Option("0/1", "--shard", help="K/N: this process computes the Zarr shards j with j % N == K, "
                                                     "so N processes can fill one store at once."),
     resume: bool = typer.Option(False, "--resume", help="Continue an existing rays group, skipping finished views."),
-    overwrite: bool = typer.Option(False, "--overwrite", help="Recompute: replace the rays group (with --shard K/N, "
-                                                              "N > 1: this process's views)."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Recompute: replace the rays group (with --shard "
+                                                              "K/N, N > 1: this process's views if the group has "
+                                                              "these parameters, else the whole group)."),
     segments_only: bool = typer.Option(False, "--segments-only", help="Only (re)fill the mask segment ids of "
                                                                       "finished rays from group masks."),
     views_per_shard: int = typer.Option(16, min=1, hidden=True, help="Views per Zarr shard file (new groups)."),

@@ -30,7 +30,7 @@ dominate the demo). With a real checkpoint (`segprep export-sam --checkpoint`) o
 
 **Reruns.** DIR/demo.json records the settings and every finished step, written after each step. A
 rerun on a DIR whose demo is unfinished continues it (finished steps skipped; masks and rays resume
-their groups view by view, training resumes from its checkpoint). A finished demo, a demo with other
+their groups shard by shard (16 views each), training resumes from its checkpoint). A finished demo, a demo with other
 settings is refused unless `overwrite`, which removes the demo's own outputs (the names above; nothing else
 in DIR) and starts again. A non-empty directory without DIR/demo.json is refused even with `overwrite`.
 
