@@ -122,6 +122,17 @@ def test_upsample_grid_puts_each_value_on_its_pixel_centre():
 
 # ---- figures --------------------------------------------------------------------------------------
 
+def test_write_figures_checks_every_input_before_writing_one(vdata, tmp_path):
+    from segprep.viz import write_figures
+
+    common = dict(dataset="nuscenes", root=vdata["root"], store=vdata["store"])
+    for kw, problem in ((dict(runs=[vdata["runs"]["nerf"], tmp_path / "none"]), "no inference model here"),
+                        (dict(runs=[], scan=99), "out of range"), (dict(runs=[], view=999), "out of range")):
+        with pytest.raises(InputError, match=problem):
+            write_figures(tmp_path / "figs", **common, **kw)
+        assert not (tmp_path / "figs").exists()
+
+
 def test_write_figures_writes_every_kind(vdata, tmp_path):
     from segprep.viz import write_figures
 

@@ -121,14 +121,20 @@ def remove_stale_temporaries(directory: Path, names: tuple[str, ...]) -> list[Pa
     return gone
 
 
-def load_inference_model(run_dir: str | Path, device: str | torch.device = "cpu",
-                         backend: str = "auto") -> tuple[Cylinder3D, dict]:
-    """(Cylinder3D in eval mode on `device`, meta) from RUN_DIR/model.pt (or a model file path)."""
+def inference_model_path(run_dir: str | Path) -> Path:
+    """RUN_DIR/model.pt (or the model file given), refused with an InputError where there is none."""
     path = Path(run_dir)
     if path.is_dir():
         path = path / MODEL_NAME
     if not path.is_file():
         raise InputError(path, "no inference model here (train a run first: `segprep train --out RUN_DIR`)")
+    return path
+
+
+def load_inference_model(run_dir: str | Path, device: str | torch.device = "cpu",
+                         backend: str = "auto") -> tuple[Cylinder3D, dict]:
+    """(Cylinder3D in eval mode on `device`, meta) from RUN_DIR/model.pt (or a model file path)."""
+    path = inference_model_path(run_dir)
     try:
         doc = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:

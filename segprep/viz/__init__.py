@@ -59,15 +59,21 @@ def write_figures(out_dir, *, dataset: str, root, store, runs: list, version: st
     from segprep.viz.render import render_figure, run_mode
     from segprep.viz.source import open_viz_store, resolve_scan, resolve_view
 
+    from segprep.train.model import inference_model_path
+
     out_dir = Path(out_dir)
+    runs = [Path(r) for r in runs]
+    top = open_viz_store(store, dataset)  # every input checked before the first figure is written
+    groups = {n for n, _ in top.groups()}
+    v = default_view(top) if view is None else resolve_view(top, store, view)
+    s = resolve_scan(top, store, scan) if scan is not None else default_bev_scan(top, store)
+    for r in runs[:2]:
+        inference_model_path(r)
+    mode = run_mode(runs[0]) if runs else None
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise write_error(out_dir, e, "cannot create the figures directory") from None
-    runs = [Path(r) for r in runs]
-    top = open_viz_store(store, dataset)
-    groups = {n for n, _ in top.groups()}
-    v = default_view(top) if view is None else resolve_view(top, store, view)
     has_masks = "masks" in groups and bool(top["masks"]["done"][v])
     has_rays = "rays" in groups and bool(top["rays"]["done"][v])
     common = dict(store=store, root=root, dataset=dataset)
@@ -76,11 +82,8 @@ def write_figures(out_dir, *, dataset: str, root, store, runs: list, version: st
         paths.append(masks_figure(out_dir / f"masks_view{v}.png", view=v, **common))
     if has_rays:
         paths.append(rays_figure(out_dir / f"rays_view{v}.png", view=v, **common))
-    if runs:
-        mode = run_mode(runs[0])
-        if mode == "no-sam" or (mode == "nerf" and has_masks):
-            paths.append(render_figure(out_dir / f"render_view{v}.png", runs[0], view=v, version=version, **common))
-    s = resolve_scan(top, store, scan) if scan is not None else default_bev_scan(top, store)
+    if mode == "no-sam" or (mode == "nerf" and has_masks):
+        paths.append(render_figure(out_dir / f"render_view{v}.png", runs[0], view=v, version=version, **common))
     paths.append(bev_figure(out_dir / f"bev_scan{s}.png", runs[:2], scan=s, version=version, **common))
     paths.append(parallax_figure(out_dir / "parallax.png", **common))
     return paths
