@@ -161,6 +161,8 @@ def test_bad_inputs_are_input_errors(tmp_path):
     with pytest.raises(InputError, match="unknown variant"):
         export_sam(tmp_path / "x", "mobile", tiny=True)
     assert not (tmp_path / "x").exists()
+    with pytest.raises(InputError, match=r"--opset 99: this torch \(.*\) exports ONNX opsets up to \d+"):
+        export_sam(tmp_path / "x", "sam", tiny=True, opset=99)
     mine = tmp_path / "mine"  # --overwrite replaces a model directory only: not a folder of somebody's files
     mine.mkdir()
     (mine / "notes.txt").write_text("mine")

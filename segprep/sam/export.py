@@ -360,6 +360,15 @@ def export_model(model: nn.Module, variant: str, model_type: str, arch: dict, ou
     return meta
 
 
+def _max_opset() -> int | None:
+    """The newest ONNX opset torch's exporter writes (None where torch does not say)."""
+    try:
+        from torch.onnx import _constants
+    except ImportError:
+        return None
+    return getattr(_constants, "ONNX_MAX_OPSET", None)
+
+
 def export_sam(out: str | Path, variant: str, model_type: str | None = None, checkpoint: str | Path | None = None,
                tiny: bool = False, seed: int = 0, opset: int = 17, overwrite: bool = False,
                external_data: bool | None = None) -> dict:
@@ -372,6 +381,9 @@ def export_sam(out: str | Path, variant: str, model_type: str | None = None, che
     _package(variant)
     if tiny == (checkpoint is not None):
         raise InputError(None, "give exactly one of --checkpoint FILE and --tiny")
+    top = _max_opset()
+    if top is not None and opset > top:
+        raise InputError(None, f"--opset {opset}: this torch ({torch.__version__}) exports ONNX opsets up to {top}")
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         if not overwrite:
             raise InputError(out, "exists and is not empty (use --overwrite)")
