@@ -77,20 +77,22 @@ def train(
         "deterministic": deterministic, "augment": augment, "val_every": val_every,
         "val_split": None if val_split is None else val_split.value,
     }
-    if resume:
-        from segprep.errors import InputError
-
-        if not (out / CONFIG_NAME).is_file():
-            raise InputError(out, "nothing to resume: no config.json in this run directory")
-        cfg = resume_config(TrainConfig.load(out / CONFIG_NAME), overrides, config)
-    else:
-        cfg = resolve_config(overrides, config)
-    if split_seed is not None and cfg.labeled_fraction is None:  # it would be ignored, silently
-        from segprep.errors import InputError
-
-        raise InputError(None, "--split-seed seeds the --labeled-fraction draw: give --labeled-fraction too")
+    from segprep.errors import InputError
 
     rank0 = DistInfo.from_env().main  # torchrun's process 0 shows progress and the summary
+    try:
+        if resume:
+            if not (out / CONFIG_NAME).is_file():
+                raise InputError(out, "nothing to resume: no config.json in this run directory")
+            cfg = resume_config(TrainConfig.load(out / CONFIG_NAME), overrides, config)
+        else:
+            cfg = resolve_config(overrides, config)
+        if split_seed is not None and cfg.labeled_fraction is None:  # it would be ignored, silently
+            raise InputError(None, "--split-seed seeds the --labeled-fraction draw: give --labeled-fraction too")
+    except InputError:
+        if rank0:
+            raise
+        raise SystemExit(2) from None  # every process has the same options and files: rank 0 says it, once
     bar = None
     if rank0:
         from tqdm import tqdm

@@ -886,6 +886,8 @@ def test_ddp_input_errors_are_one_line_and_every_rank_stops(data, tmp_path):
     assert errors[0].startswith(f"error: {run}: another segprep train is using this run directory (pid {os.getpid()}")
     assert sorted(p.name for p in run.iterdir()) == sorted(["config.json", LOCK_NAME])  # nothing written:
     assert (run / "config.json").read_text() == conf.read_text()  # (a saved config would be indented)
+    code, errors = torchrun("--resume", "--width", "8")  # a setting every rank refuses alike: said by rank 0 only
+    assert code != 0 and len(errors) == 1 and "cannot change width when resuming" in errors[0], errors
 
     # one labeled scan with NaN coordinates (same size: the start's checks pass): the one rank that reads it in
     # step 1 fails while the other reaches the step's gradient all-reduce, which would have failed with
