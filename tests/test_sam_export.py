@@ -137,6 +137,31 @@ def test_checksum_mismatch_names_it(models, tmp_path):
     assert e.value.problem.startswith("checksum mismatch (model.json says ")
 
 
+@pytest.mark.parametrize("edit,named,problem", [
+    (lambda m: m.update(variant="hq"), "decoder.onnx", "is a SAM decoder, model.json says variant 'hq'"),
+    (lambda m: m["decoder"].update(masks_per_prompt=4), "model.json", "decoder.masks_per_prompt 4 is not decoder.onnx's 3"),
+    (lambda m: m["preprocessing"].update(target_length=512), "model.json",
+     "preprocessing.target_length 512 is not encoder.onnx's input size"),
+    ("hq decoder", "decoder.onnx", "has inputs ['image_embeddings', 'interm_embeddings', 'point_coords', 'point_labels'], "
+                                   "model.json says ['image_embeddings', 'point_coords', 'point_labels']")])
+def test_a_model_json_that_disagrees_with_its_onnx_files_is_refused(models, tmp_path, edit, named, problem):
+    """model.json has no checksum of its own: an edit, or a model file of another export with its checksum updated,
+    is caught when the directory is opened (before: accepted, or a ValueError / 4-line onnxruntime error mid-job)."""
+    from segprep.sam.model_dir import sha256_file
+
+    d = _copy(models, tmp_path)
+    meta = json.loads((d / "model.json").read_text())
+    if edit == "hq decoder":
+        shutil.copy(models / "hq" / "decoder.onnx", d / "decoder.onnx")
+        meta["checksums"]["decoder.onnx"] = sha256_file(d / "decoder.onnx")
+    else:
+        edit(meta)
+    (d / "model.json").write_text(json.dumps(meta))
+    with pytest.raises(InputError) as e:
+        load_model_dir(d)
+    assert e.value.path == str(d / named) and problem in e.value.problem, e.value.message
+
+
 def test_unknown_variant(models, tmp_path):
     d = _copy(models, tmp_path)
     meta = json.loads((d / "model.json").read_text())

@@ -265,4 +265,33 @@ def load_model_dir(path: str | Path, provider: str = "auto", threads: int | None
         return sess
 
     # the CPU arena keeps the decoder's largest batch allocations (3.3 GB instead of 1.2 GB peak at B = 64)
-    return SamModel(path, meta, session("encoder.onnx"), session("decoder.onnx", arena=False), providers)
+    encoder, decoder = session("encoder.onnx"), session("decoder.onnx", arena=False)
+    check_interface(path, meta, encoder, decoder)
+    return SamModel(path, meta, encoder, decoder, providers)
+
+
+def check_interface(path: Path, meta: dict, encoder, decoder) -> None:
+    """The ONNX models are what model.json says: their input / output names, the HQ decoder's extra input, the
+    encoder's input size (preprocessing.target_length) and the decoder's masks per prompt. model.json has no
+    checksum of its own, so an edit to it (or a model file from another export) is caught here, not mid-job."""
+    def names(ios):
+        return [x.name for x in ios]
+
+    for name, sess in (("encoder", encoder), ("decoder", decoder)):
+        for side, have in (("inputs", names(sess.get_inputs())), ("outputs", names(sess.get_outputs()))):
+            want = meta[name].get(side)
+            if want is not None and list(want) != have:
+                raise InputError(path / f"{name}.onnx", f"has {side} {have}, model.json says {list(want)}")
+    hq = "interm_embeddings" in names(decoder.get_inputs())
+    if hq != (meta["variant"] == "hq"):
+        raise InputError(path / "decoder.onnx", f"is {'an HQ-SAM' if hq else 'a SAM'} decoder, model.json says variant "
+                                                f"{meta['variant']!r}")
+    size = encoder.get_inputs()[0].shape[-1]
+    if isinstance(size, int) and size != meta["preprocessing"]["target_length"]:
+        raise InputError(path / MODEL_JSON, f"preprocessing.target_length {meta['preprocessing']['target_length']} "
+                                            f"is not encoder.onnx's input size {size}")
+    per_prompt = decoder.get_outputs()[names(decoder.get_outputs()).index("iou_predictions")].shape[-1] \
+        if "iou_predictions" in names(decoder.get_outputs()) else None
+    if isinstance(per_prompt, int) and per_prompt != meta["decoder"]["masks_per_prompt"]:
+        raise InputError(path / MODEL_JSON, f"decoder.masks_per_prompt {meta['decoder']['masks_per_prompt']} is not "
+                                            f"decoder.onnx's {per_prompt}")
