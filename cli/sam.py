@@ -38,6 +38,8 @@ def export_sam(
         raise typer.BadParameter("give exactly one of --checkpoint FILE and --tiny")
     if checkpoint is not None and model_type is None:
         raise typer.BadParameter("--checkpoint needs --model-type vit_b|vit_l|vit_h")
+    if tiny and model_type is not None:  # it would be ignored
+        raise typer.BadParameter("--model-type names the encoder of --checkpoint; --tiny builds its own")
     from segprep.sam.export import export_sam as run_export
 
     t0 = time.perf_counter()

@@ -34,6 +34,8 @@ def test_help(command):
     (("masks", "--sam-model", "m"), "masks: No such option: --sam-model"),
     (("rays", "--resume", "--overwrite", "--dataset", "nuscenes", "--store", "s"), "rays: Invalid value: use either"),
     (("frobnicate",), "No such command 'frobnicate'."),
+    (("export-sam", "--tiny", "--variant", "sam", "--model-type", "vit_b", "--out", "/tmp/x"),
+     "export-sam: Invalid value: --model-type names the encoder of --checkpoint; --tiny builds its own"),
 ])
 def test_usage_error_is_one_line_exit_2(args, problem):
     """Bad options or arguments are bad input like any other: one stderr line naming the command, exit 2."""
