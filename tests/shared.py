@@ -1,8 +1,10 @@
-"""Test data built once per test run and shared by the test modules and the xdist workers that use it."""
+"""Test data built once per test run and shared by the test modules and the xdist workers that use it, and the
+digest the modules compare stores by."""
 
 from __future__ import annotations
 
 import fcntl
+import hashlib
 import os
 import shutil
 from collections.abc import Callable
@@ -25,3 +27,11 @@ def built_once(tmp_path_factory, name: str, build: Callable[[Path], None]) -> Pa
             build(d)
             done.write_text("ok\n")
     return d
+
+
+def tree_digest(path: Path) -> str:
+    """sha256 of every file (relative path and bytes) under `path`, the writers' lock directory .segprep left out."""
+    h = hashlib.sha256()
+    for f in sorted(p for p in Path(path).rglob("*") if p.is_file() and ".segprep" not in p.relative_to(path).parts):
+        h.update(str(f.relative_to(path)).encode() + b"\0" + f.read_bytes())
+    return h.hexdigest()

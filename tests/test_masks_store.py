@@ -6,7 +6,6 @@ Two generators: `FakeGenerator` (a few nested rectangles from the image statisti
 per-view sleep) and the real SLIC generator through the `segprep masks` command line.
 """
 
-import hashlib
 import os
 import shutil
 import signal
@@ -21,6 +20,7 @@ import cli_process
 import cv2
 import numpy as np
 import pytest
+from shared import tree_digest
 import zarr
 
 from segprep.errors import InputError, SegprepWarning
@@ -113,11 +113,7 @@ def _finish(p, timeout=60):
 
 def digest(store: Path, group="masks") -> str:
     """sha256 over every file (relative path and bytes) of one group directory."""
-    h = hashlib.sha256()
-    base = Path(store) / group
-    for f in sorted(p for p in base.rglob("*") if p.is_file()):
-        h.update(str(f.relative_to(base)).encode() + b"\0" + f.read_bytes())
-    return h.hexdigest()
+    return tree_digest(Path(store) / group)
 
 
 def temp_files(store: Path) -> list[Path]:

@@ -6,7 +6,6 @@ Everything a test checks is recomputed here from the points and the stored array
 plain formulas (Cylinder3D voxelisation, pinhole projection), not with segprep's fast paths.
 """
 
-import hashlib
 import os
 import re
 import shutil
@@ -17,6 +16,7 @@ from pathlib import Path
 import cli_process
 import numpy as np
 import pytest
+from shared import tree_digest
 import zarr
 
 from segprep.datasets import open_dataset
@@ -80,11 +80,8 @@ def seen_points(points, K, T, hw):
 
 
 def digest(store: Path, group="rays") -> str:
-    h = hashlib.sha256()
-    base = Path(store) / group
-    for f in sorted(p for p in base.rglob("*") if p.is_file()):
-        h.update(str(f.relative_to(base)).encode() + b"\0" + f.read_bytes())
-    return h.hexdigest()
+    """sha256 over every file (relative path and bytes) of one group directory."""
+    return tree_digest(Path(store) / group)
 
 
 def temp_files(store: Path) -> list[Path]:

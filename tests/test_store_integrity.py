@@ -6,7 +6,6 @@ A synthetic nuScenes dataset (2 scans x 6 cameras = 12 views) is calibrated, mas
 4 views per Zarr shard (3 shards); each test damages a copy of that store.
 """
 
-import hashlib
 import os
 import shutil
 import time
@@ -15,6 +14,7 @@ from pathlib import Path
 import cli_process
 import numpy as np
 import pytest
+from shared import tree_digest
 import zarr
 
 from segprep.errors import InputError
@@ -64,14 +64,6 @@ def readers(store, root, out):
     }
 
 
-def digest(path: Path) -> str:
-    """sha256 of every file (relative path and bytes) under `path`, the writers' lock files left out."""
-    h = hashlib.sha256()
-    for f in sorted(p for p in path.rglob("*") if p.is_file() and ".segprep" not in p.relative_to(path).parts):
-        h.update(str(f.relative_to(path)).encode() + b"\0" + f.read_bytes())
-    return h.hexdigest()
-
-
 @pytest.fixture(scope="module")
 def data(tmp_path_factory):
     base = tmp_path_factory.mktemp("integrity")
@@ -80,7 +72,7 @@ def data(tmp_path_factory):
     ok(segprep("calib", "--dataset", "nuscenes", "--root", root, "--store", store, "--labeled-fraction", 0.5))
     ok(masks(store, root))
     ok(rays(store, root))
-    return {"root": root, "store": store, "masks": digest(store / "masks"), "rays": digest(store / "rays")}
+    return {"root": root, "store": store, "masks": tree_digest(store / "masks"), "rays": tree_digest(store / "rays")}
 
 
 @pytest.fixture
@@ -121,7 +113,7 @@ def test_a_group_without_its_zarr_json_is_refused_by_its_readers_and_continuers(
     (store / group / "zarr.json").unlink()
     line = (f"error: {store}/{group}: is incomplete (its zarr.json is missing); recompute it with "
             f"`segprep {group} --overwrite`")
-    before = digest(store)
+    before = tree_digest(store)
     for name, args in readers(store, data["root"], tmp_path / "run").items():
         if name == "inspect" or group == "rays" and name == "train":  # parallax reads neither group, train rays only
             assert one_line(segprep(*args)) == line, name
@@ -132,7 +124,7 @@ def test_a_group_without_its_zarr_json_is_refused_by_its_readers_and_continuers(
         assert one_line(write(store, data["root"], *extra)) == line, extra
     if group == "masks":  # the rays job reads the masks
         assert one_line(rays(store, data["root"], "--overwrite")) == line
-    assert digest(store) == before
+    assert tree_digest(store) == before
 
 
 @pytest.mark.parametrize("group", ["masks", "rays"])
@@ -142,7 +134,7 @@ def test_overwrite_recomputes_a_group_without_its_zarr_json(data, store, group, 
     write = masks if group == "masks" else rays
     for k in range(n):
         ok(write(store, data["root"], "--overwrite", *(("--shard", f"{k}/{n}") if n > 1 else ())))
-    assert digest(store / group) == data[group]  # as the uninterrupted run wrote it
+    assert tree_digest(store / group) == data[group]  # as the uninterrupted run wrote it
     assert not list((store / ".segprep" / "tmp").iterdir())  # the broken group is gone, not kept aside
     ok(segprep("inspect", store))
 
@@ -208,7 +200,7 @@ def test_lost_rays_files_are_refused_until_recomputed(data, store, tmp_path):
         assert one_line(rays(store, data["root"], *extra)) == line, extra
     ok(masks(store, data["root"], "--resume"))  # a job that does not read the rays goes on
     ok(rays(store, data["root"], "--overwrite"))
-    assert digest(store / "rays") == data["rays"]
+    assert tree_digest(store / "rays") == data["rays"]
     ok(segprep("inspect", store))
 
 
@@ -217,11 +209,11 @@ def test_a_lost_masks_file_is_refused_by_the_rays_job_too(data, store):
     line = (f"error: {store}/masks/segments/c/2/0/0: missing (1 data file of group masks is absent: copied "
             "incompletely? copy it again, or recompute it with `segprep masks --overwrite`)")
     assert one_line(segprep("inspect", store)) == line
-    before = digest(store / "rays")
+    before = tree_digest(store / "rays")
     assert one_line(rays(store, data["root"], "--overwrite")) == line
-    assert digest(store / "rays") == before
+    assert tree_digest(store / "rays") == before
     ok(masks(store, data["root"], "--overwrite"))
-    assert digest(store / "masks") == data["masks"]
+    assert tree_digest(store / "masks") == data["masks"]
 
 
 @pytest.mark.parametrize("lost", ["scans/num_points/c/0", "views/K/c/0/0/0"])
