@@ -7,6 +7,7 @@ from typing import Optional
 
 import typer
 from segprep.cli.app import Format, app, png_path, progress, shard_option
+from segprep.rays.bundle import DEFAULT_FAR, DEFAULT_NEAR, DEFAULT_SAMPLES
 
 
 @app.command()
@@ -18,9 +19,11 @@ def rays(
                                                              "(the default)."),
     stride: Optional[int] = typer.Option(None, "--stride", min=1, help="Instead: rays through the centres of every "
                                                                       "N-th pixel in both directions."),
-    near: float = typer.Option(2.3, help="Nearest sample distance from the camera centre (m)."),
-    far: float = typer.Option(50.0, help="Farthest sample distance (m)."),
-    samples: int = typer.Option(458, help="Samples per ray, uniform from near to far (both included)."),
+    near: Optional[float] = typer.Option(None, help=f"Nearest sample distance from the camera centre (m) "
+                                                    f"[default: {DEFAULT_NEAR:g}]."),
+    far: Optional[float] = typer.Option(None, help=f"Farthest sample distance (m) [default: {DEFAULT_FAR:g}]."),
+    samples: Optional[int] = typer.Option(None, help="Samples per ray, uniform from near to far (both included) "
+                                                     f"[default: {DEFAULT_SAMPLES}]."),
     grid: Optional[str] = typer.Option(None, "--grid", help="Cylindrical grid bins n_rho,n_phi,n_z "
                                                            "(default 240,180,20, the dataset's preset)."),
     range_: Optional[str] = typer.Option(None, "--range", help="Grid range rho0,phi0,z0,rho1,phi1,z1 "
@@ -42,9 +45,10 @@ def rays(
     if min_cover and stride is not None:
         raise typer.BadParameter("use either --min-cover or --stride N, not both")
     if segments_only:
-        if stride is not None or min_cover or overwrite or grid is not None or range_ is not None:
+        given = (stride, near, far, samples, grid, range_, root)
+        if min_cover or overwrite or any(v is not None for v in given):
             raise typer.BadParameter("--segments-only keeps the rays as they are: it takes no --min-cover, "
-                                     "--stride, --grid, --range or --overwrite")
+                                     "--stride, --near, --far, --samples, --grid, --range, --root or --overwrite")
         from segprep.rays.run import run_segments_only
 
         s = run_segments_only(store, dataset=dataset.value, shard=k_n, progress=progress(f"segments {shard}", "shard"))
@@ -58,7 +62,8 @@ def rays(
     voxel_grid = VoxelGrid.from_options(dataset.value, grid, range_)
     mode = "resume" if resume else "overwrite" if overwrite else "create"
     s = run_rays(store, root, dataset=dataset.value, method="stride" if stride is not None else "min-cover",
-                 stride=stride, near=near, far=far, samples=samples, grid=voxel_grid, mode=mode, shard=k_n,
+                 stride=stride, near=DEFAULT_NEAR if near is None else near, far=DEFAULT_FAR if far is None else far,
+                 samples=DEFAULT_SAMPLES if samples is None else samples, grid=voxel_grid, mode=mode, shard=k_n,
                  views_per_shard=views_per_shard, progress=progress(f"rays {shard}", "view"))
     typer.echo(format_rays_summary(s))
 
@@ -102,8 +107,8 @@ def parallax(
     dataset: Format = typer.Option(..., "--dataset", help="Dataset format of --root (must match the store)."),
     root: Path = typer.Option(..., "--root", help="Dataset root (the scans' points are read from it)."),
     store: Path = typer.Option(..., "--store", help="Store written by `segprep calib`."),
-    near: float = typer.Option(2.3, help="Points nearer to the camera than this (m) are left out."),
-    far: float = typer.Option(50.0, help="Points farther than this (m) are left out."),
+    near: float = typer.Option(DEFAULT_NEAR, help="Points nearer to the camera than this (m) are left out."),
+    far: float = typer.Option(DEFAULT_FAR, help="Points farther than this (m) are left out."),
     per_view: bool = typer.Option(True, "--per-view/--summary-only", help="Print the per-view table (JSON: views) too."),
     json_out: bool = typer.Option(False, "--json", help="Print the report as JSON."),
     plot: Optional[Path] = typer.Option(None, "--plot", help="Also write a PNG plot of it.", callback=png_path),

@@ -7,6 +7,7 @@ from typing import Optional
 
 import typer
 from segprep.cli.app import Format, app, png_path, progress
+from segprep.rays.bundle import DEFAULT_FAR, DEFAULT_NEAR
 
 viz = typer.Typer(help="PNG figures: masks, rays, rendered semantics, BEV error maps, parallax.",
                   no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False)
@@ -81,8 +82,9 @@ def bev_cmd(dataset: Format = _DATASET, root: Path = _ROOT, store: Path = _STORE
 
 @viz.command("parallax")
 def parallax_cmd(dataset: Format = _DATASET, root: Path = _ROOT, store: Path = _STORE, out: Path = _OUT,
-                 near: float = typer.Option(2.3, help="Points nearer to the camera than this (m) are left out."),
-                 far: float = typer.Option(50.0, help="Points farther than this (m) are left out.")) -> None:
+                 near: float = typer.Option(DEFAULT_NEAR, help="Points nearer to the camera than this (m) are left "
+                                                                  "out."),
+                 far: float = typer.Option(DEFAULT_FAR, help="Points farther than this (m) are left out.")) -> None:
     """The parallax report as a plot: median pixel shift of plain projection per camera."""
     from segprep.viz.parallax import parallax_figure
 

@@ -446,6 +446,9 @@ def test_bad_options(nus, store):
     assert r.returncode == 2 and "Traceback" not in r.stderr and "not both" in r.stderr
     line = one_error_line(cli("rays", "--dataset", "nuscenes", "--store", store, "--segments-only"))
     assert line == f"error: {store}: has no rays group (run `segprep rays` first)"
+    for extra in (("--samples", 458), ("--near", 2.3), ("--far", 40), ("--root", root)):  # would be ignored
+        r = cli("rays", "--dataset", "nuscenes", "--store", store, "--segments-only", *extra)
+        assert r.returncode == 2 and "--segments-only keeps the rays as they are" in r.stderr, r.stderr
     for kwargs, problem in (({"near": 60.0}, "need 0 <= near < far"), ({"samples": 1}, "at least 2 samples"),
                             ({"method": "stride", "stride": 0}, "positive pixel step")):
         with pytest.raises(InputError, match=problem):
@@ -457,10 +460,19 @@ def test_bad_options(nus, store):
     with pytest.raises(InputError, match=r"--stride 100000 leaves no pixel of view \d+'s 400 x 225 image"):
         run_rays(store, root, method="stride", stride=100000)
     assert not (store / "rays").exists()
-    # sampling the user chose too coarse for the voxels (samples 24 m apart; all beyond the grid): one line, exit 2
-    for extra in (("--samples", 3), ("--near", 60, "--far", 70, "--overwrite")):
-        line = one_error_line(rays_cli(store, root, *extra))
-        assert "cannot be traversed by any ray of the image" in line and "miss it; sample the voxels' range" in line
+    # sampling the user chose too coarse for the voxels: one line, exit 2. Samples 24 m apart fail on every view, so
+    # the first view, tried before the group is created or replaced, finds it: an --overwrite keeps the old group.
+    line = one_error_line(rays_cli(store, root, "--samples", 3))
+    assert "cannot be traversed by any ray of the image" in line and "miss it; sample the voxels' range" in line
+    assert not (store / "rays").exists()
+    assert rays_cli(store, root).returncode == 0
+    before = digest(store)
+    line = one_error_line(rays_cli(store, root, "--samples", 3, "--overwrite"))
+    assert "(23.9 m apart) miss it; sample the voxels' range" in line
+    assert digest(store) == before
+    # samples beyond the grid, where only a few clipped voxels of some views are missed: found at that view
+    line = one_error_line(rays_cli(store, root, "--near", 60, "--far", 70, "--overwrite"))
+    assert "cannot be traversed by any ray of the image" in line and "miss it; sample the voxels' range" in line
 
 
 # ---- sharding, interruption, determinism ----------------------------------------------------

@@ -91,9 +91,9 @@ class Sampling:
     """Sample distances along rays and the voxel grid they are read from."""
 
     grid: VoxelGrid
-    near: float = 2.3
-    far: float = 50.0
-    samples: int = 458
+    near: float = DEFAULT_NEAR
+    far: float = DEFAULT_FAR
+    samples: int = DEFAULT_SAMPLES
     margin: float = DEFAULT_MARGIN
 
     @property

@@ -3,7 +3,7 @@
 The job is split and made restartable by `segprep.store.sharded`, exactly as `segprep masks`:
 this process computes the Zarr shards it owns (`shard=(K, N)`), one shard at a time, reading each
 scan once for all its views. Everything it checks (store, dataset, masks, parameters) is checked
-before the group is created or changed, so bad input writes nothing.
+before the group is created or changed, so bad input writes nothing (sampling of the user's own is tried on one view first).
 """
 
 from __future__ import annotations
@@ -145,6 +145,10 @@ def run_rays(
     params = ray_parameters(method, stride if method == "stride" else None, near, far, samples, grid, margin)
     capacity = capacity_for(method, stride, scans.num_points, hw, grid)
     sampling = Sampling(grid, near, far, samples, margin)
+    if method == "min-cover" and len(hw) and (near, far, samples) != (DEFAULT_NEAR, DEFAULT_FAR, DEFAULT_SAMPLES):
+        # The user's sampling may be too coarse for the voxels (an InputError of min_cover): find out on one
+        # view before the group is created or an --overwrite replaces it.
+        min_cover(scans.points(int(scan_index[0])), Camera(K[0], T[0], (int(hw[0, 0]), int(hw[0, 1]))), sampling)
     delay = float(os.environ.get(SHARD_DELAY_ENV, "0") or 0)
 
     per_view: list[dict] = []
