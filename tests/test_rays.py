@@ -35,6 +35,7 @@ from segprep.rays.run import run_rays, run_segments_only
 from segprep.rays.store import load_view_rays, masks_source_id
 from segprep.store import open_store
 from segprep.store.calib import write_calibration
+from segprep.store.summary import store_summary
 from segprep.voxel_grid import VoxelGrid
 
 NEAR, FAR, M = 2.3, 50.0, 458
@@ -359,6 +360,7 @@ def test_no_masks_then_segments_only_is_byte_identical(reference, nus, store):
     assert digest(store) == reference["plain_digest"]
     r = cli("inspect", store)
     assert re.search(r"rays\s+12 rows\s+complete 12/12 \(100.0 %\)", r.stdout), r.stdout
+    assert "segment ids of finished views: 0 from the store's masks, 12 none" in r.stdout
     assert re.search(r"coverage (\d+)/\1 visible voxels traversed \(100.0 %\)", r.stdout), r.stdout
     g = open_store(store)
     assert not g["rays"]["segment"][...].any() and not g["rays"]["masks_source"][...].any()
@@ -367,6 +369,8 @@ def test_no_masks_then_segments_only_is_byte_identical(reference, nus, store):
     assert r.returncode == 0, r.stderr
     assert "12 views filled from masks" in r.stdout
     assert digest(store) == reference["masked_digest"]
+    assert store_summary(open_store(store))["groups"]["rays"]["segments"] == {"store_masks": 12, "other_masks": 0,
+                                                                             "none": 0}
     s = run_segments_only(store)  # nothing left to do
     assert s["filled"] == 0 and s["unchanged"] == 12 and s["shards_written"] == 0
 
@@ -422,6 +426,9 @@ def test_bad_masks_with_other_parameters(nus, store):
     line = one_error_line(rays_cli(store, root, "--resume"))
     assert "finished views hold segment ids of other masks (another generator or parameters)" in line
     assert digest(store) == before
+    seg = store_summary(open_store(store))["groups"]["rays"]["segments"]  # inspect tells them stale too
+    assert seg == {"store_masks": 0, "other_masks": 6, "none": 0}
+    assert "6 of other masks (stale: refill them with `segprep rays --segments-only`)" in cli("inspect", store).stdout
 
 
 def test_bad_views_whose_size_disagrees_with_the_masks(nus, store):

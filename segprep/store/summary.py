@@ -29,6 +29,19 @@ def group_summary(group: zarr.Group) -> dict:
     return out
 
 
+def ray_segment_sources(root: zarr.Group) -> dict:
+    """Finished rays views by where their mask segment ids came from: the store's masks, other masks
+    (stale: replaced since), or none (no finished masks when the rays were computed)."""
+    from segprep.rays.store import masks_source_id
+
+    rays = root["rays"]
+    source = np.asarray(rays["masks_source"][...], dtype=np.int64)[np.asarray(rays["done"][...], dtype=bool)]
+    current = masks_source_id(root["masks"]) if "masks" in root else 0
+    none = int(np.count_nonzero(source == 0))
+    ours = int(np.count_nonzero(source == current)) if current else 0
+    return {"store_masks": ours, "other_masks": len(source) - none - ours, "none": none}
+
+
 def store_summary(root: zarr.Group) -> dict:
     """Root attributes and a `group_summary` per child group, groups in name order."""
     groups = {}
@@ -39,6 +52,8 @@ def store_summary(root: zarr.Group) -> dict:
             where = Path(str(getattr(root.store, "root", "."))) / name
             raise InputError(where, f"cannot read the group: corrupt or truncated data ({type(e).__name__}: {e})") \
                 from None
+    if "rays" in groups and "masks_source" in groups["rays"]["arrays"]:
+        groups["rays"]["segments"] = ray_segment_sources(root)
     scans = root["scans"] if "scans" in groups else None
     extra = {}
     if scans is not None:
@@ -71,6 +86,12 @@ def format_summary(path: str, summary: dict) -> str:
         if "visible_voxels" in g:
             cov = 100.0 * g["covered_voxels"] / max(g["visible_voxels"], 1)
             lines.append(f"  {'':<8} coverage {g['covered_voxels']}/{g['visible_voxels']} visible voxels traversed ({cov:.1f} %)")
+        if "segments" in g:
+            seg = g["segments"]
+            stale = (f", {seg['other_masks']} of other masks (stale: refill them with `segprep rays --segments-only`)"
+                     if seg["other_masks"] else "")
+            lines.append(f"  {'':<8} segment ids of finished views: {seg['store_masks']} from the store's masks"
+                         f"{stale}, {seg['none']} none")
         for k, v in g["attributes"].items():
             lines.append(f"  {'':<8} {k} = {v}")
     return "\n".join(lines)
