@@ -14,15 +14,23 @@ from segprep.geometry import rigid_mask
 from segprep.store.store import atomic_store, open_store, root_attributes, write_table
 
 
-def check_view_calibration(view, root: Path) -> None:
-    """Refuse calibration that cannot be a pinhole camera on a rigid rig."""
-    where = root / view.image
-    K = view.K
-    if not (np.isfinite(K).all() and K[0, 0] > 0 and K[1, 1] > 0):
-        raise InputError(where, f"invalid intrinsics for {view.camera} (focal lengths {K[0, 0]}, {K[1, 1]})")
-    for T in (view.T_lidar_cam, view.T_lidar_cam_lidar_time):
-        if not rigid_mask(T):
-            raise InputError(where, f"camera-to-LiDAR transform of {view.camera} is not a rigid transform")
+def first_bad_view(columns: dict[str, np.ndarray]) -> tuple[int, str] | None:
+    """(row, column) of the first view whose calibration cannot be a pinhole camera on a rigid rig, or None.
+    `columns`: views columns K (V, 3, 3) and / or T_* (V, 4, 4); K is told first when a row has both wrong."""
+    checks = []  # (column, (V,) bool bad)
+    for name, a in columns.items():
+        a = np.asarray(a, dtype=np.float64)
+        if name == "K":
+            K = a.reshape(-1, 3, 3)
+            checks.append((name, ~(np.isfinite(K).all((1, 2)) & (K[:, 0, 0] > 0) & (K[:, 1, 1] > 0))))
+        elif name.startswith("T_"):
+            checks.append((name, ~rigid_mask(a.reshape(-1, 4, 4))))
+    checks.sort(key=lambda c: c[0] != "K")
+    bad = np.any([b for _, b in checks], axis=0) if checks else np.zeros(0, dtype=bool)
+    if not bad.any():
+        return None
+    i = int(np.argmax(bad))
+    return i, next(name for name, b in checks if b[i])
 
 
 def is_segprep_store(path: Path) -> bool:
@@ -55,20 +63,12 @@ def read_view_calibration(top, store: str | Path, rows=slice(None),
     it writes; reading checks again because a store can be edited afterwards."""
     views = top["views"]
     out = {n: np.asarray(views[n][rows], dtype=np.float64) for n in names}
-    index = np.arange(views["hw"].shape[0])[rows]
-    checks = []  # ((V,) bool bad, what is wrong)
-    if "K" in out:
-        K = out["K"].reshape(-1, 3, 3)
-        checks.append((~(np.isfinite(K).all((1, 2)) & (K[:, 0, 0] > 0) & (K[:, 1, 1] > 0)),
-                       "K has a non-finite or non-positive focal length"))
-    for n in names:
-        if n.startswith("T_"):
-            checks.append((~rigid_mask(out[n].reshape(-1, 4, 4)), f"{n} is not a rigid transform"))
-    for bad, what in checks:
-        if bad.any():
-            i = int(index[np.argmax(bad)])
-            raise InputError(Path(store) / "views", f"view {i} ({views['camera'][i]} of scan {views['scan'][i]}): "
-                                                    f"{what}; was the store edited after calib? (rerun `segprep calib`)")
+    bad = first_bad_view(out)
+    if bad is not None:
+        i, name = int(np.arange(views["hw"].shape[0])[rows][bad[0]]), bad[1]
+        what = "K has a non-finite or non-positive focal length" if name == "K" else f"{name} is not a rigid transform"
+        raise InputError(Path(store) / "views", f"view {i} ({views['camera'][i]} of scan {views['scan'][i]}): "
+                                                f"{what}; was the store edited after calib? (rerun `segprep calib`)")
     return out
 
 
@@ -131,10 +131,14 @@ def write_calibration(
         return len(reader.load(scan).points) if check_points else n
 
     num_points = [count(s) for s in progress(scans)]
-    for s in scans:
-        for v in s.views:
-            check_view_calibration(v, reader.root)
     views = views_table(scans)
+    bad = first_bad_view({k: views[k] for k in ("K", "T_lidar_cam", "T_lidar_cam_lidar_time")})
+    if bad is not None:  # the dataset's own calibration
+        i, name = bad
+        cam, K = views["camera"][i], views["K"][i]
+        raise InputError(reader.root / views["image"][i],
+                         f"invalid intrinsics for {cam} (focal lengths {K[0, 0]}, {K[1, 1]})" if name == "K" else
+                         f"camera-to-LiDAR transform of {cam} is not a rigid transform")
     table = scans_table(scans, num_points, labeled)
     attrs = root_attributes(reader.name, reader.version, reader.split, parameters)
     summary = {"scans": len(scans), "views": len(views["scan"]), "labeled": len(labeled), "unchanged": False}
