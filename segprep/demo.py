@@ -43,13 +43,13 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import os
 import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterable
 
+from segprep.atomic_file import atomic_write
 from segprep.errors import InputError
 
 __all__ = ["DemoSettings", "STEPS", "run_demo", "demo_outputs", "RECORD_NAME"]
@@ -373,10 +373,7 @@ STEPS: list[tuple[str, str, Callable[[Context], dict]]] = [
 
 
 def _write_record(out: Path, record: dict) -> None:
-    path = out / RECORD_NAME
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(record, indent=1) + "\n")
-    os.replace(tmp, path)
+    atomic_write(out / RECORD_NAME, (json.dumps(record, indent=1) + "\n").encode())
 
 
 def _read_record(out: Path) -> dict | None:

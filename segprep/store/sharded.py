@@ -68,12 +68,12 @@ import zarr
 from zarr.codecs import ZstdCodec
 from zarr.storage import LocalStore
 
+from segprep.atomic_file import TMP_MARK, atomic_write, fsync_dir
 from segprep.errors import InputError, SegprepWarning, write_error
 from segprep.file_lock import FileLock
 from segprep.store.integrity import EVERY_CHUNK_STORED, STORE_EVERY_CHUNK, missing_files_error, missing_shard_files
 
 WORK_DIR = ".segprep"  # under the store root: locks/ and tmp/ (staging and trash of whole groups)
-TMP_MARK = ".segprep-tmp-"  # infix of the temporary files of atomic writes
 DEFAULT_VIEWS_PER_SHARD = 16
 MODES = ("create", "resume", "overwrite")
 
@@ -82,66 +82,6 @@ MODES = ("create", "resume", "overwrite")
 # Failed writes
 # --------------------------------------------------------------------------------------------
 
-
-
-# --------------------------------------------------------------------------------------------
-# Atomic file writes
-# --------------------------------------------------------------------------------------------
-
-def atomic_write(path: Path, data, durable: bool = True, exclusive: bool = False) -> None:
-    """Write `data` (bytes-like) to `path` via a temporary file in the same directory and a rename.
-
-    With `durable`, the file is fsynced before the rename and its directory after, so the
-    rename order survives a power loss too. With `exclusive`, an existing file is kept
-    (FileExistsError). A failed write raises `write_error(path, ...)` and leaves no temporary file.
-    """
-    try:
-        _atomic_write(path, data, durable, exclusive)
-    except FileExistsError:
-        raise
-    except OSError as e:
-        raise write_error(path, e) from None
-
-
-def _atomic_write(path: Path, data, durable: bool, exclusive: bool) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}{TMP_MARK}{os.getpid()}-{uuid.uuid4().hex[:8]}")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
-    try:
-        try:
-            view = memoryview(data).cast("B")
-            while view:
-                view = view[os.write(fd, view):]
-            if durable:
-                os.fsync(fd)
-        finally:
-            os.close(fd)
-        if exclusive:
-            os.link(tmp, path)  # fails if path exists
-            os.unlink(tmp)
-        else:
-            os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-    if durable:
-        _fsync_dir(path.parent)
-
-
-def _fsync_dir(path: Path) -> None:
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:  # some file systems refuse fsync on directories
-        pass
-    finally:
-        os.close(fd)
 
 
 class AtomicLocalStore(LocalStore):
@@ -463,7 +403,7 @@ class ShardedGroup:
             shutil.rmtree(staging, ignore_errors=True)
             raise
         if durable:
-            _fsync_dir(store)
+            fsync_dir(store)
 
     # ---- geometry -------------------------------------------------------------------------
 

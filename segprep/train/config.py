@@ -18,6 +18,7 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from segprep.atomic_file import atomic_write
 from segprep.errors import InputError, read_text
 from segprep.train.losses import LossConfig
 from segprep.train.pseudo_labels import ENTROPY_THRESHOLDS
@@ -157,10 +158,7 @@ class TrainConfig:
         return cfg
 
     def save(self, path: str | Path) -> None:
-        path = Path(path)
-        tmp = path.with_name(f".{path.name}.tmp")
-        tmp.write_text(json.dumps(self.to_dict(), indent=1, sort_keys=True) + "\n")
-        tmp.replace(path)
+        atomic_write(Path(path), (json.dumps(self.to_dict(), indent=1, sort_keys=True) + "\n").encode())
 
     @classmethod
     def load(cls, path: str | Path) -> TrainConfig:

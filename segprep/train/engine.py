@@ -74,7 +74,6 @@ from __future__ import annotations
 import contextlib
 import json
 import math
-import os
 import random
 import time
 import warnings
@@ -85,6 +84,7 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
+from segprep.atomic_file import atomic_write
 from segprep.errors import (CarriedInputError, InputError, PeerFailure, ProcessLost, SegprepWarning,
                             TrainingDiverged, write_error)
 from segprep.file_lock import FileLock, LockingUnsupported
@@ -248,12 +248,7 @@ def _lines_up_to(path: Path, step: int) -> list[str]:
 
 def _keep_lines_up_to(path: Path, step: int) -> None:
     if path.is_file():
-        tmp = path.with_name(f".{path.name}.tmp")
-        try:
-            tmp.write_text("".join(ln + "\n" for ln in _lines_up_to(path, step)))
-            os.replace(tmp, path)
-        except OSError as e:
-            raise write_error(path, e) from None
+        atomic_write(path, "".join(ln + "\n" for ln in _lines_up_to(path, step)).encode())
 
 
 # ---- the trainer ------------------------------------------------------------------------------
@@ -402,15 +397,15 @@ class Trainer:
         except OSError as e:
             raise write_error(self.run_dir, e, "cannot create the run directory") from None
         locked = self._lock_run_dir()
+        self.cfg.save(self.run_dir / CONFIG_NAME)  # an atomic write: a failure names the file
         try:
-            self.cfg.save(self.run_dir / CONFIG_NAME)
             if self._restart:  # steps logged before the failure were never checkpointed: they are redone
                 for name in (METRICS_NAME, VAL_NAME):
                     (self.run_dir / name).unlink(missing_ok=True)
             if locked:  # no other process can be writing: a temporary is what a killed save left
                 remove_stale_temporaries(self.run_dir, (CHECKPOINT_NAME, MODEL_NAME, BEST_MODEL_NAME))
         except OSError as e:
-            raise write_error(self.run_dir / CONFIG_NAME, e) from None
+            raise write_error(self.run_dir, e) from None
 
     def _lock_run_dir(self) -> bool:
         """Hold RUN_DIR's lock until close(); whether it is held (False: the file system has no flock)."""

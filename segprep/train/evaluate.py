@@ -17,14 +17,14 @@ from __future__ import annotations
 import io
 import json
 import math
-import os
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from segprep.errors import InputError, write_error
+from segprep.atomic_file import atomic_write
+from segprep.errors import InputError
 from segprep.labels import CLASSES, IGNORE
 from segprep.prefetch import Prefetcher
 from segprep.train.model import MODEL_NAME
@@ -169,21 +169,10 @@ def evaluate(run_dir, dataset: str, root, version: str | None = None, split: str
         # model.pt's (or RUN's) results are eval_<split>.*; another model file's carry its name: eval_val_model_best
         name = f"eval_{split}" + ("" if run_dir.is_dir() or run_dir.name == MODEL_NAME else f"_{run_dir.stem}")
 
-        def save_npy(p):  # through Python's file write: np.save's ndarray.tofile can lose a short write silently
-            buf = io.BytesIO()
-            np.save(buf, cm)
-            p.write_bytes(buf.getvalue())
-
-        for suffix, save in ((".npy", save_npy),
-                             (".json", lambda p: p.write_text(json.dumps(result, indent=1) + "\n"))):
-            path = base / f"{name}{suffix}"
-            tmp = path.with_name(f".tmp-{os.getpid()}-{path.name}")
-            try:
-                save(tmp)
-                os.replace(tmp, path)
-            except OSError as e:
-                tmp.unlink(missing_ok=True)
-                raise write_error(path, e) from None
+        npy = io.BytesIO()  # through Python's file write: np.save's ndarray.tofile can lose a short write silently
+        np.save(npy, cm)
+        atomic_write(base / f"{name}.npy", npy.getbuffer())
+        atomic_write(base / f"{name}.json", (json.dumps(result, indent=1) + "\n").encode())
         result["files"] = [str(base / f"{name}.json"), str(base / f"{name}.npy")]
     return result
 

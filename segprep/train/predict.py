@@ -29,7 +29,7 @@ import numpy as np
 
 from segprep.errors import InputError, write_error
 from segprep.labels import train_to_raw
-from segprep.store.sharded import atomic_write
+from segprep.atomic_file import atomic_write
 
 __all__ = ["LAYOUTS", "prediction_path", "predict_run", "refuse_label_targets", "submission_meta",
            "write_prediction"]
