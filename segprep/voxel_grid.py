@@ -155,17 +155,6 @@ class VoxelGrid:
             return phi
         return np.where(out, lo + np.mod(phi - lo, TWO_PI), phi)
 
-    def clip_cylindrical(self, cyl: np.ndarray) -> np.ndarray:
-        """(..., 3) cylindrical coordinates -> phi wrapped, then clipped to [lo, hi] (how points are binned)."""
-        cyl = np.asarray(cyl, dtype=np.float64)
-        out = cyl.copy()
-        out[..., 1] = self.wrap_phi(cyl[..., 1])
-        return np.clip(out, self.lo_arr, self.hi_arr)
-
-    def continuous_index(self, cyl: np.ndarray) -> np.ndarray:
-        """(..., 3) fractional bin coordinates (clip(p) - lo) / interval, in [0, size - 1]."""
-        return (self.clip_cylindrical(cyl) - self.lo_arr) / self.interval
-
     def axis_index(self, values: np.ndarray, axis: int) -> np.ndarray:
         """int64 bins of one coordinate (phi already wrapped): floor((clip(x) - lo) / interval)."""
         lo, hi, iv = self.lo[axis], self.hi[axis], float(self.interval[axis])

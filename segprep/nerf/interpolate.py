@@ -195,10 +195,10 @@ def trilinear_corners(vhash: VoxelHash, positions: torch.Tensor, batch: torch.Te
 
 
 @torch.no_grad()
-def nonempty(vhash: VoxelHash, positions: torch.Tensor, batch: torch.Tensor, clip: bool = False) -> torch.Tensor:
-    """(S,) bool: True where at least one of the 8 neighbours is present (one table read per sample).
-    batch values must be in [0, batch_size)."""
-    base, _ = _continuous(vhash.grid, positions, clip)
+def nonempty(vhash: VoxelHash, positions: torch.Tensor, batch: torch.Tensor) -> torch.Tensor:
+    """(S,) bool: True where at least one of the 8 neighbours of a ray sample (not clipped) is present (one
+    table read per sample). batch values must be in [0, batch_size)."""
+    base, _ = _continuous(vhash.grid, positions, False)
     dual = vhash.dual_occupancy()
     _, A, Yd, E = dual.shape
     a = (base[:, 0] + 2).clamp_(0, A - 1)

@@ -33,6 +33,7 @@ from segprep.nerf.interpolate import (
     VoxelHash,
     accumulation_dtype,
     gather_trilinear,
+    interpolate_features,
     nonempty,
     trilinear_corners,
 )
@@ -187,9 +188,4 @@ def predict_points(field: NeRFField, sparse, points: torch.Tensor, batch: torch.
 
     Same interpolation + MLP as the ray samples; points are clipped into the grid (clip=True) so that
     each interpolates around the voxel Cylinder3D assigned it to."""
-    if vhash is None:
-        vhash = VoxelHash(sparse, grid)
-    if batch is None:
-        batch = torch.zeros(points.shape[0], dtype=torch.int64, device=points.device)
-    rows, w = trilinear_corners(vhash, points, batch, clip=clip, dtype=sparse.features.dtype)
-    return field(gather_trilinear(sparse.features, rows, w))
+    return field(interpolate_features(sparse, points, batch, clip=clip, grid=grid, vhash=vhash))

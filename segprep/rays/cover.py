@@ -115,7 +115,7 @@ class ViewRays:
     visible: int  # visible voxels
     covered: int  # visible voxels traversed by at least one ray
     stats: dict = field(default_factory=dict)
-    incidence: tuple | None = None  # (candidate index, voxel position) robust pairs, on request
+    incidence: tuple | None = None  # on request: (r, v, n_candidates), robust (candidate, visible voxel) pairs
 
 
 # --------------------------------------------------------------------------------------------
@@ -556,8 +556,7 @@ def aimed_rays(voxels: np.ndarray, points: np.ndarray, point_ids: np.ndarray, ca
 # The two modes
 # --------------------------------------------------------------------------------------------
 
-def min_cover(points: np.ndarray, cam: Camera, sampling: Sampling, verify: bool = True,
-              return_incidence: bool = False) -> ViewRays:
+def min_cover(points: np.ndarray, cam: Camera, sampling: Sampling, return_incidence: bool = False) -> ViewRays:
     """The fewest rays we can find such that every visible voxel is traversed (with the margin)."""
     clock = time.perf_counter
     t0 = clock()
@@ -596,7 +595,7 @@ def min_cover(points: np.ndarray, cam: Camera, sampling: Sampling, verify: bool 
     picks.sort()
     t4 = clock()
     out_uv, out_d = uv32[picks], d32[picks]
-    covered = _covered(origin, out_d, out_uv, cam, vis, sampling, verify)
+    covered = _covered(origin, out_d, vis, sampling)
     t5 = clock()
     stats = {"candidates": len(first) + n_aimed_rays, "aimed": n_aimed, "aimed_rays": n_aimed_rays,
              "seen_points": int(seen.sum()),
@@ -607,12 +606,9 @@ def min_cover(points: np.ndarray, cam: Camera, sampling: Sampling, verify: bool 
                     (r, v, len(uv32)) if return_incidence else None)
 
 
-def _covered(origin, d32, uv32, cam, vis, sampling: Sampling, verify: bool) -> int:
-    """Visible voxels the rays traverse; with `verify`, by marching every sample, and every visible
-    voxel must be traversed with the margin (RuntimeError otherwise)."""
-    if not verify:
-        _, v, _ = traversals(origin, d32, uv32, cam, vis, sampling)
-        return int(len(np.unique(v)))
+def _covered(origin, d32, vis, sampling: Sampling) -> int:
+    """Visible voxels the rays traverse, by marching every sample; every visible voxel must be traversed
+    with the margin (RuntimeError otherwise: the cover is checked, not trusted)."""
     exact, strong = marched_cover(origin, d32, vis, sampling)
     if len(strong) != len(vis):
         lost = np.setdiff1d(vis, strong)
