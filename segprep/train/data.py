@@ -159,7 +159,9 @@ def build_index(cfg: TrainConfig) -> DataIndex:
 
     views = top["views"]
     scan_index = np.asarray(views["scan_index"][...], dtype=np.int64)
-    views_of = {r: [int(v) for v in np.flatnonzero(scan_index == r)] for r in train_rows}
+    by_scan = np.argsort(scan_index, kind="stable")  # view rows per scan, in view order (not a scan x view scan)
+    starts = np.searchsorted(scan_index[by_scan], np.arange(len(ids) + 1))
+    views_of = {r: by_scan[starts[r]:starts[r + 1]].tolist() for r in train_rows}
     hw = np.asarray(views["hw"][...], dtype=np.int64)
     tname = "T_lidar_cam" if cfg.perspective_transform == "capture_time" else "T_lidar_cam_lidar_time"
     calib = read_view_calibration(top, store_path, names=("K", tname))
