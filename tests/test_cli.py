@@ -141,3 +141,27 @@ def test_a_fork_of_the_test_server_gives_what_a_fresh_interpreter_gives(tmp_path
         if writes:
             assert written() == stored
     assert fresh.returncode == 2 and fresh.stderr.count("\n") == 1 and "mode nerf needs" in fresh.stderr  # torch loaded
+
+
+def test_option_choices_are_the_librarys():
+    """The CLI's choice lists (Typer enums, so that --help lists them) name exactly what the library accepts."""
+    from segprep.cli.app import Format, Split
+    from segprep.cli.demo import DemoFormat
+    from segprep.cli.masks import Provider
+    from segprep.cli.sam import ModelType, Variant
+    from segprep.cli.train import Layout
+    from segprep.datasets import DATASETS
+    from segprep.datasets.nuscenes import SPLITS_OF_VERSION
+    from segprep.demo import FORMATS as DEMO_FORMATS
+    from segprep.sam.export import ENCODERS
+    from segprep.sam.model_dir import PROVIDERS, VARIANTS
+    from segprep.synth import FORMATS as SYNTH_FORMATS
+    from segprep.train.predict import LAYOUTS
+
+    values = lambda enum: [e.value for e in enum]  # noqa: E731
+    assert values(Format) == list(DATASETS) == list(SYNTH_FORMATS)
+    assert values(DemoFormat) == list(DEMO_FORMATS)
+    assert values(Provider) == ["auto", *PROVIDERS]
+    assert values(Variant) == list(VARIANTS) and values(ModelType) == [e for e in ENCODERS if e != "tiny"]
+    assert values(Layout) == list(LAYOUTS)
+    assert set(values(Split)) == {s for splits in SPLITS_OF_VERSION.values() for s in splits}

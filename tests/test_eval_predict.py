@@ -91,7 +91,7 @@ def test_eval_command(data, run):
 
 def test_predict_command_writes_nuscenes_lidarseg_files(data, run, tmp_path):
     from segprep.datasets import open_dataset
-    from segprep.train.evaluate import predict_points
+    from segprep.train.evaluate import predict_scan
     from segprep.train.model import load_inference_model
 
     out = tmp_path / "pred"
@@ -110,7 +110,7 @@ def test_predict_command_writes_nuscenes_lidarseg_files(data, run, tmp_path):
         assert got.size == path.stat().st_size == len(scan.points)
         assert set(np.unique(got).tolist()) <= raw_values
         if info is reader.scans[0]:
-            pred = predict_points(model, scan.points, torch.device("cpu"))
+            pred = predict_scan(model, scan.points, torch.device("cpu"))
             assert np.array_equal(got, TRAIN_TO_RAW["nuscenes"][pred])
 
 

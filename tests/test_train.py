@@ -1317,7 +1317,7 @@ def test_perspective_projection_lands_on_the_points_own_class(data):
     from segprep.labels import IGNORE, raw_to_train
     from segprep.store import open_store
     from segprep.synth.groundtruth import NO_SURFACE, read_image_gt
-    from segprep.train.data import LABELED, ScanDataset, build_index, project_points
+    from segprep.train.data import LABELED, ScanDataset, build_index, point_segments
 
     cfg = tiny(data, mode="perspective", max_points=None, augment=False)
     index = build_index(cfg)
@@ -1329,7 +1329,7 @@ def test_perspective_projection_lands_on_the_points_own_class(data):
         seg_map = np.asarray(top["masks"]["segments"][view])
 
         h, w = (int(x) for x in index.hw[view])
-        rows, seg = project_points(item.points[:, :3].astype(np.float64), index.K[view], index.T[view], (h, w),
+        rows, seg = point_segments(item.points[:, :3].astype(np.float64), index.K[view], index.T[view], (h, w),
                                    lambda hh, ww, m=seg_map: m[:hh, :ww])
         uv, z = project(index.K[view], transform_points(invert_T(index.T[view]), item.points[rows, :3]))
         px = np.floor(uv).astype(np.int64)

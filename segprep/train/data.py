@@ -12,7 +12,7 @@ Items (one scan each):
   * perspective: every projection of a point into a view's segment map: (point, view, segment)
     (segment 0 = no mask is dropped), computed from the points before augmentation with views/K and
     inv(views/T_lidar_cam) (config `perspective_transform`: or the plain rig transform
-    views/T_lidar_cam_lidar_time). A point projects when it lies in front of the camera (z > 0) and
+    views/T_lidar_cam_lidar_time). A point projects when it lies in front of the camera (z > 1e-6 m) and
     its pixel (floor(u), floor(v)) is inside the image.
 
 Augmentation (Cylinder3D, xinge008/Cylinder3D `cylinder_dataset`, in its order): rotation about z by
@@ -370,7 +370,7 @@ class ScanDataset(torch.utils.data.Dataset):
         xyz = item.points[:, :3].astype(np.float64)
         pp, pv, ps = [], [], []
         for view in self.index.views_of[item.row]:
-            pt, seg = project_points(xyz, self.index.K[view], self.index.T[view], tuple(self.index.hw[view]),
+            pt, seg = point_segments(xyz, self.index.K[view], self.index.T[view], tuple(self.index.hw[view]),
                                      lambda h, w, view=view: _read_segments(segments, view, h, w))
             pp.append(pt)
             pv.append(np.full(len(pt), view, dtype=np.int64))
@@ -390,9 +390,9 @@ def _read_segments(segments, view: int, h: int, w: int) -> np.ndarray:
                                 "`segprep masks --overwrite`") from None
 
 
-def project_points(xyz: np.ndarray, K: np.ndarray, T_lidar_cam: np.ndarray, hw: tuple[int, int], read_segments):
+def point_segments(xyz: np.ndarray, K: np.ndarray, T_lidar_cam: np.ndarray, hw: tuple[int, int], read_segments):
     """Points (N, 3) -> (point rows, segment ids) of those projecting into a mask segment (id > 0):
-    in front of the camera, pixel (floor(u), floor(v)) inside the (H, W) image. `read_segments(H, W)`
+    in front of the camera (z > 1e-6 m), pixel (floor(u), floor(v)) inside the (H, W) image. `read_segments(H, W)`
     returns the view's (H, W) segment map."""
     Tinv = np.linalg.inv(T_lidar_cam)
     xc = xyz @ Tinv[:3, :3].T + Tinv[:3, 3]

@@ -30,7 +30,7 @@ from segprep.prefetch import Prefetcher
 from segprep.train.model import MODEL_NAME
 
 __all__ = ["confusion_matrix", "evaluate", "format_table", "iou_from_confusion", "iou_summary", "labeled_split",
-           "predict_points", "scan_loader"]
+           "predict_scan", "scan_loader"]
 
 
 def confusion_matrix(gt: np.ndarray, pred: np.ndarray, num_classes: int, ignore_index: int = IGNORE) -> np.ndarray:
@@ -91,21 +91,10 @@ def labeled_split(dataset: str, root, version: str | None, split: str, reader=No
 
 
 @torch.no_grad()
-def predict_points(model, points: np.ndarray, device: torch.device, amp_dtype: torch.dtype | None = None) -> np.ndarray:
-    """(N,) uint8 training-class predictions of one scan's points (argmax of the point's voxel logits)."""
+def predict_scan(model, points: np.ndarray, device: torch.device) -> np.ndarray:
+    """(N,) uint8 training-class predictions of one scan's points (N, >= 4) (argmax of the point's voxel logits)."""
     pts = torch.from_numpy(np.ascontiguousarray(points[:, :4], dtype=np.float32)).to(device)
-    ctx = torch.autocast(device.type, dtype=amp_dtype) if amp_dtype is not None else _null()
-    with ctx:
-        out = model([pts])
-    return out["point_logits"].argmax(1).to(torch.uint8).cpu().numpy()
-
-
-class _null:
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *a):
-        return False
+    return model([pts])["point_logits"].argmax(1).to(torch.uint8).cpu().numpy()
 
 
 def inference_setup(run_dir, dataset: str, device: str = "auto", backend: str = "auto"):
@@ -153,7 +142,7 @@ def evaluate(run_dir, dataset: str, root, version: str | None = None, split: str
     points = ignored = 0
     t0 = time.perf_counter()
     for _, scan in progress(scan_loader(reader, scans, workers)):
-        pred = predict_points(model, scan.points, dev) if predictor is None else predictor(scan)
+        pred = predict_scan(model, scan.points, dev) if predictor is None else predictor(scan)
         cm += confusion_matrix(scan.labels, pred, C)
         points += len(pred)
         ignored += int(np.sum(scan.labels == IGNORE))

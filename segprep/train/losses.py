@@ -18,6 +18,8 @@ from dataclasses import dataclass, field
 import torch
 import torch.nn.functional as F
 
+from segprep.labels import IGNORE
+
 __all__ = [
     "IGNORE_INDEX",
     "TERMS",
@@ -31,7 +33,7 @@ __all__ = [
     "semantic_loss",
 ]
 
-IGNORE_INDEX = 255
+IGNORE_INDEX = IGNORE  # labels.IGNORE
 TERMS = ("vox3d", "nerf3d", "nerf2d")  # L3D_vox, L3D_nerf, L2D_nerf
 
 

@@ -96,7 +96,7 @@ def predict_run(run_dir, dataset: str, root, out, version: str | None = None, sp
         raise InputError(None, "the challenge layout is per evaluation set: pass --split train, val, test, "
                                "mini_train or mini_val, not all")
     from segprep.datasets import open_dataset
-    from segprep.train.evaluate import inference_setup, predict_points, scan_loader
+    from segprep.train.evaluate import inference_setup, predict_scan, scan_loader
 
     model, meta, dev = inference_setup(run_dir, dataset, device, backend)
     reader = open_dataset(dataset, root, version=version, split=split, cameras=False)  # LiDAR-only inference
@@ -120,7 +120,7 @@ def predict_run(run_dir, dataset: str, root, out, version: str | None = None, sp
     points = 0
     files = []
     for info, scan in progress(scan_loader(reader, scans, workers)):
-        pred = predict_points(model, scan.points, dev)
+        pred = predict_scan(model, scan.points, dev)
         path = prediction_path(out, dataset, info.id, reader.version, layout, split)
         write_prediction(path, dataset, pred, layout)
         files.append(str(path))

@@ -29,7 +29,7 @@ import torch.distributed as dist
 from segprep.errors import write_error
 from segprep.labels import CLASSES
 from segprep.train.distributed import DistInfo, collective_device, failing_together
-from segprep.train.evaluate import confusion_matrix, iou_summary, labeled_split, predict_points, scan_loader
+from segprep.train.evaluate import confusion_matrix, iou_summary, labeled_split, predict_scan, scan_loader
 
 __all__ = ["BEST_MODEL_NAME", "VAL_NAME", "ValidationSet", "append_line", "validation_due"]
 
@@ -65,7 +65,7 @@ class ValidationSet:
                 with failing_together(info):  # a bad scan on one process stops all, not just that one
                     if i < len(mine):
                         _, scan = next(scans)
-                        cm += confusion_matrix(scan.labels, predict_points(model, scan.points, device), C)
+                        cm += confusion_matrix(scan.labels, predict_scan(model, scan.points, device), C)
         finally:
             scans.close()  # its reading threads end with it
         if info.world_size > 1:

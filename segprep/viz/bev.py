@@ -1,7 +1,7 @@
 """Bird's-eye-view error maps of a scan (the paper's qualitative 3D figure): ground truth coloured by class,
 then for each run (at most two) its correct and incorrect points.
 
-Predictions come from each run's inference model (segprep.train.evaluate: inference_setup, predict_points;
+Predictions come from each run's inference model (segprep.train.evaluate: inference_setup, predict_scan;
 LiDAR only). Points are rasterised top-down with numpy (the highest point of a cell wins), ego at the centre,
 the dataset's forward axis up (nuScenes LIDAR_TOP: x right, y forward; KITTI velodyne: x forward, y left);
 matplotlib (Agg) draws the axes in metres, titles and legends.
@@ -19,7 +19,7 @@ from segprep.viz.colors import BEV_IGNORE_COLOR, CORRECT_COLOR, INCORRECT_COLOR,
 from segprep.viz.image import write_figure
 from segprep.viz.source import load_scan, open_viz_store, resolve_scan, resolve_view, view_info
 
-__all__ = ["bev_axes", "bev_figure", "bev_raster", "default_bev_scan", "error_colors", "predict_scan",
+__all__ = ["bev_axes", "bev_figure", "bev_raster", "default_bev_scan", "error_colors", "run_predictions",
            "visible_on_white"]
 
 BACKGROUND = (255, 255, 255)
@@ -79,13 +79,13 @@ def error_colors(gt: np.ndarray, pred: np.ndarray) -> np.ndarray:
     return out.astype(np.uint8)
 
 
-def predict_scan(run_dir: str | Path, points: np.ndarray, dataset: str,
-                 device: str = "auto") -> tuple[np.ndarray, dict]:
+def run_predictions(run_dir: str | Path, points: np.ndarray, dataset: str,
+                    device: str = "auto") -> tuple[np.ndarray, dict]:
     """((N,) uint8 predictions of RUN_DIR's inference model, its meta)."""
-    from segprep.train.evaluate import inference_setup, predict_points
+    from segprep.train.evaluate import inference_setup, predict_scan
 
     model, meta, dev = inference_setup(run_dir, dataset, device)
-    return predict_points(model, points, dev), meta
+    return predict_scan(model, points, dev), meta
 
 
 def bev_figure(out: str | Path, runs: list, *, store: str | Path, root: str | Path, dataset: str | None = None,
@@ -123,7 +123,7 @@ def bev_figure(out: str | Path, runs: list, *, store: str | Path, root: str | Pa
                 if c != IGNORE]]
     valid = s.labels != IGNORE
     for run in runs:
-        pred, meta = predict_scan(run, s.points, ds, device)
+        pred, meta = run_predictions(run, s.points, ds, device)
         acc = 100.0 * float(np.mean(pred[valid] == s.labels[valid])) if valid.any() else float("nan")
         title = f"{Path(run).name} ({meta.get('mode', '?')}, step {meta.get('step', '?')}): {acc:.1f} % correct"
         panels.append((title, bev_raster(right, up, z, error_colors(s.labels, pred), extent, size)))
