@@ -467,15 +467,16 @@ def test_bad_options(nus, store):
     with pytest.raises(InputError, match=r"--stride 100000 leaves no pixel of view \d+'s 400 x 225 image"):
         run_rays(store, root, method="stride", stride=100000)
     assert not (store / "rays").exists()
-    # sampling the user chose too coarse for the voxels: one line, exit 2. Samples 24 m apart fail on every view, so
-    # the first view, tried before the group is created or replaced, finds it: an --overwrite keeps the old group.
-    line = one_error_line(rays_cli(store, root, "--samples", 3))
-    assert "cannot be traversed by any ray of the image" in line and "miss it; sample the voxels' range" in line
+    # sampling the user chose too coarse for the voxels: one line, exit 2. Samples 2.5 m apart fail on the first view,
+    # which is tried before the group is created or replaced: an --overwrite keeps the old group. (45-50 m: few
+    # visible voxels, a quick test; --samples 3 over the whole range takes a minute to find no ray for them.)
+    coarse = ("--near", 45, "--far", 50, "--samples", 3)
+    line = one_error_line(rays_cli(store, root, *coarse))
+    assert "cannot be traversed by any ray of the image" in line and "(2.5 m apart) miss it; sample the voxels" in line
     assert not (store / "rays").exists()
     assert rays_cli(store, root).returncode == 0
     before = digest(store)
-    line = one_error_line(rays_cli(store, root, "--samples", 3, "--overwrite"))
-    assert "(23.9 m apart) miss it; sample the voxels' range" in line
+    assert "(2.5 m apart) miss it" in one_error_line(rays_cli(store, root, *coarse, "--overwrite"))
     assert digest(store) == before
     # samples beyond the grid, where only a few clipped voxels of some views are missed: found at that view
     line = one_error_line(rays_cli(store, root, "--near", 60, "--far", 70, "--overwrite"))

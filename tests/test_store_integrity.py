@@ -196,8 +196,9 @@ def test_lost_rays_files_are_refused_until_recomputed(data, store, tmp_path):
     for name, args in readers(store, data["root"], tmp_path / "run").items():
         if name != "parallax":
             assert one_line(segprep(*args)) == line, name
-    for extra in (("--resume",), ("--segments-only",)):  # would keep, or rewrite, fill values as data
-        assert one_line(rays(store, data["root"], *extra)) == line, extra
+    # would keep, or rewrite, fill values as data
+    assert one_line(rays(store, data["root"], "--resume")) == line
+    assert one_line(segprep("rays", "--dataset", "nuscenes", "--store", store, "--segments-only")) == line
     ok(masks(store, data["root"], "--resume"))  # a job that does not read the rays goes on
     ok(rays(store, data["root"], "--overwrite"))
     assert tree_digest(store / "rays") == data["rays"]
