@@ -19,11 +19,11 @@ def rays(
                                                              "(the default)."),
     stride: Optional[int] = typer.Option(None, "--stride", min=1, help="Instead: rays through the centres of every "
                                                                       "N-th pixel in both directions."),
-    near: Optional[float] = typer.Option(None, help=f"Nearest sample distance from the camera centre (m) "
-                                                    f"[default: {DEFAULT_NEAR:g}]."),
-    far: Optional[float] = typer.Option(None, help=f"Farthest sample distance (m) [default: {DEFAULT_FAR:g}]."),
-    samples: Optional[int] = typer.Option(None, help="Samples per ray, uniform from near to far (both included) "
-                                                     f"[default: {DEFAULT_SAMPLES}]."),
+    near: Optional[float] = typer.Option(None, help=f"Nearest sample distance from the camera centre (m; "
+                                                    f"default {DEFAULT_NEAR:g})."),
+    far: Optional[float] = typer.Option(None, help=f"Farthest sample distance (m; default {DEFAULT_FAR:g})."),
+    samples: Optional[int] = typer.Option(None, help="Samples per ray, uniform from near to far (both included; "
+                                                     f"default {DEFAULT_SAMPLES})."),
     grid: Optional[str] = typer.Option(None, "--grid", help="Cylindrical grid bins n_rho,n_phi,n_z "
                                                            "(default 240,180,20, the dataset's preset)."),
     range_: Optional[str] = typer.Option(None, "--range", help="Grid range rho0,phi0,z0,rho1,phi1,z1 "

@@ -65,7 +65,8 @@ def render_cmd(dataset: Format = _DATASET, root: Path = _ROOT, store: Path = _ST
 def bev_cmd(dataset: Format = _DATASET, root: Path = _ROOT, store: Path = _STORE, out: Path = _OUT,
             run: Optional[Path] = typer.Option(None, "--run", help="Run directory whose model is shown."),
             run2: Optional[Path] = typer.Option(None, "--run2", help="A second run, side by side."),
-            scan: Optional[str] = _SCAN, view: Optional[int] = typer.Option(None, "--view", help="Instead of --scan: "
+            scan: Optional[str] = typer.Option(None, "--scan", help="Scan: store scan row or scan id."),
+            view: Optional[int] = typer.Option(None, "--view", help="Instead of --scan: "
                                                                              "the scan of this views row."),
             extent: float = typer.Option(50.0, "--extent", min=1.0, help="Half-width of the map (m)."),
             size: int = typer.Option(600, "--size", min=64, help="Pixels per panel side."),

@@ -407,10 +407,7 @@ def _prepare(out: Path, settings: DemoSettings, overwrite: bool) -> tuple[dict, 
         done = [name for name, _, _ in STEPS if name in record["steps"]]
         return record, done
     if out.is_dir() and any(out.iterdir()):
-        if not overwrite:
-            raise InputError(out, "exists and is not empty (use --overwrite to replace the demo's outputs in it, "
-                                  "or another --out)")
-        if not (out / RECORD_NAME).is_file():  # its data/, runs/ ... are somebody else's
+        if not (out / RECORD_NAME).is_file():  # its data/, runs/ ... are somebody else's, --overwrite or not
             raise InputError(out, f"is not empty and holds no demo ({RECORD_NAME}); not replacing anything in it "
                                   "(use an empty or new --out)")
         for name in OWNED:

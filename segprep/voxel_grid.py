@@ -309,11 +309,30 @@ def cylindrical_to_cartesian(cyl: np.ndarray) -> np.ndarray:
     return np.stack([cyl[..., 0] * np.cos(cyl[..., 1]), cyl[..., 0] * np.sin(cyl[..., 1]), cyl[..., 2]], axis=-1)
 
 
+def _number(text: str, kind):
+    """int or float of `text`; for floats also pi and -pi (how the presets' phi range is written)."""
+    if kind is float and text.lower() in ("pi", "+pi", "-pi"):
+        return -np.pi if text.startswith("-") else np.pi
+    return kind(text)
+
+
 def _parse_numbers(text: str, n: int, option: str, kind):
+    parts = text.replace(" ", "").split(",")
     try:
-        values = [kind(p) for p in text.replace(" ", "").split(",")]
+        values = [_number(p, kind) for p in parts]
     except ValueError:
-        raise InputError(None, f"{option}: expected {n} comma-separated numbers, got {text!r}") from None
+        bad = next(p for p in parts if not _is_number(p, kind))
+        what = "integers" if kind is int else "numbers (or pi, -pi)"
+        raise InputError(None, f"{option}: expected {n} comma-separated {what}, {bad!r} is not one "
+                               f"(got {text!r})") from None
     if len(values) != n:
         raise InputError(None, f"{option}: expected {n} comma-separated numbers, got {len(values)} in {text!r}")
     return values
+
+
+def _is_number(text: str, kind) -> bool:
+    try:
+        _number(text, kind)
+    except ValueError:
+        return False
+    return True

@@ -97,7 +97,7 @@ def test_not_a_demo_directory_is_refused(tmp_path):
     from segprep.errors import InputError
 
     (tmp_path / "keep.txt").write_text("mine")
-    with pytest.raises(InputError, match="not empty"):
+    with pytest.raises(InputError, match="is not empty and holds no demo"):  # not a hint to use --overwrite
         run_demo(tmp_path, DemoSettings())
     assert sorted(p.name for p in tmp_path.iterdir()) == ["keep.txt"]
     # --overwrite replaces a demo's outputs only: folders that happen to carry its names are somebody's

@@ -199,17 +199,23 @@ def test_lost_rays_files_are_refused_until_recomputed(data, store, tmp_path):
     # would keep, or rewrite, fill values as data
     assert one_line(rays(store, data["root"], "--resume")) == line
     assert one_line(segprep("rays", "--dataset", "nuscenes", "--store", store, "--segments-only")) == line
-    ok(masks(store, data["root"], "--resume"))  # a job that does not read the rays goes on
+    ok(masks(store, data["root"], "--resume"))  # a job that does not read the rays goes on, as a figure of masks
+    viz = ("--dataset", "nuscenes", "--root", data["root"], "--store", store, "--view", 0)
+    ok(segprep("viz", "masks", *viz, "--out", tmp_path / "m.png"))
+    assert one_line(segprep("viz", "rays", *viz, "--out", tmp_path / "r.png")) == line
     ok(rays(store, data["root"], "--overwrite"))
     assert tree_digest(store / "rays") == data["rays"]
     ok(segprep("inspect", store))
 
 
-def test_a_lost_masks_file_is_refused_by_the_rays_job_too(data, store):
+def test_a_lost_masks_file_is_refused_by_the_rays_job_too(data, store, tmp_path):
     (store / "masks" / "segments" / "c" / "2" / "0" / "0").unlink()
     line = (f"error: {store}/masks/segments/c/2/0/0: missing (1 data file of group masks is absent: copied "
             "incompletely? copy it again, or recompute it with `segprep masks --overwrite`)")
     assert one_line(segprep("inspect", store)) == line
+    viz = ("--dataset", "nuscenes", "--root", data["root"], "--store", store)
+    ok(segprep("viz", "bev", *viz, "--scan", 0, "--out", tmp_path / "b.png"))  # reads no masks
+    assert one_line(segprep("viz", "masks", *viz, "--view", 0, "--out", tmp_path / "m.png")) == line
     before = tree_digest(store / "rays")
     assert one_line(rays(store, data["root"], "--overwrite")) == line
     assert tree_digest(store / "rays") == before

@@ -146,5 +146,10 @@ def test_options_are_checked():
         VoxelGrid.from_options("nuscenes", None, "0,-3,-4,50,-4,2")
     with pytest.raises(InputError, match="at least 2"):
         VoxelGrid.from_options("nuscenes", "1,180,20")
+    with pytest.raises(InputError, match=r"--grid: expected 3 comma-separated integers, '2.5' is not one"):
+        VoxelGrid.from_options("nuscenes", "240,180,2.5")
+    with pytest.raises(InputError, match=r"--range: expected 6 comma-separated numbers \(or pi, -pi\), 'tau' is not"):
+        VoxelGrid.from_options("nuscenes", None, "0,-pi,-4,50,tau,2")
+    assert VoxelGrid.from_options("nuscenes", None, "0,-pi,-4,50,pi,2") == VoxelGrid.preset("nuscenes")  # as --help
     g = VoxelGrid.from_options("semantickitti", "480,360,32", None)
     assert g.size == (480, 360, 32) and g.phi_period_bins == 359

@@ -63,7 +63,7 @@ def write_figures(out_dir, *, dataset: str, root, store, runs: list, version: st
 
     out_dir = Path(out_dir)
     runs = [Path(r) for r in runs]
-    top = open_viz_store(store, dataset)  # every input checked before the first figure is written
+    top = open_viz_store(store, dataset, reads=None)  # every input checked before the first figure is written
     groups = {n for n, _ in top.groups()}
     v = default_view(top) if view is None else resolve_view(top, store, view)
     s = resolve_scan(top, store, scan) if scan is not None else default_bev_scan(top, store)

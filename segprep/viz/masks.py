@@ -45,7 +45,7 @@ def masks_figure(out: str | Path, *, store: str | Path, root: str | Path, datase
                  view: int | None = None, camera: str | None = None, scan: int | str | None = None,
                  alpha: float = 0.5) -> Path:
     """PNG of view's masks over its image, at the image's own size, with a caption (view, camera, segment count)."""
-    top = open_viz_store(store, dataset)
+    top = open_viz_store(store, dataset, reads=("masks",))
     i = resolve_view(top, store, view, camera, scan)
     v = view_info(top, store, i)
     seg = view_segments(top, store, i, v.hw)

@@ -40,7 +40,7 @@ def view_rays(top, store: str | Path, i: int):
 def rays_figure(out: str | Path, *, store: str | Path, root: str | Path, dataset: str | None = None,
                 view: int | None = None, camera: str | None = None, scan: int | str | None = None) -> Path:
     """PNG at the image's size: the view's stored rays as dots, caption with ray count and voxel coverage."""
-    top = open_viz_store(store, dataset)
+    top = open_viz_store(store, dataset, reads=("rays",))
     i = resolve_view(top, store, view, camera, scan)
     v = view_info(top, store, i)
     b, params = view_rays(top, store, i)

@@ -111,7 +111,7 @@ def render_view(run_dir: str | Path, *, store: str | Path, root: str | Path, dat
 
     if stride < 1:
         raise InputError(None, f"--stride must be at least 1, got {stride}")
-    top = open_viz_store(store, dataset)
+    top = open_viz_store(store, dataset, reads=("masks", "rays"))
     i = resolve_view(top, store, view, camera, scan)
     v = view_info(top, store, i)
     if (stride - 1) // 2 >= min(v.hw):  # the first pixel centre of the grid lies outside the image

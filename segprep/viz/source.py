@@ -12,11 +12,12 @@ from segprep.errors import InputError
 __all__ = ["ViewInfo", "load_scan", "open_viz_store", "require_group", "resolve_scan", "resolve_view", "view_info"]
 
 
-def open_viz_store(store: str | Path, dataset: str | None = None):
-    """The opened, checked store (segprep.store.open_store), read-only."""
+def open_viz_store(store: str | Path, dataset: str | None = None, reads: tuple[str, ...] | None = ()):
+    """The opened, checked store (segprep.store.open_store), read-only; of the per-view groups, those in
+    `reads` (None: all) are checked for lost files."""
     from segprep.store import open_store
 
-    return open_store(store, mode="r", dataset=dataset)
+    return open_store(store, mode="r", dataset=dataset, reads=reads)
 
 
 def require_group(top, store: str | Path, name: str, hint: str):
