@@ -1147,7 +1147,8 @@ def test_bad_input_is_one_line_exit_2(data, tmp_path):
     refused(r"holds no train scans \(its split is 'val'\)", store=str(val_only), mode="sup-only")
     # through the CLI: one line on stderr, exit code 2
     for args, msg in [(("--mode", "foo"), "unknown mode 'foo'"), (("--store", no_rays), "no rays group"),
-                      (("--split-seed", 3), "--split-seed seeds the --labeled-fraction draw")]:
+                      (("--split-seed", 3), "split_seed 3 seeds the labeled_fraction draw, and no labeled_fraction"),
+                      (("--split-seed", 0), "--split-seed seeds the --labeled-fraction draw")]:
         base = {"--dataset": "nuscenes", "--root": data["n_root"], "--store": data["n_store"]}
         argv = []
         given = dict(zip(args[::2], args[1::2]))
@@ -1163,7 +1164,7 @@ def test_bad_input_is_one_line_exit_2(data, tmp_path):
     ("epochs", 2.5, "epochs must be an integer, got 2.5"), ("density_bias", "x", "density_bias must be a finite number or null"),
     ("threads", 0, "threads must be at least 1"), ("grad_clip", 0, "grad_clip must be positive"),
     ("entropy_threshold", -1, "entropy_threshold must be positive"), ("augment", "yes", "augment must be true or false"),
-    ("pct_start", 1.0, "pct_start must be in (0, 1)")])
+    ("pct_start", 1.0, "pct_start must be in (0, 1)"), ("split_seed", 3, "split_seed 3 seeds the labeled_fraction")])
 def test_a_bad_setting_is_refused_before_the_run_directory_is_written(data, tmp_path, setting, value, msg):
     from segprep.train.config import resolve_config
 

@@ -231,6 +231,9 @@ class TrainConfig:
             bad(f"entropy_log_base must be above 1, got {self.entropy_log_base}", "entropy_log_base")
         if self.labeled_fraction is not None and not 0 < self.labeled_fraction <= 1:
             bad(f"--labeled-fraction must be in (0, 1], got {self.labeled_fraction}")
+        if self.split_seed != 0 and self.labeled_fraction is None:  # it would be ignored (0: the default, recorded)
+            bad(f"split_seed {self.split_seed} seeds the labeled_fraction draw, and no labeled_fraction is set",
+                "split_seed")
         return self
 
     def _check_types(self) -> None:
