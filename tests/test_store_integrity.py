@@ -166,6 +166,29 @@ def test_sharded_group_open_replaces_a_broken_group_only_on_overwrite(store):
     assert "demo" in open_store(store)
 
 
+def test_a_recompute_killed_mid_shard_leaves_that_shard_to_do(store):
+    """--overwrite --shard K/N (N > 1, the group's parameters) rewrites finished shards in place. Its done flags
+    are cleared before the first column is rewritten, so a process killed before the new flags leaves the shard
+    to --resume, not marked done over old and new columns mixed."""
+    demo_group(store)
+    with ShardedGroup.open(store, "demo", COLUMNS, {}, mode="overwrite", shard=(0, 2)) as g:
+        assert g.recompute
+        done = g._arrays["done"]
+
+        class KilledBeforeDone:  # the state a SIGKILL leaves: every file written so far is whole
+            def __setitem__(self, rows, value):
+                if np.asarray(value).any():
+                    raise KeyboardInterrupt
+                done[rows] = value
+
+        g._arrays["done"] = KilledBeforeDone()
+        with g.claim(0), pytest.raises(KeyboardInterrupt):
+            g.write(0, {"value": np.full((5, 3), 2.0)})
+    with ShardedGroup.open(store, "demo", COLUMNS, {}, mode="resume", shard=(0, 2)) as g:
+        assert g.pending()[0] == {0: [0, 1, 2, 3, 4]}
+        assert g.done().tolist() == [False] * 5 + [True] * 7
+
+
 # ---- 9: lost data files ---------------------------------------------------------------------
 
 def test_sharded_group_open_continues_a_group_with_lost_files_only_to_recompute_it(store):

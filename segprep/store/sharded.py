@@ -488,8 +488,13 @@ class ShardedGroup:
             lock.release()
 
     def write(self, j: int, data: dict[str, np.ndarray]) -> None:
-        """Write every column of shard j (one file each), then its done flags. Call inside claim(j)."""
+        """Write every column of shard j (one file each), then its done flags. Call inside claim(j).
+
+        A recompute rewrites finished shards in place: their done flags are cleared first, so that a process
+        killed half-way leaves the shard to redo rather than done over old and new columns mixed."""
         r = self.shard_rows(j)
+        if self.recompute:
+            self._arrays["done"][r.start:r.stop] = np.zeros(len(r), dtype=bool)
         for c in self.columns:
             if c.name == "done":
                 continue
