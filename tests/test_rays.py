@@ -493,6 +493,22 @@ def test_two_shards_at_once_equal_one_process(reference, nus, store):
     assert digest(store) == reference["plain_digest"] and not temp_files(store)
 
 
+def test_masks_are_not_replaced_under_a_running_rays_job(nus, store):
+    root = nus[0]
+    add_masks(store, root)
+    p = rays_cli(store, root, env={"SEGPREP_RAYS_SHARD_DELAY": "1"}, wait=False)
+    t0 = time.monotonic()
+    while not (store / "rays" / "done" / "c" / "0").exists():  # the job is at work, copying segment ids
+        assert p.poll() is None, p.communicate()
+        assert time.monotonic() - t0 < 60
+        time.sleep(0.01)
+    with pytest.raises(InputError, match="is in use by another segprep process"):
+        add_masks(store, root, n_segments=100, mode="overwrite")
+    _, err = p.communicate(timeout=120)
+    assert p.returncode == 0, err
+    add_masks(store, root, n_segments=100, mode="overwrite")  # the job is over: replaced now
+
+
 def test_sigkill_then_resume_is_byte_identical(reference, nus, store):
     p = rays_cli(store, nus[0], env={"SEGPREP_RAYS_SHARD_DELAY": "0.5"}, wait=False)
     flag = store / "rays" / "done" / "c" / "1"

@@ -3,7 +3,9 @@
 The job is split and made restartable by `segprep.store.sharded`, exactly as `segprep masks`:
 this process computes the Zarr shards it owns (`shard=(K, N)`), one shard at a time, reading each
 scan once for all its views. Everything it checks (store, dataset, masks, parameters) is checked
-before the group is created or changed, so bad input writes nothing (sampling of the user's own is tried on one view first).
+before the group is created or changed, so bad input writes nothing (sampling of the user's own is
+tried on one view first). Group masks is held for reading while the job runs: no `masks --overwrite`
+replaces it under the segment ids being copied.
 """
 
 from __future__ import annotations
@@ -11,6 +13,7 @@ from __future__ import annotations
 import os
 import time
 from collections.abc import Callable, Iterable
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -30,7 +33,7 @@ from segprep.rays.store import (
 )
 from segprep.store import open_store
 from segprep.store.calib import read_view_calibration
-from segprep.store.sharded import ShardedGroup
+from segprep.store.sharded import ShardedGroup, hold_for_reading
 from segprep.voxel_grid import VoxelGrid
 
 # Test hook: seconds to sleep after each shard is written (lets tests interrupt a run between shards).
@@ -139,61 +142,73 @@ def run_rays(
         raise InputError(None, f"--stride {stride} leaves no pixel of view {i}'s {hw[i, 1]} x {hw[i, 0]} image")
     scan_index = np.asarray(views["scan_index"][...], dtype=np.int64)
     scans = StoreScans(top, root, dataset)
-    masks, masks_id = check_masks(store, top)
-    _check_resume_masks(top, store / GROUP, masks_id, mode, shard)
-    masks_done = np.asarray(masks["done"][...], dtype=bool) if masks is not None else None
-    params = ray_parameters(method, stride if method == "stride" else None, near, far, samples, grid, margin)
-    capacity = capacity_for(method, stride, scans.num_points, hw, grid)
-    sampling = Sampling(grid, near, far, samples, margin)
-    if method == "min-cover" and len(hw) and (near, far, samples) != (DEFAULT_NEAR, DEFAULT_FAR, DEFAULT_SAMPLES):
-        # The user's sampling may be too coarse for the voxels (an InputError of min_cover): find out on one
-        # view before the group is created or an --overwrite replaces it.
-        min_cover(scans.points(int(scan_index[0])), Camera(K[0], T[0], (int(hw[0, 0]), int(hw[0, 1]))), sampling)
-    delay = float(os.environ.get(SHARD_DELAY_ENV, "0") or 0)
+    with _masks_held(store, top):  # segment ids are read from group masks as the job runs
+        masks, masks_id = check_masks(store, top)
+        _check_resume_masks(top, store / GROUP, masks_id, mode, shard)
+        masks_done = np.asarray(masks["done"][...], dtype=bool) if masks is not None else None
+        params = ray_parameters(method, stride if method == "stride" else None, near, far, samples, grid, margin)
+        capacity = capacity_for(method, stride, scans.num_points, hw, grid)
+        sampling = Sampling(grid, near, far, samples, margin)
+        if method == "min-cover" and len(hw) and (near, far, samples) != (DEFAULT_NEAR, DEFAULT_FAR, DEFAULT_SAMPLES):
+            # The user's sampling may be too coarse for the voxels (an InputError of min_cover): find out on one
+            # view before the group is created or an --overwrite replaces it.
+            min_cover(scans.points(int(scan_index[0])), Camera(K[0], T[0], (int(hw[0, 0]), int(hw[0, 1]))), sampling)
+        delay = float(os.environ.get(SHARD_DELAY_ENV, "0") or 0)
 
-    per_view: list[dict] = []
-    compute = 0.0
-    with open_rays(store, params, capacity, mode=mode, shard=shard, views_per_shard=views_per_shard,
-                   durable=durable) as group:
-        plan, skipped = group.pending()
-        order = [i for rows in plan.values() for i in rows]
-        shards_written = 0
-        ticks = iter(progress(order))
-        for j, rows in plan.items():
-            with group.claim(j):
-                now = group.shard_done(j)  # another process may have finished some meanwhile
-                start = group.shard_rows(j).start
-                todo = [i for i in rows if not now[i - start]]
-                if not todo:
-                    for _ in rows:
-                        next(ticks, None)
-                    skipped += len(rows)
-                    continue
-                data = group.refill(j, now)  # keeps the views done before
-                for i in rows:
-                    next(ticks, None)
-                    if i not in todo:
-                        skipped += 1
+        per_view: list[dict] = []
+        compute = 0.0
+        with open_rays(store, params, capacity, mode=mode, shard=shard, views_per_shard=views_per_shard,
+                       durable=durable) as group:
+            plan, skipped = group.pending()
+            order = [i for rows in plan.values() for i in rows]
+            shards_written = 0
+            ticks = iter(progress(order))
+            for j, rows in plan.items():
+                with group.claim(j):
+                    now = group.shard_done(j)  # another process may have finished some meanwhile
+                    start = group.shard_rows(j).start
+                    todo = [i for i in rows if not now[i - start]]
+                    if not todo:
+                        for _ in rows:
+                            next(ticks, None)
+                        skipped += len(rows)
                         continue
-                    pts = scans.points(int(scan_index[i]))
-                    cam = Camera(K[i], T[i], (int(hw[i, 0]), int(hw[i, 1])))
-                    t0 = time.perf_counter()
-                    if method == "min-cover":
-                        vr = min_cover(pts, cam, sampling)
-                    else:
-                        vr = stride_rays(pts, cam, sampling, int(stride))
-                    compute += time.perf_counter() - t0
-                    per_view.append(_pack(data, i - start, vr, capacity, masks, masks_done, masks_id, i, cam.hw))
-                group.write(j, data)
-                shards_written += 1
-            if delay:
-                time.sleep(delay)
-        for _ in ticks:
-            pass
-        complete = int(np.count_nonzero(group.done(as_stored=True)))
+                    data = group.refill(j, now)  # keeps the views done before
+                    for i in rows:
+                        next(ticks, None)
+                        if i not in todo:
+                            skipped += 1
+                            continue
+                        pts = scans.points(int(scan_index[i]))
+                        cam = Camera(K[i], T[i], (int(hw[i, 0]), int(hw[i, 1])))
+                        t0 = time.perf_counter()
+                        if method == "min-cover":
+                            vr = min_cover(pts, cam, sampling)
+                        else:
+                            vr = stride_rays(pts, cam, sampling, int(stride))
+                        compute += time.perf_counter() - t0
+                        per_view.append(_pack(data, i - start, vr, capacity, masks, masks_done, masks_id, i, cam.hw))
+                    group.write(j, data)
+                    shards_written += 1
+                if delay:
+                    time.sleep(delay)
+            for _ in ticks:
+                pass
+            complete = int(np.count_nonzero(group.done(as_stored=True)))
 
-    return _summary(store, shard, method, per_view, skipped, shards_written, complete, len(hw), compute,
-                    scans.read_time, time.perf_counter() - t_start, masks is not None)
+        return _summary(store, shard, method, per_view, skipped, shards_written, complete, len(hw), compute,
+                        scans.read_time, time.perf_counter() - t_start, masks is not None)
+
+
+@contextmanager
+def _masks_held(store: Path, top):
+    """While a job reads group masks, a `masks --overwrite` that would replace it is refused (and waits)."""
+    hold = hold_for_reading(store, "masks") if "masks" in top else None
+    try:
+        yield
+    finally:
+        if hold is not None:
+            hold.release()
 
 
 def _pack(data: dict, r: int, vr, capacity: int, masks, masks_done, masks_id: int, i: int, hw) -> dict:
@@ -265,51 +280,52 @@ def run_segments_only(
     top = open_store(store, mode="r", dataset=dataset, reads=("masks", GROUP))
     if GROUP not in top:
         raise InputError(store, "has no rays group (run `segprep rays` first)")
-    masks, masks_id = check_masks(store, top)
-    if masks is None:
-        raise InputError(store, "has no masks group (run `segprep masks` first)")
-    try:
-        existing = dict(top[GROUP].attrs)
-        params = existing["parameters"]
-        capacity = int(existing["capacity"])
-        per_shard = int(existing["views_per_shard"])
-    except Exception as e:
-        raise InputError(store / GROUP, f"cannot read the rays group ({type(e).__name__}: {e})") from None
-    attributes = {k: v for k, v in existing.items() if k not in ("count", "views_per_shard", "views_fingerprint")}
-    hw = np.asarray(top["views"]["hw"][...], dtype=np.int64)
-    masks_done = np.asarray(masks["done"][...], dtype=bool)
-    grid_of(params)  # refuses a group whose grid cannot be read
-    filled = unchanged = waiting = not_computed = shards_written = 0
-    group = ShardedGroup.open(store, GROUP, ray_columns(capacity), attributes, mode="resume", shard=shard,
-                              views_per_shard=per_shard, durable=durable)
-    with group:
-        owned = group.owned_shards()
-        for j in progress(owned):
-            rows = group.shard_rows(j)
-            with group.claim(j):
-                done = group.shard_done(j)
-                if not done.all():  # shards are written whole: not computed yet
-                    not_computed += len(rows)
-                    continue
-                data = group.read(j)
-                changed = False
-                for r, i in enumerate(rows):
-                    if not masks_done[i]:
-                        waiting += 1
+    with _masks_held(store, top):
+        masks, masks_id = check_masks(store, top)
+        if masks is None:
+            raise InputError(store, "has no masks group (run `segprep masks` first)")
+        try:
+            existing = dict(top[GROUP].attrs)
+            params = existing["parameters"]
+            capacity = int(existing["capacity"])
+            per_shard = int(existing["views_per_shard"])
+        except Exception as e:
+            raise InputError(store / GROUP, f"cannot read the rays group ({type(e).__name__}: {e})") from None
+        attributes = {k: v for k, v in existing.items() if k not in ("count", "views_per_shard", "views_fingerprint")}
+        hw = np.asarray(top["views"]["hw"][...], dtype=np.int64)
+        masks_done = np.asarray(masks["done"][...], dtype=bool)
+        grid_of(params)  # refuses a group whose grid cannot be read
+        filled = unchanged = waiting = not_computed = shards_written = 0
+        group = ShardedGroup.open(store, GROUP, ray_columns(capacity), attributes, mode="resume", shard=shard,
+                                  views_per_shard=per_shard, durable=durable)
+        with group:
+            owned = group.owned_shards()
+            for j in progress(owned):
+                rows = group.shard_rows(j)
+                with group.claim(j):
+                    done = group.shard_done(j)
+                    if not done.all():  # shards are written whole: not computed yet
+                        not_computed += len(rows)
                         continue
-                    if int(data["masks_source"][r]) == masks_id:
-                        unchanged += 1
-                        continue
-                    n = int(data["count"][r])
-                    seg = masks["segments"][i][: hw[i, 0], : hw[i, 1]]
-                    data["segment"][r] = 0
-                    data["segment"][r, :n] = segment_ids(seg, data["uv"][r, :n])
-                    data["masks_source"][r] = masks_id
-                    filled += 1
-                    changed = True
-                if changed:
-                    group.write(j, data)
-                    shards_written += 1
-    return {"store": str(store), "shard": f"{shard[0]}/{shard[1]}", "filled": filled, "unchanged": unchanged,
-            "waiting_for_masks": waiting, "not_computed": not_computed, "shards_written": shards_written,
-            "wall_s": time.perf_counter() - t_start}
+                    data = group.read(j)
+                    changed = False
+                    for r, i in enumerate(rows):
+                        if not masks_done[i]:
+                            waiting += 1
+                            continue
+                        if int(data["masks_source"][r]) == masks_id:
+                            unchanged += 1
+                            continue
+                        n = int(data["count"][r])
+                        seg = masks["segments"][i][: hw[i, 0], : hw[i, 1]]
+                        data["segment"][r] = 0
+                        data["segment"][r, :n] = segment_ids(seg, data["uv"][r, :n])
+                        data["masks_source"][r] = masks_id
+                        filled += 1
+                        changed = True
+                    if changed:
+                        group.write(j, data)
+                        shards_written += 1
+        return {"store": str(store), "shard": f"{shard[0]}/{shard[1]}", "filled": filled, "unchanged": unchanged,
+                "waiting_for_masks": waiting, "not_computed": not_computed, "shards_written": shards_written,
+                "wall_s": time.perf_counter() - t_start}
