@@ -18,6 +18,7 @@ import zarr
 
 from segprep import __version__
 from segprep.errors import InputError, write_error
+from segprep.interrupts import deferred_interrupts
 from segprep.store.integrity import (
     EVERY_CHUNK_STORED, STORE_EVERY_CHUNK, missing_files_error, missing_shard_files, missing_table_files)
 from segprep.store.schema import SCHEMA_VERSION, describe_group, has_schema, schema_errors
@@ -188,15 +189,26 @@ def atomic_store(path: str | Path, overwrite: bool):
     try:
         yield group
         old = path.with_name(f".{path.name}.old-{os.getpid()}")
-        holds = hold_every_group(path)  # no masks / rays job or train run is using the store being replaced
+        swapped = False
         try:
-            if path.exists():
-                os.replace(path, old)
-            os.replace(tmp, path)
+            with deferred_interrupts():  # a Ctrl-C never falls between the two renames (no store at `path`)
+                holds = hold_every_group(path)  # no masks / rays job or train run is using the store being replaced
+                try:
+                    if path.exists():
+                        os.replace(path, old)
+                    try:
+                        os.replace(tmp, path)
+                    except OSError:
+                        if old.exists() and not path.exists():
+                            os.replace(old, path)  # the old store back in its place
+                        raise
+                    swapped = True
+                finally:
+                    for hold in holds:
+                        hold.release()
         finally:
-            for hold in holds:
-                hold.release()
-        shutil.rmtree(old, ignore_errors=True)
+            if swapped:  # also when the Ctrl-C held back above is raised now
+                shutil.rmtree(old, ignore_errors=True)
     except OSError as e:
         shutil.rmtree(tmp, ignore_errors=True)
         raise write_error(path, e, "cannot write the store") from None
