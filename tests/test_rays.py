@@ -558,3 +558,26 @@ def test_parallax_report(nus, kitti):
         assert r.returncode == 0, r.stderr
         doc = json.loads(r.stdout)
         assert sorted(doc) == keys and len(doc["cameras"]) == 6 and len(doc.get("views", [None] * 12)) == 12
+
+
+def test_distance_bounds_are_the_cells_exact_distance_range():
+    """distance_bounds against a dense lattice of each cell: every lattice distance inside the bounds, and the
+    bounds attained up to the lattice spacing (cells of the nuScenes grid, near and far, across phi = +-pi)."""
+    from segprep.rays.cover import distance_bounds
+    from segprep.voxel_grid import cylindrical_to_cartesian
+
+    grid = VoxelGrid.preset("nuscenes")
+    rng = np.random.default_rng(0)
+    idx = np.stack([rng.integers(0, 240, 300), rng.integers(0, 180, 300), rng.integers(0, 20, 300)], 1)
+    idx[:20, 0] = rng.integers(0, 12, 20)  # cells around the camera: the nearest point is inside a face
+    idx[20:30, 1] = [0, 179] * 5  # at the phi seam
+    lo, hi = grid.voxel_bounds(idx)
+    f = np.linspace(0, 1, 21)
+    lattice = np.stack(np.meshgrid(f, f, f, indexing="ij"), -1).reshape(-1, 3)
+    for origin in (np.array([1.2, -0.4, -0.3]), np.array([-0.9, 0.1, 0.5]), np.zeros(3)):
+        d_min, d_max = distance_bounds(origin, lo, hi)
+        pts = cylindrical_to_cartesian(lo[:, None] + lattice[None] * (hi - lo)[:, None])
+        d = np.linalg.norm(pts - origin, axis=-1)
+        assert np.all(d >= d_min[:, None] - 1e-9) and np.all(d <= d_max[:, None] + 1e-9)
+        spacing = np.linalg.norm((hi - lo) * [1, 50, 1], axis=1) / 20  # a lattice step, phi as arc at 50 m
+        assert np.all(d.min(1) - d_min <= spacing) and np.all(d_max - d.max(1) <= spacing)

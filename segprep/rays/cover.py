@@ -480,6 +480,46 @@ def _lattice(n: int) -> np.ndarray:
     return lat[np.argsort(np.abs(lat - 0.5).sum(1), kind="stable")]
 
 
+def distance_bounds(origin: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(V,) least and greatest distance from `origin` (3,) (LiDAR frame) to the cylindrical cells [lo, hi]
+    (V, 3) (rho, phi, z; phi width below pi). Exact: the squared distance is a rho-phi term plus a z term."""
+    r, phi_c, z_c = float(np.hypot(origin[0], origin[1])), float(np.arctan2(origin[1], origin[0])), float(origin[2])
+    d0 = np.mod(lo[:, 1] - phi_c + np.pi, 2 * np.pi) - np.pi  # the cell's angle from the origin's, in [-pi, pi)
+    d1 = d0 + (hi[:, 1] - lo[:, 1])
+    cos_max = np.where((d0 <= 0) & (d1 >= 0), 1.0, np.maximum(np.cos(d0), np.cos(d1)))
+    cos_min = np.where(d1 >= np.pi, -1.0, np.minimum(np.cos(d0), np.cos(d1)))
+
+    def planar(rho, c):  # squared distance in the xy plane, from the origin to (rho, an angle of cosine c)
+        return np.maximum(rho * rho - 2 * rho * r * c + r * r, 0.0)
+
+    near_rho = np.clip(r * cos_max, lo[:, 0], hi[:, 0])
+    near_z, far_z = np.clip(z_c, lo[:, 2], hi[:, 2]) - z_c, np.maximum(np.abs(lo[:, 2] - z_c), np.abs(hi[:, 2] - z_c))
+    d_min = np.sqrt(planar(near_rho, cos_max) + near_z ** 2)
+    d_max = np.sqrt(np.maximum(planar(lo[:, 0], cos_min), planar(hi[:, 0], cos_min)) + far_z ** 2)
+    return d_min, d_max
+
+
+def unsampled_voxels(voxels: np.ndarray, cam: Camera, sampling: Sampling) -> np.ndarray:
+    """(V,) bool: voxels (linear ids) whose cells no sample distance reaches from the camera centre, whatever the
+    ray: no ray can traverse them."""
+    lo, hi = sampling.grid.voxel_bounds(sampling.grid.unravel(np.asarray(voxels, dtype=np.int64)))
+    d_min, d_max = distance_bounds(cam.origin, lo, hi)
+    t = sampling.t
+    return np.searchsorted(t, d_min, side="left") == np.searchsorted(t, d_max, side="right")
+
+
+def _unreachable(voxels: np.ndarray, cam: Camera, sampling: Sampling) -> Exception:
+    """The error for visible voxels (sorted linear ids) no ray can traverse: the user's sampling, or a bug."""
+    grid, s, lin = sampling.grid, sampling, int(voxels[0])
+    what = (f"visible voxel {tuple(grid.unravel(np.array([lin]))[0].tolist())} (id {lin}) cannot be traversed by "
+            f"any ray of the image (camera at {cam.origin.round(3).tolist()}; {len(voxels)} such voxels)")
+    if (s.near, s.far, s.samples) != (DEFAULT_NEAR, DEFAULT_FAR, DEFAULT_SAMPLES):  # the user's sampling
+        return InputError(None, f"{what}: the samples of --near {s.near:g} --far {s.far:g} --samples {s.samples} "
+                                f"({(s.far - s.near) / (s.samples - 1):.3g} m apart) miss it; sample the voxels' range "
+                                "more densely")
+    return RuntimeError(f"{what}: a bug in the visibility or sampling definitions")
+
+
 def aimed_rays(voxels: np.ndarray, points: np.ndarray, point_ids: np.ndarray, cam: Camera, sampling: Sampling,
                levels=(3, 5, 9, 17, 33), per_voxel: int = 3, batch: int = 1 << 18) -> tuple[np.ndarray, np.ndarray]:
     """Stored rays (uv float32, directions float32) aimed inside the cells of `voxels`, up to
@@ -496,6 +536,9 @@ def aimed_rays(voxels: np.ndarray, points: np.ndarray, point_ids: np.ndarray, ca
         return out_uv[0], out_d[0]
     pts = np.asarray(points, dtype=np.float64)[:, :3]
     pending = np.sort(voxels)
+    hopeless = unsampled_voxels(pending, cam, sampling)  # found at once, not after every lattice level
+    if hopeless.any():
+        raise _unreachable(pending[hopeless], cam, sampling)
     # first the points themselves (those inside their voxel's cell), then lattices
     sel = np.isin(point_ids, pending)
     sel[sel] = grid.cartesian_sample_ids(pts[sel]) == point_ids[sel]
@@ -540,15 +583,7 @@ def aimed_rays(voxels: np.ndarray, points: np.ndarray, point_ids: np.ndarray, ca
         reached[v] = True
         pending = pending[~reached]
     if len(pending):
-        lin = int(pending[0])
-        what = (f"visible voxel {tuple(grid.unravel(np.array([lin]))[0].tolist())} (id {lin}) cannot be traversed by "
-                f"any ray of the image (camera at {cam.origin.round(3).tolist()}; {len(pending)} such voxels)")
-        s = sampling
-        if (s.near, s.far, s.samples) != (DEFAULT_NEAR, DEFAULT_FAR, DEFAULT_SAMPLES):  # the user's sampling
-            raise InputError(None, f"{what}: the samples of --near {s.near:g} --far {s.far:g} --samples {s.samples} "
-                                   f"({(s.far - s.near) / (s.samples - 1):.3g} m apart) miss it; sample the voxels' "
-                                   "range more densely")
-        raise RuntimeError(f"{what}: a bug in the visibility or sampling definitions")
+        raise _unreachable(pending, cam, sampling)
     return np.concatenate(out_uv), np.concatenate(out_d)
 
 
