@@ -66,6 +66,12 @@ def shard_option(value: str) -> tuple[int, int]:
         raise typer.BadParameter(str(e)) from None
 
 
+def left_to_others(summary: dict) -> str:
+    """The masks / rays summary's note of shards another process was writing (and this one left to it)."""
+    n = summary.get("shards_left_to_others", 0)
+    return f" ({n} left to another process writing them)" if n else ""
+
+
 def png_path(value: Path | None) -> Path | None:
     """Typer callback of a figure's path: the figures are PNG files, so the name must say so."""
     if value is not None and value.suffix.lower() != ".png":

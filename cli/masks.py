@@ -7,7 +7,7 @@ from pathlib import Path
 from typing import Optional
 
 import typer
-from segprep.cli.app import Format, app, progress, shard_option
+from segprep.cli.app import Format, app, left_to_others, progress, shard_option
 
 
 class Generator(str, Enum):
@@ -92,7 +92,8 @@ def format_masks_summary(store: str, s: dict) -> str:
     rate = s["processed"] / s["wall"] if s["wall"] > 0 else 0.0
     lines = [
         (f"masks {s['shard']} of {store}: {s['processed']} images processed, {s['skipped']} skipped (done before), "
-         f"{s['shards_written']} shards written; store {s['done_in_store']}/{s['views']} views done"),
+         f"{s['shards_written']} shards written{left_to_others(s)}; store {s['done_in_store']}/{s['views']} views "
+         "done"),
         f"  masks per image: mean {s['masks_mean']:.1f}, median {s['masks_median']:.0f}",
         (f"  time: encoder {t['encoder']:.1f} s, decoder {t['decoder']:.1f} s, post {t['post']:.1f} s "
          f"(generator {busy:.1f} s), waiting for images {s['read_wait']:.1f} s, wall {s['wall']:.1f} s "

@@ -6,7 +6,7 @@ from pathlib import Path
 from typing import Optional
 
 import typer
-from segprep.cli.app import Format, app, png_path, progress, shard_option
+from segprep.cli.app import Format, app, left_to_others, png_path, progress, shard_option
 from segprep.rays.bundle import DEFAULT_FAR, DEFAULT_NEAR, DEFAULT_SAMPLES
 
 
@@ -73,7 +73,7 @@ def format_rays_summary(s: dict) -> str:
     per = 1e3 * (s["compute_s"] + s["read_s"]) / n if n else 0.0
     lines = [
         f"rays {s['shard']} of {s['store']}: {n} views processed, {s['skipped']} skipped (done before), "
-        f"{s['shards_written']} shards written; store {s['done_in_store']}/{s['views']} views done",
+        f"{s['shards_written']} shards written{left_to_others(s)}; store {s['done_in_store']}/{s['views']} views done",
     ]
     if n:
         seen = s["seen_points_total"]

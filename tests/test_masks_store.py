@@ -420,19 +420,17 @@ def test_sigkill_between_shards_then_resume_is_byte_identical_slic(store, root, 
     assert digest(store) == reference["slic"] and not temp_files(store)
 
 
-def test_two_writers_of_one_shard_one_is_refused(store, root, reference):
+def test_two_writers_of_one_shard_share_its_shards(store, root, reference):
+    """A second process with the same --shard (or a --resume beside a running job) leaves each shard the other
+    is writing to it, with a warning, and goes on: neither ends the other's job, and no shard is written twice."""
     a = fake(store, root, mode="resume", shard="0/2", delay=0.4, wait=False)
     wait_for(store / "masks" / "zarr.json", a)
     b = fake(store, root, mode="resume", shard="0/2", delay=0.05, wait=False)
     ra, rb = _finish(a), _finish(b)
-    codes = sorted([ra.returncode, rb.returncode])
-    assert codes == [0, 2], (ra.stderr, rb.stderr)
-    refused = ra if ra.returncode == 2 else rb
-    lines = refused.stderr.strip().splitlines()
-    assert len(lines) == 1 and "is being written by pid" in lines[0] and "Traceback" not in refused.stderr
-    # the store is intact: finishing both halves gives the reference bytes
-    for shard in ("0/2", "1/2"):
-        assert fake(store, root, mode="resume", shard=shard).returncode == 0
+    assert (ra.returncode, rb.returncode) == (0, 0), (ra.stderr, rb.stderr)
+    assert "is being written by pid" in ra.stderr + rb.stderr and "Traceback" not in ra.stderr + rb.stderr
+    assert zarr.open_group(str(store / "masks"), mode="r")["done"][...].reshape(-1, 2)[0::2].all()  # 0/2: done
+    assert fake(store, root, mode="resume", shard="1/2").returncode == 0
     assert digest(store) == reference["fake"] and not temp_files(store)
 
 

@@ -1239,26 +1239,30 @@ sys.stdin.readline()
 
 
 @pytest.mark.parametrize("command", ["masks", "rays"])
-def test_second_writer_of_a_shard_is_refused_and_the_store_stays_intact(command, data, tmp_path):
-    """Another writer holds shard 0 (a stand-in process holding its lock exactly as a writer does): this
-    run is refused with one line naming the holder, writes no data, and the store then resumes to the
-    bytes of an uninterrupted run."""
+def test_a_shard_another_writer_holds_is_left_to_it(command, data, tmp_path):
+    """Another writer holds shard 0 (a stand-in process holding its lock exactly as a writer does): this run
+    leaves that shard to it with one warning line naming the holder, writes its other shards and exits 0; the
+    store then resumes to the bytes of an uninterrupted run."""
     store = Ctx(data, tmp_path).copy(data.n_store)
     make = masks_args if command == "masks" else rays_args
     holder = subprocess.Popen([sys.executable, "-c", HOLD, str(store), f"{command}.shard-000000.lock"],
                               stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
     try:
         assert holder.stdout.readline().strip() == "held"
-        r = segprep(*make(store, data.n))
-        line = one_line(r, 2)
-        assert line.startswith(f"error: {store / command}: shard 0 (views 0-1) is being written by pid {holder.pid}")
+        r = ok(segprep(*make(store, data.n)))
+        lines = r.stderr.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith(
+            f"warning: {store / command}: shard 0 (views 0-1) is being written by pid {holder.pid}"), r.stderr
+        assert "(1 left to another process writing them)" in r.stdout
         import zarr
 
-        assert not zarr.open_group(str(store / command), mode="r")["done"][...].any()
+        done = zarr.open_group(str(store / command), mode="r")["done"][...]
+        assert not done[:2].any() and done[2:].all()
     finally:
         holder.communicate("\n", timeout=30)
     REPORT.append({"command": command, "fault": "a second writer of the same shard", "code": r.returncode,
-                   "line": line.replace(f"{tmp_path}/", ""), "state": "no data written; --resume: byte-identical"})
+                   "line": lines[0].replace(f"{tmp_path}/", ""),
+                   "state": "its other shards written; --resume: byte-identical"})
     ok(segprep(*make(store, data.n, "--resume")))
     assert digest(store, command) == data.refs[command] and not leftovers(store)
 
@@ -1269,15 +1273,14 @@ def test_two_writers_started_together_on_one_shard_do_not_corrupt_it(command, da
     make = masks_args if command == "masks" else rays_args
     procs = [segprep(*make(store, data.n, "--resume"), wait=False) for _ in range(2)]
     results = [finish(p) for p in procs]
-    assert 0 in [r.returncode for r in results], [r.stderr for r in results]
-    for r in results:
-        if r.returncode:
-            assert "is being written by pid" in one_line(r, 2)
+    assert [r.returncode for r in results] == [0, 0], [r.stderr for r in results]
+    for r in results:  # nothing but a shard left to the other
+        assert all("is being written by pid" in ln for ln in r.stderr.strip().splitlines()), r.stderr
     ok(segprep(*make(store, data.n, "--resume")))
     assert digest(store, command) == data.refs[command] and not leftovers(store)
     codes = sorted(r.returncode for r in results)
     REPORT.append({"command": command, "fault": "two writers started together on the same shard (--resume)",
-                   "code": codes[-1], "line": f"exit codes {codes} (a refused one: the line above)",
+                   "code": codes[-1], "line": f"exit codes {codes} (each shard one writes is left to it)",
                    "state": "--resume: byte-identical"})
 
 

@@ -23,7 +23,7 @@ from segprep.errors import InputError
 from segprep.masks.store import load_view_masks, open_masks, pack  # noqa: F401  (load_view_masks re-exported)
 from segprep.prefetch import Prefetcher
 from segprep.store import open_store
-from segprep.store.sharded import DEFAULT_VIEWS_PER_SHARD
+from segprep.store.sharded import DEFAULT_VIEWS_PER_SHARD, ShardHeld, left_to_others
 
 # Test hook: seconds to sleep after each shard is written (lets tests interrupt a run between shards).
 SHARD_DELAY_ENV = "SEGPREP_MASKS_SHARD_DELAY"
@@ -114,6 +114,7 @@ def run_masks(
         timings = {"encoder": 0.0, "decoder": 0.0, "post": 0.0}
         waited = 0.0
         shards_written = 0
+        held: list[int] = []  # shards another process was writing
         reader = Prefetcher(lambda i: read_image(root / images[i], tuple(hw[i])), order, depth=prefetch)
         # Shard j is compressed and written in a background thread while shard j+1 is computed; at
         # most one write is in flight, and shard j's lock is held until its done flags are on disk.
@@ -130,7 +131,15 @@ def run_masks(
         try:
             for j, rows in plan.items():
                 claim = group.claim(j)
-                claim.__enter__()
+                try:
+                    claim.__enter__()
+                except ShardHeld as e:  # another process writes it: left to it
+                    held.append(j)
+                    left_to_others(held, e)
+                    for i in rows:
+                        next(ticks, None)
+                        reader.discard(i)
+                    continue
                 try:
                     now = group.shard_done(j)  # another process may have finished it meanwhile
                     start = group.shard_rows(j).start
@@ -177,6 +186,7 @@ def run_masks(
         "processed": len(counts),
         "skipped": skipped,
         "shards_written": shards_written,
+        "shards_left_to_others": len(held),
         "masks_mean": float(np.mean(counts)) if counts else 0.0,
         "masks_median": float(np.median(counts)) if counts else 0.0,
         "timings": timings,

@@ -13,7 +13,7 @@ from __future__ import annotations
 import os
 import time
 from collections.abc import Callable, Iterable
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -33,7 +33,7 @@ from segprep.rays.store import (
 )
 from segprep.store import open_store
 from segprep.store.calib import read_view_calibration
-from segprep.store.sharded import ShardedGroup, hold_for_reading
+from segprep.store.sharded import ShardedGroup, ShardHeld, hold_for_reading, left_to_others
 from segprep.voxel_grid import VoxelGrid
 
 # Test hook: seconds to sleep after each shard is written (lets tests interrupt a run between shards).
@@ -162,9 +162,18 @@ def run_rays(
             plan, skipped = group.pending()
             order = [i for rows in plan.values() for i in rows]
             shards_written = 0
+            held: list[int] = []  # shards another process was writing
             ticks = iter(progress(order))
             for j, rows in plan.items():
-                with group.claim(j):
+                with ExitStack() as claimed:
+                    try:
+                        claimed.enter_context(group.claim(j))
+                    except ShardHeld as e:  # another process writes it: left to it
+                        held.append(j)
+                        left_to_others(held, e)
+                        for _ in rows:
+                            next(ticks, None)
+                        continue
                     now = group.shard_done(j)  # another process may have finished some meanwhile
                     start = group.shard_rows(j).start
                     todo = [i for i in rows if not now[i - start]]
@@ -197,7 +206,7 @@ def run_rays(
             complete = int(np.count_nonzero(group.done(as_stored=True)))
 
         return _summary(store, shard, method, per_view, skipped, shards_written, complete, len(hw), compute,
-                        scans.read_time, time.perf_counter() - t_start, masks is not None)
+                        scans.read_time, time.perf_counter() - t_start, masks is not None, len(held))
 
 
 @contextmanager
@@ -231,7 +240,7 @@ def _pack(data: dict, r: int, vr, capacity: int, masks, masks_done, masks_id: in
 
 
 def _summary(store, shard, method, per_view, skipped, shards_written, complete, views, compute, reading, wall,
-             have_masks) -> dict:
+             have_masks, held) -> dict:
     rays = np.array([p["rays"] for p in per_view], dtype=np.int64)
     visible = np.array([p["visible"] for p in per_view], dtype=np.int64)
     covered = np.array([p["covered"] for p in per_view], dtype=np.int64)
@@ -247,6 +256,7 @@ def _summary(store, shard, method, per_view, skipped, shards_written, complete, 
         "processed": n,
         "skipped": skipped,
         "shards_written": shards_written,
+        "shards_left_to_others": held,
         "done_in_store": complete,
         "rays_mean": float(rays.mean()) if n else 0.0,
         "rays_median": float(np.median(rays)) if n else 0.0,

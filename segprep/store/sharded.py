@@ -133,6 +133,16 @@ def _lock_dir(store: Path) -> Path:
     return path
 
 
+class ShardHeld(InputError):
+    """`ShardedGroup.claim` of a shard another process is writing. The jobs leave the shard to it and go on."""
+
+
+def left_to_others(held: list[int], error: ShardHeld) -> None:
+    """Warn, once per job (at its first shard held by another process), that such shards are left to it."""
+    if len(held) == 1:
+        warnings.warn(SegprepWarning(f"{error.message}; this process goes on with its other shards"), stacklevel=3)
+
+
 def hold_for_reading(store: str | Path, name: str) -> FileLock | None:
     """A shared hold on group `name`'s use lock for a process that reads the group as it runs (segprep train):
     while it lasts, an --overwrite that would replace the group is refused (release() ends it). None where the
@@ -471,7 +481,7 @@ class ShardedGroup:
 
     @contextmanager
     def claim(self, j: int):
-        """Hold shard j's lock; refuse (InputError) when another process holds it."""
+        """Hold shard j's lock; ShardHeld (an InputError) when another process holds it."""
         if j not in self.owned_shards():
             raise ValueError(f"shard {j} is not one of --shard {self.shard[0]}/{self.shard[1]}")
         lock = FileLock(_lock_dir(self.store) / f"{self.name}.shard-{j:06d}.lock")
@@ -479,8 +489,9 @@ class ShardedGroup:
             holder = lock.holder()
             lock.release()
             r = self.shard_rows(j)
-            raise InputError(self.path, f"shard {j} (views {r.start}-{r.stop - 1}) is being written by {holder}; "
-                                        "two runs were given the same --shard, leaving it to the other one")
+            raise ShardHeld(self.path, f"shard {j} (views {r.start}-{r.stop - 1}) is being written by {holder}; "
+                                       "leaving it to that process (two runs with the same --shard, or a --resume "
+                                       "started beside a running job?)")
         try:
             self._remove_partial_files(j)
             yield
