@@ -295,10 +295,15 @@ class Trainer:
         with failing_together(self.dist):  # all input checks, on every process, before anything is written
             # False also when a run stopped before its first checkpoint: it starts over
             self._resuming = self._check_run_dir(resume)
-            self.index = build_index(cfg)
-            # groups read all run long: no --overwrite replaces them meanwhile (taken after the store's check)
+            # groups read all run long: no --overwrite replaces them meanwhile, nor between their check and the run
             groups = ("rays",) * cfg.uses_rays + ("masks",) * cfg.uses_masks
             self._store_holds = [h for g in groups if (h := hold_for_reading(cfg.store, g)) is not None]
+            try:
+                self.index = build_index(cfg)
+            except BaseException:
+                for hold in self._store_holds:
+                    hold.release()
+                raise
             self.backend = resolve_backend(cfg.backend, self.device, cfg.deterministic)
             self.amp_dtype = _autocast_dtype(cfg, self.device, self.backend)
             for note in self.index.notes if self.dist.main else ():
