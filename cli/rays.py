@@ -99,7 +99,7 @@ def format_rays_summary(s: dict) -> str:
 def format_segments_summary(s: dict) -> str:
     return (f"segments {s['shard']} of {s['store']}: {s['filled']} views filled from masks, {s['unchanged']} already "
             f"up to date, {s['waiting_for_masks']} waiting for their masks, {s['not_computed']} without rays yet; "
-            f"{s['shards_written']} shards written in {s['wall_s']:.1f} s")
+            f"{s['shards_written']} shards written{left_to_others(s)} in {s['wall_s']:.1f} s")
 
 
 @app.command()

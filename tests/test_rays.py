@@ -375,6 +375,25 @@ def test_no_masks_then_segments_only_is_byte_identical(reference, nus, store):
     assert s["filled"] == 0 and s["unchanged"] == 12 and s["shards_written"] == 0
 
 
+def test_segments_only_leaves_a_shard_another_process_holds_to_it(reference, nus, store):
+    from segprep.errors import SegprepWarning
+    from segprep.file_lock import FileLock
+
+    root = nus[0]
+    assert rays_cli(store, root).returncode == 0
+    add_masks(store, root)
+    lock = FileLock(store / ".segprep" / "locks" / "rays.shard-000000.lock")
+    assert lock.acquire(exclusive=True, blocking=False)  # as a writer of shard 0 holds it
+    try:
+        with pytest.warns(SegprepWarning, match="shard 0 .* is being written by pid"):
+            s = run_segments_only(store)
+    finally:
+        lock.release()
+    assert s["shards_left_to_others"] == 1 and s["filled"] == 12 - 2 and s["unchanged"] == 0
+    assert run_segments_only(store)["filled"] == 2  # the holder let go: done now
+    assert digest(store) == reference["masked_digest"]
+
+
 def test_stride_rays(nus, tmp_path):
     root, calib = nus
     shutil.copytree(calib, tmp_path / "s.zarr")
@@ -581,3 +600,10 @@ def test_distance_bounds_are_the_cells_exact_distance_range():
         assert np.all(d >= d_min[:, None] - 1e-9) and np.all(d <= d_max[:, None] + 1e-9)
         spacing = np.linalg.norm((hi - lo) * [1, 50, 1], axis=1) / 20  # a lattice step, phi as arc at 50 m
         assert np.all(d.min(1) - d_min <= spacing) and np.all(d_max - d.max(1) <= spacing)
+    # a phi bin as wide as the circle (--grid N,2,M): the nearest point may lie half a turn from the cell's start
+    wide = VoxelGrid((10, 2, 4), (0.0, -np.pi, -4.0), (50.0, np.pi, 2.0))
+    lo, hi = wide.voxel_bounds(np.array([[0, 0, 1], [3, 0, 2]]))
+    origin = np.array([0.0, 1.5, -0.2])
+    d_min, d_max = distance_bounds(origin, lo, hi)
+    d = np.linalg.norm(cylindrical_to_cartesian(lo[:, None] + lattice[None] * (hi - lo)[:, None]) - origin, axis=-1)
+    assert np.all(d >= d_min[:, None] - 1e-9) and np.all(d <= d_max[:, None] + 1e-9)

@@ -590,6 +590,13 @@ def _(ctx):
     return Expect(("inspect", store), 2, store / "masks", r"corrupt|cannot read|cannot decode", [store])
 
 
+@case("inspect", "corrupt chunk of the rays' mask sources")
+def _(ctx):
+    store = ctx.copy(ctx.data.rays_store)
+    garbage(store / "rays" / "masks_source" / "c" / "0")
+    return Expect(("inspect", store), 2, store / "rays", r"cannot read the group: corrupt or truncated data", [store])
+
+
 @case("inspect", "store without its scans group")
 def _(ctx):
     store = ctx.copy(ctx.data.n_store)
@@ -1251,7 +1258,7 @@ def test_a_shard_another_writer_holds_is_left_to_it(command, data, tmp_path):
         assert holder.stdout.readline().strip() == "held"
         r = ok(segprep(*make(store, data.n)))
         lines = r.stderr.strip().splitlines()
-        assert len(lines) == 1 and lines[0].startswith(
+        assert len(lines) == 1 and lines[0].startswith(  # (the holder still holds it at the end: no more)
             f"warning: {store / command}: shard 0 (views 0-1) is being written by pid {holder.pid}"), r.stderr
         assert "(1 left to another process writing them)" in r.stdout
         import zarr

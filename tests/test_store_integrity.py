@@ -189,6 +189,27 @@ def test_a_recompute_killed_mid_shard_leaves_that_shard_to_do(store):
         assert g.done().tolist() == [False] * 5 + [True] * 7
 
 
+def test_a_shard_left_to_a_process_that_stopped_is_told(store):
+    """At a job's end, a shard it left to another process and still not done is told only once no process holds
+    it (while held, it is still being written)."""
+    import warnings
+
+    from segprep.errors import SegprepWarning
+    from segprep.file_lock import FileLock
+    from segprep.store.sharded import warn_if_left_undone
+
+    with ShardedGroup.open(store, "demo", COLUMNS, {}, views_per_shard=5) as g:  # nothing done yet
+        holder = FileLock(store / ".segprep" / "locks" / "demo.shard-000000.lock")
+        assert holder.acquire(exclusive=True, blocking=False)
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            warn_if_left_undone(g, [0])
+        holder.release()  # the process writing it stopped
+        with pytest.warns(SegprepWarning, match=r"demo: 1 of the shards left to another process \(first: 0\) are "
+                                                r"still not done: if that process stopped, run this command again"):
+            warn_if_left_undone(g, [0])
+
+
 # ---- 9: lost data files ---------------------------------------------------------------------
 
 def test_sharded_group_open_continues_a_group_with_lost_files_only_to_recompute_it(store):

@@ -595,9 +595,10 @@ def test_sigterm_to_the_process_group_stops_after_the_step_with_a_checkpoint(dat
     # what a SIGKILL during a save leaves: the resumed run (holding the lock) deletes it
     (run / ".checkpoint.pt.tmp-123").write_bytes(b"partial")
     (run / ".model.pt.tmp-456").write_bytes(b"partial")
+    (run / ".metrics.jsonl.segprep-tmp-789-0a1b2c3d").write_bytes(b"partial")  # segprep.atomic_file's
     r = _check(segprep_cli("train", "--out", run, "--resume", "--max-steps", step + 1))
     assert f"step {step + 1} (1 this run" in r.stdout
-    assert not [f for f in run.iterdir() if ".tmp-" in f.name]
+    assert not [f for f in run.iterdir() if "tmp-" in f.name]
 
 
 def test_stop_signal_timing_and_close(data, tmp_path):

@@ -23,7 +23,7 @@ from segprep.errors import InputError
 from segprep.masks.store import load_view_masks, open_masks, pack  # noqa: F401  (load_view_masks re-exported)
 from segprep.prefetch import Prefetcher
 from segprep.store import open_store
-from segprep.store.sharded import DEFAULT_VIEWS_PER_SHARD, ShardHeld, left_to_others
+from segprep.store.sharded import DEFAULT_VIEWS_PER_SHARD, ShardHeld, left_to_others, warn_if_left_undone
 
 # Test hook: seconds to sleep after each shard is written (lets tests interrupt a run between shards).
 SHARD_DELAY_ENV = "SEGPREP_MASKS_SHARD_DELAY"
@@ -172,6 +172,8 @@ def run_masks(
                     time.sleep(delay)
             for _ in ticks:  # let a progress bar finish
                 pass
+            wait_for_write()
+            warn_if_left_undone(group, held)
         finally:
             try:
                 wait_for_write()  # a shard computed completely is written even when a later one fails

@@ -482,11 +482,11 @@ def _lattice(n: int) -> np.ndarray:
 
 def distance_bounds(origin: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(V,) least and greatest distance from `origin` (3,) (LiDAR frame) to the cylindrical cells [lo, hi]
-    (V, 3) (rho, phi, z; phi width below pi). Exact: the squared distance is a rho-phi term plus a z term."""
+    (V, 3) (rho, phi, z; phi width up to 2 pi). Exact: the squared distance is a rho-phi term plus a z term."""
     r, phi_c, z_c = float(np.hypot(origin[0], origin[1])), float(np.arctan2(origin[1], origin[0])), float(origin[2])
     d0 = np.mod(lo[:, 1] - phi_c + np.pi, 2 * np.pi) - np.pi  # the cell's angle from the origin's, in [-pi, pi)
     d1 = d0 + (hi[:, 1] - lo[:, 1])
-    cos_max = np.where((d0 <= 0) & (d1 >= 0), 1.0, np.maximum(np.cos(d0), np.cos(d1)))
+    cos_max = np.where(((d0 <= 0) & (d1 >= 0)) | (d1 >= 2 * np.pi), 1.0, np.maximum(np.cos(d0), np.cos(d1)))
     cos_min = np.where(d1 >= np.pi, -1.0, np.minimum(np.cos(d0), np.cos(d1)))
 
     def planar(rho, c):  # squared distance in the xy plane, from the origin to (rho, an angle of cosine c)
@@ -508,15 +508,19 @@ def unsampled_voxels(voxels: np.ndarray, cam: Camera, sampling: Sampling) -> np.
     return np.searchsorted(t, d_min, side="left") == np.searchsorted(t, d_max, side="right")
 
 
+class CoarseSampling(InputError):
+    """The user's sampling (--near / --far / --samples) misses visible voxels: no ray can traverse them."""
+
+
 def _unreachable(voxels: np.ndarray, cam: Camera, sampling: Sampling) -> Exception:
     """The error for visible voxels (sorted linear ids) no ray can traverse: the user's sampling, or a bug."""
     grid, s, lin = sampling.grid, sampling, int(voxels[0])
     what = (f"visible voxel {tuple(grid.unravel(np.array([lin]))[0].tolist())} (id {lin}) cannot be traversed by "
             f"any ray of the image (camera at {cam.origin.round(3).tolist()}; {len(voxels)} such voxels)")
     if (s.near, s.far, s.samples) != (DEFAULT_NEAR, DEFAULT_FAR, DEFAULT_SAMPLES):  # the user's sampling
-        return InputError(None, f"{what}: the samples of --near {s.near:g} --far {s.far:g} --samples {s.samples} "
-                                f"({(s.far - s.near) / (s.samples - 1):.3g} m apart) miss it; sample the voxels' range "
-                                "more densely")
+        return CoarseSampling(None, f"{what}: the samples of --near {s.near:g} --far {s.far:g} --samples "
+                                    f"{s.samples} ({(s.far - s.near) / (s.samples - 1):.3g} m apart) miss it; sample "
+                                    "the voxels' range more densely")
     return RuntimeError(f"{what}: a bug in the visibility or sampling definitions")
 
 

@@ -21,7 +21,7 @@ import numpy as np
 from segprep.datasets import open_dataset
 from segprep.errors import InputError
 from segprep.rays.bundle import DEFAULT_FAR, DEFAULT_NEAR, DEFAULT_SAMPLES, segment_ids
-from segprep.rays.cover import DEFAULT_MARGIN, Camera, Sampling, min_cover, stride_rays
+from segprep.rays.cover import DEFAULT_MARGIN, Camera, CoarseSampling, Sampling, min_cover, stride_rays
 from segprep.rays.store import (
     GROUP,
     capacity_for,
@@ -33,7 +33,7 @@ from segprep.rays.store import (
 )
 from segprep.store import open_store
 from segprep.store.calib import read_view_calibration
-from segprep.store.sharded import ShardedGroup, ShardHeld, hold_for_reading, left_to_others
+from segprep.store.sharded import ShardedGroup, ShardHeld, hold_for_reading, left_to_others, warn_if_left_undone
 from segprep.voxel_grid import VoxelGrid
 
 # Test hook: seconds to sleep after each shard is written (lets tests interrupt a run between shards).
@@ -150,9 +150,15 @@ def run_rays(
         capacity = capacity_for(method, stride, scans.num_points, hw, grid)
         sampling = Sampling(grid, near, far, samples, margin)
         if method == "min-cover" and len(hw) and (near, far, samples) != (DEFAULT_NEAR, DEFAULT_FAR, DEFAULT_SAMPLES):
-            # The user's sampling may be too coarse for the voxels (an InputError of min_cover): find out on one
-            # view before the group is created or an --overwrite replaces it.
-            min_cover(scans.points(int(scan_index[0])), Camera(K[0], T[0], (int(hw[0, 0]), int(hw[0, 1]))), sampling)
+            # The user's sampling may be too coarse for the voxels: find out on one view before the group is
+            # created or an --overwrite replaces it. That view's other problems are for its shard's process.
+            try:
+                min_cover(scans.points(int(scan_index[0])), Camera(K[0], T[0], (int(hw[0, 0]), int(hw[0, 1]))),
+                          sampling)
+            except CoarseSampling:
+                raise
+            except InputError:
+                pass
         delay = float(os.environ.get(SHARD_DELAY_ENV, "0") or 0)
 
         per_view: list[dict] = []
@@ -203,6 +209,7 @@ def run_rays(
                     time.sleep(delay)
             for _ in ticks:
                 pass
+            warn_if_left_undone(group, held)
             complete = int(np.count_nonzero(group.done(as_stored=True)))
 
         return _summary(store, shard, method, per_view, skipped, shards_written, complete, len(hw), compute,
@@ -306,13 +313,23 @@ def run_segments_only(
         masks_done = np.asarray(masks["done"][...], dtype=bool)
         grid_of(params)  # refuses a group whose grid cannot be read
         filled = unchanged = waiting = not_computed = shards_written = 0
+        held: list[int] = []  # shards another process was writing
         group = ShardedGroup.open(store, GROUP, ray_columns(capacity), attributes, mode="resume", shard=shard,
                                   views_per_shard=per_shard, durable=durable)
         with group:
             owned = group.owned_shards()
             for j in progress(owned):
                 rows = group.shard_rows(j)
-                with group.claim(j):
+                if not group.shard_done(j).all():  # not computed yet: its lock is for the rays job that computes it
+                    not_computed += len(rows)
+                    continue
+                with ExitStack() as claimed:
+                    try:
+                        claimed.enter_context(group.claim(j))
+                    except ShardHeld as e:  # another process writes it: left to it
+                        held.append(j)
+                        left_to_others(held, e)
+                        continue
                     done = group.shard_done(j)
                     if not done.all():  # shards are written whole: not computed yet
                         not_computed += len(rows)
@@ -336,6 +353,8 @@ def run_segments_only(
                     if changed:
                         group.write(j, data)
                         shards_written += 1
+            warn_if_left_undone(group, held)
         return {"store": str(store), "shard": f"{shard[0]}/{shard[1]}", "filled": filled, "unchanged": unchanged,
+                "shards_left_to_others": len(held),
                 "waiting_for_masks": waiting, "not_computed": not_computed, "shards_written": shards_written,
                 "wall_s": time.perf_counter() - t_start}

@@ -34,8 +34,8 @@ all the machines: local disks, NFSv4, Lustre mounted with -o flock)
                            group needs it exclusively, so --overwrite never pulls a group from
                            under a running writer.
     `<group>.shard-<j>.lock`  held exclusively while shard j is computed and written; a second
-                           writer of the same shard is refused (InputError, exit 2) instead of
-                           racing it.
+                           writer of the same shard gets ShardHeld: the jobs leave the shard to
+                           the holder and go on with their other shards.
 
 Modes
     "create"    the group must not exist -- except with N > 1, where a group with the same
@@ -141,6 +141,17 @@ def left_to_others(held: list[int], error: ShardHeld) -> None:
     """Warn, once per job (at its first shard held by another process), that such shards are left to it."""
     if len(held) == 1:
         warnings.warn(SegprepWarning(f"{error.message}; this process goes on with its other shards"), stacklevel=3)
+
+
+def warn_if_left_undone(group: ShardedGroup, held: list[int]) -> None:
+    """At the end of a job: warn when shards it left to other processes are not done and no longer held (those
+    processes stopped); a shard still held is still being written."""
+    done = group.done(as_stored=True)
+    undone = [j for j in held if not done[group.shard_rows(j)].all() and not group.shard_in_use(j)]
+    if undone:
+        warnings.warn(SegprepWarning(
+            f"{group.path}: {len(undone)} of the shards left to another process (first: {undone[0]}) are still not "
+            "done: if that process stopped, run this command again with --resume"), stacklevel=3)
 
 
 def hold_for_reading(store: str | Path, name: str) -> FileLock | None:
@@ -497,6 +508,13 @@ class ShardedGroup:
             yield
         finally:
             lock.release()
+
+    def shard_in_use(self, j: int) -> bool:
+        """Whether another process holds shard j's lock now (is computing or writing it)."""
+        lock = FileLock(_lock_dir(self.store) / f"{self.name}.shard-{j:06d}.lock")
+        free = lock.acquire(exclusive=True, blocking=False)
+        lock.release()
+        return not free
 
     def write(self, j: int, data: dict[str, np.ndarray]) -> None:
         """Write every column of shard j (one file each), then its done flags. Call inside claim(j).

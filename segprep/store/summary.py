@@ -48,12 +48,12 @@ def store_summary(root: zarr.Group) -> dict:
     for name, g in sorted(root.groups()):
         try:
             groups[name] = group_summary(g)
+            if name == "rays" and "masks_source" in groups[name]["arrays"]:
+                groups[name]["segments"] = ray_segment_sources(root)
         except Exception as e:  # noqa: BLE001 - a corrupt chunk or metadata file: zarr / numcodecs raise assorted types
             where = Path(str(getattr(root.store, "root", "."))) / name
             raise InputError(where, f"cannot read the group: corrupt or truncated data ({type(e).__name__}: {e})") \
                 from None
-    if "rays" in groups and "masks_source" in groups["rays"]["arrays"]:
-        groups["rays"]["segments"] = ray_segment_sources(root)
     scans = root["scans"] if "scans" in groups else None
     extra = {}
     if scans is not None:

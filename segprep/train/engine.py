@@ -408,7 +408,8 @@ class Trainer:
                 for name in (METRICS_NAME, VAL_NAME):
                     (self.run_dir / name).unlink(missing_ok=True)
             if locked:  # no other process can be writing: a temporary is what a killed save left
-                remove_stale_temporaries(self.run_dir, (CHECKPOINT_NAME, MODEL_NAME, BEST_MODEL_NAME))
+                remove_stale_temporaries(self.run_dir, (CHECKPOINT_NAME, MODEL_NAME, BEST_MODEL_NAME, CONFIG_NAME,
+                                                        METRICS_NAME, VAL_NAME))
         except OSError as e:
             raise write_error(self.run_dir, e) from None
 

@@ -20,6 +20,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from segprep.atomic_file import TMP_MARK
 from segprep.errors import InputError, os_error_in, write_error
 from segprep.interrupts import deferred_interrupts
 from segprep.model.cylinder3d import Cylinder3D
@@ -112,10 +113,11 @@ def atomic_torch_save(obj, path: Path) -> None:
 
 
 def remove_stale_temporaries(directory: Path, names: tuple[str, ...]) -> list[Path]:
-    """Delete the temporary files atomic_torch_save leaves beside `directory / name` when killed mid-write
-    (each as large as a checkpoint). Only for a directory this process holds the lock of: then no other
-    process can be writing one. Returns what was deleted."""
-    gone = sorted(t for name in names for t in directory.glob(f".{name}{TMP_INFIX}*") if t.is_file())
+    """Delete the temporary files atomic_torch_save (each as large as a checkpoint) or segprep.atomic_file leaves
+    beside `directory / name` when killed mid-write. Only for a directory this process holds the lock of: then
+    no other process can be writing one. Returns what was deleted."""
+    gone = sorted(t for name in names for infix in (TMP_INFIX, TMP_MARK) for t in directory.glob(f".{name}{infix}*")
+                  if t.is_file())
     for tmp in gone:
         tmp.unlink(missing_ok=True)
     return gone
