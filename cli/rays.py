@@ -36,7 +36,8 @@ def rays(
                                                               "these parameters, else the whole group)."),
     segments_only: bool = typer.Option(False, "--segments-only", help="Only (re)fill the mask segment ids of "
                                                                       "finished rays from group masks."),
-    views_per_shard: int = typer.Option(16, min=1, hidden=True, help="Views per Zarr shard file (new groups)."),
+    views_per_shard: Optional[int] = typer.Option(None, min=1, hidden=True,
+                                                  help="Views per Zarr shard file (default: the group's, or 16)."),
 ) -> None:
     """Precompute the camera ray bundle of every image into group `rays` (restartable, shardable)."""
     k_n = shard_option(shard)

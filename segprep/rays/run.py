@@ -122,7 +122,7 @@ def run_rays(
     margin: float = DEFAULT_MARGIN,
     mode: str = "create",
     shard: tuple[int, int] = (0, 1),
-    views_per_shard: int = 16,
+    views_per_shard: int | None = None,
     durable: bool = True,
     progress: Callable[[Iterable], Iterable] = lambda it: it,
 ) -> dict:
