@@ -361,8 +361,8 @@ def test_no_masks_then_segments_only_is_byte_identical(reference, nus, store):
     r = cli("inspect", store)
     assert re.search(r"rays\s+12 rows\s+complete 12/12 \(100.0 %\)", r.stdout), r.stdout
     assert "segment ids of finished views: 0 from the store's masks, 12 none" in r.stdout
-    r = cli("rays", "--dataset", "nuscenes", "--root", root, "--store", store, "--resume")  # the group's 2 per shard
-    assert r.returncode == 0 and "0 views processed, 12 skipped" in r.stdout, r.stderr
+    again = cli("rays", "--dataset", "nuscenes", "--root", root, "--store", store, "--resume")  # the group's 2/shard
+    assert again.returncode == 0 and "0 views processed, 12 skipped" in again.stdout, again.stderr
     assert re.search(r"coverage (\d+)/\1 visible voxels traversed \(100.0 %\)", r.stdout), r.stdout
     g = open_store(store)
     assert not g["rays"]["segment"][...].any() and not g["rays"]["masks_source"][...].any()
