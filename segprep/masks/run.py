@@ -20,10 +20,10 @@ import numpy as np
 
 from segprep.datasets.image_files import truncation
 from segprep.errors import InputError
-from segprep.masks.store import load_view_masks, open_masks, pack  # noqa: F401  (load_view_masks re-exported)
+from segprep.masks.store import open_masks, pack
 from segprep.prefetch import Prefetcher
 from segprep.store import open_store
-from segprep.store.sharded import DEFAULT_VIEWS_PER_SHARD, ShardHeld, left_to_others, warn_if_left_undone
+from segprep.store.sharded import DEFAULT_VIEWS_PER_SHARD, warn_if_left_undone
 
 # Test hook: seconds to sleep after each shard is written (lets tests interrupt a run between shards).
 SHARD_DELAY_ENV = "SEGPREP_MASKS_SHARD_DELAY"
@@ -130,12 +130,8 @@ def run_masks(
         ticks = iter(progress(order))
         try:
             for j, rows in plan.items():
-                claim = group.claim(j)
-                try:
-                    claim.__enter__()
-                except ShardHeld as e:  # another process writes it: left to it
-                    held.append(j)
-                    left_to_others(held, e)
+                claim = group.claim_unless_held(j, held)
+                if claim is None:  # another process writes it: left to it
                     for i in rows:
                         next(ticks, None)
                         reader.discard(i)

@@ -33,7 +33,7 @@ from segprep.rays.store import (
 )
 from segprep.store import open_store
 from segprep.store.calib import read_view_calibration
-from segprep.store.sharded import ShardedGroup, ShardHeld, hold_for_reading, left_to_others, warn_if_left_undone
+from segprep.store.sharded import ShardedGroup, hold_for_reading, warn_if_left_undone
 from segprep.voxel_grid import VoxelGrid
 
 # Test hook: seconds to sleep after each shard is written (lets tests interrupt a run between shards).
@@ -171,15 +171,13 @@ def run_rays(
             held: list[int] = []  # shards another process was writing
             ticks = iter(progress(order))
             for j, rows in plan.items():
+                claim = group.claim_unless_held(j, held)
+                if claim is None:  # another process writes it: left to it
+                    for _ in rows:
+                        next(ticks, None)
+                    continue
                 with ExitStack() as claimed:
-                    try:
-                        claimed.enter_context(group.claim(j))
-                    except ShardHeld as e:  # another process writes it: left to it
-                        held.append(j)
-                        left_to_others(held, e)
-                        for _ in rows:
-                            next(ticks, None)
-                        continue
+                    claimed.push(claim)
                     now = group.shard_done(j)  # another process may have finished some meanwhile
                     start = group.shard_rows(j).start
                     todo = [i for i in rows if not now[i - start]]
@@ -323,13 +321,11 @@ def run_segments_only(
                 if not group.shard_done(j).all():  # not computed yet: its lock is for the rays job that computes it
                     not_computed += len(rows)
                     continue
+                claim = group.claim_unless_held(j, held)
+                if claim is None:  # another process writes it: left to it
+                    continue
                 with ExitStack() as claimed:
-                    try:
-                        claimed.enter_context(group.claim(j))
-                    except ShardHeld as e:  # another process writes it: left to it
-                        held.append(j)
-                        left_to_others(held, e)
-                        continue
+                    claimed.push(claim)
                     done = group.shard_done(j)
                     if not done.all():  # shards are written whole: not computed yet
                         not_computed += len(rows)

@@ -509,6 +509,18 @@ class ShardedGroup:
         finally:
             lock.release()
 
+    def claim_unless_held(self, j: int, held: list[int]):
+        """Shard j's claim, entered (its __exit__ releases it); None when another process holds the shard: it is
+        left to that process, appended to `held` (the job's first such shard is warned about)."""
+        claim = self.claim(j)
+        try:
+            claim.__enter__()
+        except ShardHeld as e:
+            held.append(j)
+            left_to_others(held, e)
+            return None
+        return claim
+
     def shard_in_use(self, j: int) -> bool:
         """Whether another process holds shard j's lock now (is computing or writing it)."""
         lock = FileLock(_lock_dir(self.store) / f"{self.name}.shard-{j:06d}.lock")
