@@ -14,22 +14,16 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import statistics
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
+from machine import machine_line  # benchmarks/machine.py
 
 H, W = 900, 1600
 
-
-def machine(threads: int) -> str:
-    cpu = next((ln.split(":", 1)[1].strip() for ln in open("/proc/cpuinfo") if ln.startswith("model name")), "?")
-    load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
-    return (f"{cpu}; {os.cpu_count()} cores visible, {threads} threads per method; load average {load}; "
-            f"Python {platform.python_version()}")
 
 
 def street_image():
@@ -141,7 +135,7 @@ def main() -> None:
                    "--threads", str(args.threads), "--image", str(Path(tmp) / "image.npy")]
             memory[m] = json.loads(subprocess.run(cmd, check=True, capture_output=True, text=True).stdout.splitlines()[-1])
 
-    print(f"machine: {machine(args.threads)}")
+    print(f"machine: {machine_line(f'{args.threads} threads per method')}")
     print(f"model: tiny {args.variant} (random weights, real decoder); image {W}x{H}; "
           f"points_per_side {args.points_per_side} ({args.points_per_side ** 2} prompts), other parameters default")
     print(f"{'method':<10} {'median s':>9} {'min s':>7} {'peak RSS MB':>12} {'after load MB':>14} {'masks':>6}")

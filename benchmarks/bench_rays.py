@@ -20,7 +20,6 @@ ONE_THREAD = {k: "1" for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_N
 os.environ.update(ONE_THREAD)  # before numpy is imported
 
 import argparse  # noqa: E402
-import platform  # noqa: E402
 import statistics  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
@@ -37,14 +36,8 @@ from segprep.rays.cover import Camera, Sampling, min_cover, project_points  # no
 from segprep.store import open_store  # noqa: E402
 from segprep.store.calib import write_calibration  # noqa: E402
 from segprep.voxel_grid import VoxelGrid  # noqa: E402
+from machine import machine_line  # benchmarks/machine.py  # noqa: E402
 
-
-def machine() -> str:
-    with open("/proc/cpuinfo") as f:
-        cpu = next((ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")), "?")
-    return (f"{cpu}; {os.cpu_count()} cores visible, pinned to {sorted(os.sched_getaffinity(0))}; Python "
-            f"{platform.python_version()}, numpy {np.__version__}, scipy {scipy.__version__}; load average "
-            f"{os.getloadavg()[0]:.1f} at the start")
 
 
 def lp_bound(rays: np.ndarray, vox: np.ndarray, n_rays: int) -> float:
@@ -65,7 +58,7 @@ def main() -> None:
     args = ap.parse_args()
     if not args.no_pin:
         os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
-    print(f"machine: {machine()}")
+    print(f"machine: {machine_line(f'numpy {np.__version__}, scipy {scipy.__version__}')}")
     with tempfile.TemporaryDirectory() as tmp:
         root = args.root
         if root is None:

@@ -27,23 +27,16 @@ import argparse
 import gc
 import json
 import os
-import platform
 import statistics
 import subprocess
 import sys
 import time
 
 import numpy as np
+from machine import machine_line  # benchmarks/machine.py
 
 M, NEAR, FAR, CLASSES = 458, 2.3, 50.0, 16
 
-
-def cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            return next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
-    except (OSError, StopIteration):
-        return platform.processor() or "unknown"
 
 
 def _status_kib(field: str) -> int:
@@ -169,8 +162,9 @@ def main() -> None:
     import torch
 
     limit = args.max_gib if args.max_gib is not None else 0.6 * _mem_available_gib()
-    print(f"machine: {cpu_model()}, {os.cpu_count()} cores, {_mem_available_gib():.1f} GiB available; "
-          f"Python {platform.python_version()}, torch {torch.__version__}, {args.threads} threads")
+    line = machine_line(f"{_mem_available_gib():.1f} GiB available", f"torch {torch.__version__}",
+                        f"{args.threads} threads")
+    print(f"machine: {line}")
     rows, last = [], {}
     for width in args.widths:
         for P in sorted(args.rays):

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import statistics
 import time
 
@@ -24,15 +23,8 @@ from segprep.model import Cylinder3D, SparseTensor, SubMConv3d
 from segprep.model.sparse import subm_map
 from segprep.synth import nuscenes as synth_nusc
 from segprep.synth.world import World
+from machine import machine_line  # benchmarks/machine.py
 
-
-def machine() -> str:
-    with open("/proc/cpuinfo") as f:
-        cpu = next((ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")), "?")
-    load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
-    wait = os.environ.get("OMP_WAIT_POLICY", "default")
-    return (f"{cpu}; {os.cpu_count()} cores visible; Python {platform.python_version()}, torch {torch.__version__}; "
-            f"OMP_WAIT_POLICY {wait}; load average {load}")
 
 
 def scan() -> torch.Tensor:
@@ -96,7 +88,8 @@ def main() -> None:
     ap.add_argument("--widths", default="8,32")
     args = ap.parse_args()
     points = scan()
-    print(f"machine: {machine()}")
+    wait = os.environ.get("OMP_WAIT_POLICY", "default")
+    print(f"machine: {machine_line(f'torch {torch.__version__}', f'OMP_WAIT_POLICY {wait}')}")
     print(f"{'case':<60} {'threads':>7} {'fwd ms (min)':>15} {'fwd+bwd ms (min)':>17}")
 
     def row(name, n, f, fb):

@@ -9,20 +9,16 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import statistics
 import subprocess
 import sys
 import tempfile
 import time
+from machine import machine_line  # benchmarks/machine.py
 
 ONE_THREAD = {k: "1" for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "OPENCV_FOR_THREADS_NUM")}
 CASES = [("nuscenes", 1.0, 60.0), ("nuscenes", 0.25, 10.0), ("semantickitti", 1.0, None), ("scribblekitti", 1.0, None)]
 
-
-def machine() -> str:
-    cpu = next((ln.split(":", 1)[1].strip() for ln in open("/proc/cpuinfo") if ln.startswith("model name")), "?")
-    return f"{cpu}; {os.cpu_count()} cores visible, affinity {sorted(os.sched_getaffinity(0))}; Python {platform.python_version()}"
 
 
 def time_synth(fmt: str, scale: float) -> float:
@@ -38,7 +34,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--repeats", type=int, default=3)
     args = ap.parse_args()
-    print(f"machine: {machine()}")
+    print(f"machine: {machine_line()}")
     print(f"{'format':<14} {'scale':>5} {'median s':>9} {'min s':>7} {'target s':>9}  ok")
     for fmt, scale, target in CASES:
         runs = [time_synth(fmt, scale) for _ in range(args.repeats)]

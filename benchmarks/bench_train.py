@@ -29,8 +29,6 @@ stored ray), as issue 5 asks for on a GPU:
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import shutil
 import statistics
 import subprocess
@@ -40,17 +38,8 @@ import time
 from pathlib import Path
 
 import torch
+from machine import machine_line  # benchmarks/machine.py
 
-
-def machine(threads: int) -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next((ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")), "?")
-    except OSError:
-        cpu = platform.processor() or "?"
-    load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
-    return (f"{cpu}; {os.cpu_count()} cores visible; Python {platform.python_version()}, torch {torch.__version__}; "
-            f"{threads} torch thread(s) in the main process; load average {load}")
 
 
 def build(base: Path) -> None:
@@ -159,8 +148,9 @@ def main() -> None:
                     print(f"  {r['mode']:<9} width {r['width']} points {r['points']} workers {r['workers']}: "
                           f"{r['steps_per_s']:.2f} steps/s, data wait {100 * r['data_wait']:.1f} %", flush=True)
     print()
-    print(f"Machine: {machine(a.threads)}; device {a.device}"
-          + (f" ({torch.cuda.get_device_name(a.device)})" if a.device.startswith("cuda") else ""))
+    gpu = f" ({torch.cuda.get_device_name(a.device)})" if a.device.startswith("cuda") else ""
+    line = machine_line(f"torch {torch.__version__}", f"{a.threads} torch thread(s) in the main process")
+    print(f"Machine: {line}; device {a.device}{gpu}")
     print(f"{a.steps} steps per configuration, the first {a.warmup} not counted; batch 1 labeled + 1 unlabeled scan "
           "(sup-only: 1 labeled)")
     print()

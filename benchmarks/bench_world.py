@@ -7,8 +7,6 @@ Run pinned to one core, as the dataset-size budget assumes:
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import statistics
 import time
 
@@ -16,18 +14,12 @@ import numpy as np
 
 from segprep.geometry import make_T, rot_z
 from segprep.synth.world import World
+from machine import machine_line  # benchmarks/machine.py
 
 R_EGO_CAM = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 K_FULL = np.array([[1266.0, 0.0, 816.0], [0.0, 1266.0, 491.0], [0.0, 0.0, 1.0]])  # nuScenes CAM_FRONT-like
 CAMERA_YAWS = np.radians([0.0, -55.0, 55.0, 180.0, -110.0, 110.0])  # the six nuScenes camera headings
 
-
-def cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            return next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
-    except (OSError, StopIteration):
-        return platform.processor() or "unknown"
 
 
 def timings(fn, runs: int, per: int = 1) -> tuple[float, float]:
@@ -66,9 +58,7 @@ def main() -> None:
         ("lidar 32-beam x 1090", timings(lambda: world.lidar_scan(*nusc), args.runs), f"{n_nusc} points"),
         ("lidar 64-beam x 2000", timings(lambda: world.lidar_scan(*kitti), args.runs), f"{n_kitti} points"),
     ]
-    affinity = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    print(f"CPU: {cpu_model()} | cores visible: {os.cpu_count()}, usable by this process: {affinity} | "
-          f"numpy {np.__version__} | python {platform.python_version()}")
+    print(f"machine: {machine_line(f'numpy {np.__version__}')}")
     print(f"{'case':32s} {'median s':>9s} {'min s':>7s}  note")
     for name, (med, best), note in rows:
         print(f"{name:32s} {med:9.3f} {best:7.3f}  {note}")

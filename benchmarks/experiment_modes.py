@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 import torch
 import zarr
-from bench_train import machine  # same machine line as the training benchmark (run from benchmarks/)
+from machine import machine_line  # run from benchmarks/, or as python benchmarks/experiment_modes.py
 
 MODES = ("sup-only", "nerf", "no-sam", "perspective")
 
@@ -112,7 +112,7 @@ def main() -> None:
             print(f"  {mode:<11} seed {seed}: mIoU {r['miou']:.2f} %, accuracy {r['accuracy']:.2f} %, "
                   f"train {r['train_seconds']:.0f} s", flush=True)
     print()
-    print(f"Machine: {machine(a.threads)}")
+    print(f"Machine: {machine_line(f'torch {torch.__version__}', f'{a.threads} torch thread(s) per run')}")
     r0 = results[modes[0]][0]
     scans = zarr.open_group(str(a.data / "n.zarr"), mode="r")["scans"]
     split = np.array([str(x) for x in scans["split"][:]])

@@ -1,0 +1,24 @@
+"""The machine line every benchmark prints beside its table: CPU, cores, Python, the benchmark's own
+details (library versions, threads, memory), and the load average when it is printed."""
+
+from __future__ import annotations
+
+import os
+import platform
+
+
+def cpu_model() -> str:
+    """/proc/cpuinfo's model name; the platform's processor string where there is none."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            return next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
+    except (OSError, StopIteration):
+        return platform.processor() or "unknown"
+
+
+def machine_line(*details: str) -> str:
+    """`CPU; N cores visible, M usable; Python X; details...; load average a, b, c`."""
+    usable = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
+    return "; ".join([cpu_model(), f"{os.cpu_count()} cores visible, {usable} usable",
+                      f"Python {platform.python_version()}", *details, f"load average {load}"])
