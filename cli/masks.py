@@ -46,7 +46,8 @@ def masks(
     provider: Provider = typer.Option(Provider.auto, help="SAM: ONNX Runtime execution provider."),
     shard: str = typer.Option("0/1", "--shard", help="K/N: this process computes the Zarr shards j with "
                                                     "j % N == K, so N processes can fill one store at once."),
-    resume: bool = typer.Option(False, "--resume", help="Continue an existing masks group, skipping finished views."),
+    resume: bool = typer.Option(False, "--resume", help="Continue an existing masks group, skipping finished views "
+                                                        "(and recomputing finished shards that lost a file)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Recompute: replace the masks group (with --shard "
                                                               "K/N, N > 1: this process's views if the group has "
                                                               "these parameters, else the whole group)."),

@@ -30,7 +30,8 @@ def rays(
                                                               "(default 0,-pi,-4,50,pi,2)."),
     shard: str = typer.Option("0/1", "--shard", help="K/N: this process computes the Zarr shards j with j % N == K, "
                                                     "so N processes can fill one store at once."),
-    resume: bool = typer.Option(False, "--resume", help="Continue an existing rays group, skipping finished views."),
+    resume: bool = typer.Option(False, "--resume", help="Continue an existing rays group, skipping finished views "
+                                                        "(and recomputing finished shards that lost a file)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Recompute: replace the rays group (with --shard "
                                                               "K/N, N > 1: this process's views if the group has "
                                                               "these parameters, else the whole group)."),

@@ -1,6 +1,7 @@
 """The open check against incomplete stores: a missing calib table, a group directory without its zarr.json, and
 data files lost on the way (zarr would read them as fill values). Every command that opens the store refuses one
-in one line (exit 2); `--overwrite` replaces a broken masks / rays group; writers at work are never refused.
+in one line (exit 2); `--overwrite` replaces a broken masks / rays group, `--resume` recomputes the shards that lost
+files; writers at work are never refused.
 
 A synthetic nuScenes dataset (2 scans x 6 cameras = 12 views) is calibrated, masked (SLIC) and rayed once, with
 4 views per Zarr shard (3 shards); each test damages a copy of that store.
@@ -212,18 +213,43 @@ def test_a_shard_left_to_a_process_that_stopped_is_told(store):
 
 # ---- 9: lost data files ---------------------------------------------------------------------
 
-def test_sharded_group_open_continues_a_group_with_lost_files_only_to_recompute_it(store):
+def test_sharded_group_open_resumes_a_group_with_lost_files_by_recomputing_those_shards(store):
+    """--resume clears the done flags of its finished shards that lost a file (recomputed whole, as never
+    written), leaves other processes' to their --resume and a shard being rewritten to its writer; readers and a
+    joining "create" refuse the group until then."""
+    from segprep.errors import SegprepWarning
+    from segprep.file_lock import FileLock
+
     demo_group(store)
     (store / "demo" / "value" / "c" / "2" / "0").unlink()
     lost = f"{store}/demo/value/c/2/0: missing (1 data file of group demo is absent: copied incompletely? "
-    for mode, shard in (("resume", (0, 1)), ("resume", (1, 2)), ("create", (1, 2))):
-        with pytest.raises(InputError) as e:
-            ShardedGroup.open(store, "demo", COLUMNS, {}, mode=mode, shard=shard)
-        assert e.value.message == lost + "copy it again, or recompute it with --overwrite)"
+    with pytest.raises(InputError) as e:
+        ShardedGroup.open(store, "demo", COLUMNS, {}, mode="create", shard=(1, 2))
+    assert e.value.message == lost + "copy it again, or recompute the lost shards with --resume)"
     with pytest.raises(InputError) as e:
         open_store(store)  # reads every group
-    assert e.value.message == lost + "copy it again, or recompute it with --overwrite)"
+    assert e.value.message == lost + "copy it again, or recompute the lost shards with --resume)"
     open_store(store, reads=())  # a job that reads no per-view group goes on
+    told = f"{store}/demo/value/c/2/0: missing (1 data file of 1 finished shard of group demo absent: copied " \
+           "incompletely?); "
+    with pytest.warns(SegprepWarning) as w:
+        with ShardedGroup.open(store, "demo", COLUMNS, {}, mode="resume", shard=(1, 2)) as g:  # owns shard 1 only
+            assert g.done().all()
+    assert [str(x.message) for x in w] == [told + "the --resume of the --shard processes that own them "
+                                                  "recomputes them"]
+    holder = FileLock(store / ".segprep" / "locks" / "demo.shard-000002.lock")
+    assert holder.acquire(exclusive=True, blocking=False)  # a writer at work on it
+    with ShardedGroup.open(store, "demo", COLUMNS, {}, mode="resume", shard=(0, 2)) as g:
+        assert g.done().all()  # left to that writer
+    holder.release()
+    with pytest.warns(SegprepWarning) as w:
+        with ShardedGroup.open(store, "demo", COLUMNS, {}, mode="resume") as g:
+            assert g.pending() == ({2: [10, 11]}, 10)
+            with g.claim(2):
+                assert not g.shard_done(2).any() and np.isnan(g.refill(2, g.shard_done(2))["value"]).all()
+                g.write(2, {"value": np.ones((2, 3))})
+    assert [str(x.message) for x in w] == [told + "this job recomputes them"]
+    assert open_store(store)["demo"]["done"][...].all()
     with ShardedGroup.open(store, "demo", COLUMNS, {}, mode="overwrite", shard=(0, 2)) as g:  # its shards: 0, 2
         assert g.recompute and not g.done()[[0, 10]].any() and g.done()[5]
         for j in g.owned_shards():
@@ -232,30 +258,32 @@ def test_sharded_group_open_continues_a_group_with_lost_files_only_to_recompute_
     assert "demo" in open_store(store)
 
 
-def test_lost_rays_files_are_refused_until_recomputed(data, store, tmp_path):
+def test_lost_rays_files_are_refused_until_resume_recomputes_their_shards(data, store, tmp_path):
     (store / "rays" / "direction" / "c" / "0" / "0" / "0").unlink()
     (store / "rays" / "count" / "c" / "1").unlink()
     line = (f"error: {store}/rays/direction/c/0/0/0: missing (2 data files of group rays are absent: copied "
-            "incompletely? copy it again, or recompute it with `segprep rays --overwrite`)")
+            "incompletely? copy it again, or recompute the lost shards with `segprep rays --resume`)")
     for name, args in readers(store, data["root"], tmp_path / "run").items():
         if name != "parallax":
             assert one_line(segprep(*args)) == line, name
-    # would keep, or rewrite, fill values as data
-    assert one_line(rays(store, data["root"], "--resume")) == line
     assert one_line(segprep("rays", "--dataset", "nuscenes", "--store", store, "--segments-only")) == line
     ok(masks(store, data["root"], "--resume"))  # a job that does not read the rays goes on, as a figure of masks
     viz = ("--dataset", "nuscenes", "--root", data["root"], "--store", store, "--view", 0)
     ok(segprep("viz", "masks", *viz, "--out", tmp_path / "m.png"))
     assert one_line(segprep("viz", "rays", *viz, "--out", tmp_path / "r.png")) == line
-    ok(rays(store, data["root"], "--overwrite"))
-    assert tree_digest(store / "rays") == data["rays"]
+    r = ok(rays(store, data["root"], "--resume"))
+    assert r.stderr.strip().splitlines() == [
+        f"warning: {store}/rays/direction/c/0/0/0: missing (2 data files of 2 finished shards of group rays absent: "
+        "copied incompletely?); this job recomputes them"], r.stderr
+    assert "8 views processed, 4 skipped" in r.stdout, r.stdout
+    assert tree_digest(store / "rays") == data["rays"]  # byte-identical to the uninterrupted job
     ok(segprep("inspect", store))
 
 
 def test_a_lost_masks_file_is_refused_by_the_rays_job_too(data, store, tmp_path):
     (store / "masks" / "segments" / "c" / "2" / "0" / "0").unlink()
     line = (f"error: {store}/masks/segments/c/2/0/0: missing (1 data file of group masks is absent: copied "
-            "incompletely? copy it again, or recompute it with `segprep masks --overwrite`)")
+            "incompletely? copy it again, or recompute the lost shards with `segprep masks --resume`)")
     assert one_line(segprep("inspect", store)) == line
     viz = ("--dataset", "nuscenes", "--root", data["root"], "--store", store)
     ok(segprep("viz", "bev", *viz, "--scan", 0, "--out", tmp_path / "b.png"))  # reads no masks
@@ -263,7 +291,10 @@ def test_a_lost_masks_file_is_refused_by_the_rays_job_too(data, store, tmp_path)
     before = tree_digest(store / "rays")
     assert one_line(rays(store, data["root"], "--overwrite")) == line
     assert tree_digest(store / "rays") == before
-    ok(masks(store, data["root"], "--overwrite"))
+    assert one_line(masks(store, data["root"], "--shard", "0/2")) == line  # joining it: refused too
+    r = ok(masks(store, data["root"], "--resume"))
+    assert "1 finished shard of group masks absent" in r.stderr, r.stderr
+    assert "4 images processed, 8 skipped" in r.stdout, r.stdout
     assert tree_digest(store / "masks") == data["masks"]
 
 

@@ -42,7 +42,9 @@ Modes
                 attributes whose views of this process are all still undone is joined (that is
                 how N processes started together share one group).
     "resume"    create the group, or continue it: views marked done are kept and skipped. An
-                existing group with other attributes is refused, naming the attribute.
+                existing group with other attributes is refused, naming the attribute. A finished
+                shard of this process that lost a data file (an incomplete copy) is marked not done
+                and recomputed whole, with a warning; "create" with N > 1 refuses such a group.
     "overwrite" N == 1: delete and recreate the group. N > 1: recreate it if its attributes differ,
                 else keep the other processes' shards and recompute this process's.
 """
@@ -305,6 +307,7 @@ class ShardedGroup:
         create_lock = FileLock(locks / f"{name}.create.lock")
         use_lock = FileLock(locks / f"{name}.use.lock")
         recompute = False
+        lost: list[tuple[int, str]] = []  # (first row, file) of a resumed group's finished shards
         create_lock.acquire(exclusive=True, blocking=True)
         try:
             tmp = store / WORK_DIR / "tmp"
@@ -334,8 +337,8 @@ class ShardedGroup:
                                             "--overwrite to recompute it")
                 elif mode == "overwrite":
                     recompute = True  # N > 1, same attributes: keep the others' shards, redo ours
-                elif lost := missing_shard_files(gpath, root[name]):  # a continued group must have its files
-                    raise missing_files_error(gpath, name, lost, f"copy it again, or {recompute_hint(name)}")
+                elif (lost := missing_shard_files(gpath, root[name])) and mode != "resume":
+                    raise missing_files_error(gpath, name, lost, f"copy it again, or {resume_hint(name)}")
                 elif mode == "create":  # N > 1: join the group the other processes share, if ours are undone
                     done = np.asarray(root[name]["done"][...], dtype=bool)
                     mine = [i for j in _owned(rows, views_per_shard, shard) for i in
@@ -353,6 +356,12 @@ class ShardedGroup:
         finally:
             create_lock.release()
         opened = cls(store, name, group, columns, shard, recompute, use_lock)
+        if lost:
+            try:
+                opened._forget_lost(lost)
+            except BaseException:
+                opened.close()
+                raise
         if rows and not opened.owned_shards():  # its summary alone would read like a job already finished
             try:
                 warnings.warn(SegprepWarning(
@@ -521,6 +530,34 @@ class ShardedGroup:
             return None
         return claim
 
+    def _forget_lost(self, lost: list[tuple[int, str]]) -> None:
+        """--resume of a group whose finished shards lost data files (`lost`: (first row, file in the group)):
+        our shards' done flags are cleared, so this job recomputes them whole; a shard another process holds
+        is left to it, and other processes' shards to their own --resume. One warning line each."""
+        by_shard: dict[int, list[str]] = {}
+        for row, file in lost:
+            by_shard.setdefault(row // self.views_per_shard, []).append(file)
+        owned = set(self.owned_shards())
+        cleared = []
+        for j in sorted(by_shard.keys() & owned):
+            try:
+                with self.claim(j):
+                    if not all((self.path / f).is_file() for f in by_shard[j]):  # not rewritten meanwhile
+                        r = self.shard_rows(j)
+                        self._arrays["done"][r.start:r.stop] = np.zeros(len(r), dtype=bool)
+                        cleared.append(j)
+            except ShardHeld:  # its writer is rewriting it
+                pass
+        for shards, what in ((cleared, "this job recomputes them"),
+                             (sorted(by_shard.keys() - owned), "the --resume of the --shard processes that own "
+                                                               "them recomputes them")):
+            if shards:
+                files = [f for j in shards for f in by_shard[j]]
+                warnings.warn(SegprepWarning(
+                    f"{self.path / files[0]}: missing ({_count(len(files), 'data file')} of "
+                    f"{_count(len(shards), 'finished shard')} of group {self.name} absent: copied incompletely?); "
+                    f"{what}"), stacklevel=4)
+
     def shard_in_use(self, j: int) -> bool:
         """Whether another process holds shard j's lock now (is computing or writing it)."""
         lock = FileLock(_lock_dir(self.store) / f"{self.name}.shard-{j:06d}.lock")
@@ -568,6 +605,16 @@ def recompute_hint(name: str) -> str:
     """How to recompute group `name`: its command's --overwrite (masks and rays are named as theirs)."""
     return f"recompute it with `segprep {name} --overwrite`" if name in ("masks", "rays") else \
         "recompute it with --overwrite"
+
+
+def resume_hint(name: str) -> str:
+    """How to recompute the finished shards of group `name` that lost files: its command's --resume."""
+    return f"recompute the lost shards with `segprep {name} --resume`" if name in ("masks", "rays") else \
+        "recompute the lost shards with --resume"
+
+
+def _count(n: int, noun: str) -> str:
+    return f"{n} {noun}{'s' if n != 1 else ''}"
 
 
 def incomplete_error(gpath: Path) -> InputError:

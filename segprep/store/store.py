@@ -22,7 +22,7 @@ from segprep.interrupts import deferred_interrupts
 from segprep.store.integrity import (
     EVERY_CHUNK_STORED, STORE_EVERY_CHUNK, missing_files_error, missing_shard_files, missing_table_files)
 from segprep.store.schema import SCHEMA_VERSION, describe_group, has_schema, schema_errors
-from segprep.store.sharded import WORK_DIR, hold_every_group, incomplete_error, recompute_hint
+from segprep.store.sharded import WORK_DIR, hold_every_group, incomplete_error, resume_hint
 
 ROW_CHUNK = 4096  # rows per chunk of the per-view / per-scan tables
 TABLES = ("views", "scans")  # the groups calib writes, which store.schema.json requires
@@ -130,7 +130,7 @@ def _group_problem(path: Path, name: str, group: zarr.Group) -> InputError | Non
         return e
     except Exception as e:  # noqa: BLE001 - an array's corrupt metadata
         return InputError(path / name, f"cannot read the group ({type(e).__name__}: {e})")
-    return missing_files_error(path / name, name, lost, f"copy it again, or {recompute_hint(name)}") if lost else None
+    return missing_files_error(path / name, name, lost, f"copy it again, or {resume_hint(name)}") if lost else None
 
 
 def open_store(path: str | Path, mode: str = "r", dataset: str | None = None,
