@@ -226,21 +226,27 @@ def test_sharded_group_open_resumes_a_group_with_lost_files_by_recomputing_those
     with pytest.raises(InputError) as e:
         ShardedGroup.open(store, "demo", COLUMNS, {}, mode="create", shard=(1, 2))
     assert e.value.message == lost + "copy it again, or recompute the lost shards with --resume)"
+    with pytest.raises(InputError) as e:  # a resume that computes nothing (rays --segments-only)
+        ShardedGroup.open(store, "demo", COLUMNS, {}, mode="resume", recompute_lost=False)
+    assert e.value.message == lost + "copy it again, or recompute the lost shards with --resume)"
     with pytest.raises(InputError) as e:
         open_store(store)  # reads every group
     assert e.value.message == lost + "copy it again, or recompute the lost shards with --resume)"
     open_store(store, reads=())  # a job that reads no per-view group goes on
-    told = f"{store}/demo/value/c/2/0: missing (1 data file of 1 finished shard of group demo absent: copied " \
+    told = f"{store}/demo/value/c/2/0: missing (1 data file of 1 written shard of group demo absent: copied " \
            "incompletely?); "
     with pytest.warns(SegprepWarning) as w:
         with ShardedGroup.open(store, "demo", COLUMNS, {}, mode="resume", shard=(1, 2)) as g:  # owns shard 1 only
             assert g.done().all()
-    assert [str(x.message) for x in w] == [told + "the --resume of the --shard processes that own them "
-                                                  "recomputes them"]
+    assert [str(x.message) for x in w] == [told + "the --resume of --shard 0/2 recomputes them"]
     holder = FileLock(store / ".segprep" / "locks" / "demo.shard-000002.lock")
     assert holder.acquire(exclusive=True, blocking=False)  # a writer at work on it
-    with ShardedGroup.open(store, "demo", COLUMNS, {}, mode="resume", shard=(0, 2)) as g:
-        assert g.done().all()  # left to that writer
+    with pytest.warns(SegprepWarning) as w:
+        with ShardedGroup.open(store, "demo", COLUMNS, {}, mode="resume", shard=(0, 2)) as g:
+            assert g.done().all()  # left to that writer
+    assert [str(x.message) for x in w] == [
+        f"{store}/demo/value/c/2/0: missing, in shard 2, which another process holds: left to it (if the group is "
+        "still refused once that process ends, run this --resume again)"]
     holder.release()
     with pytest.warns(SegprepWarning) as w:
         with ShardedGroup.open(store, "demo", COLUMNS, {}, mode="resume") as g:
@@ -250,6 +256,7 @@ def test_sharded_group_open_resumes_a_group_with_lost_files_by_recomputing_those
                 g.write(2, {"value": np.ones((2, 3))})
     assert [str(x.message) for x in w] == [told + "this job recomputes them"]
     assert open_store(store)["demo"]["done"][...].all()
+    (store / "demo" / "value" / "c" / "2" / "0").unlink()  # a recompute of this process's shards needs no files
     with ShardedGroup.open(store, "demo", COLUMNS, {}, mode="overwrite", shard=(0, 2)) as g:  # its shards: 0, 2
         assert g.recompute and not g.done()[[0, 10]].any() and g.done()[5]
         for j in g.owned_shards():
@@ -258,11 +265,22 @@ def test_sharded_group_open_resumes_a_group_with_lost_files_by_recomputing_those
     assert "demo" in open_store(store)
 
 
+def test_a_group_whose_files_are_not_its_shards_is_not_continued(store):
+    """Shard j must be file j of every array: lost files are mapped to the shards to recompute that way."""
+    demo_group(store)
+    g = zarr.open_group(store / "demo", mode="r+")
+    del g["value"]
+    g.create_array("value", shape=(12, 3), dtype="float32", chunks=(1, 3), shards=(6, 3), fill_value=float("nan"))
+    with pytest.raises(InputError, match=r"demo: array value holds 6 views per file, the group's shards 5; run with "):
+        ShardedGroup.open(store, "demo", COLUMNS, {}, mode="resume")
+
+
 def test_lost_rays_files_are_refused_until_resume_recomputes_their_shards(data, store, tmp_path):
     (store / "rays" / "direction" / "c" / "0" / "0" / "0").unlink()
     (store / "rays" / "count" / "c" / "1").unlink()
     line = (f"error: {store}/rays/direction/c/0/0/0: missing (2 data files of group rays are absent: copied "
-            "incompletely? copy it again, or recompute the lost shards with `segprep rays --resume`)")
+            "incompletely? copy it again, or recompute the lost shards with `segprep rays --resume` (and the job's "
+            "options))")
     for name, args in readers(store, data["root"], tmp_path / "run").items():
         if name != "parallax":
             assert one_line(segprep(*args)) == line, name
@@ -273,7 +291,7 @@ def test_lost_rays_files_are_refused_until_resume_recomputes_their_shards(data, 
     assert one_line(segprep("viz", "rays", *viz, "--out", tmp_path / "r.png")) == line
     r = ok(rays(store, data["root"], "--resume"))
     assert r.stderr.strip().splitlines() == [
-        f"warning: {store}/rays/direction/c/0/0/0: missing (2 data files of 2 finished shards of group rays absent: "
+        f"warning: {store}/rays/direction/c/0/0/0: missing (2 data files of 2 written shards of group rays absent: "
         "copied incompletely?); this job recomputes them"], r.stderr
     assert "8 views processed, 4 skipped" in r.stdout, r.stdout
     assert tree_digest(store / "rays") == data["rays"]  # byte-identical to the uninterrupted job
@@ -283,7 +301,8 @@ def test_lost_rays_files_are_refused_until_resume_recomputes_their_shards(data, 
 def test_a_lost_masks_file_is_refused_by_the_rays_job_too(data, store, tmp_path):
     (store / "masks" / "segments" / "c" / "2" / "0" / "0").unlink()
     line = (f"error: {store}/masks/segments/c/2/0/0: missing (1 data file of group masks is absent: copied "
-            "incompletely? copy it again, or recompute the lost shards with `segprep masks --resume`)")
+            "incompletely? copy it again, or recompute the lost shards with `segprep masks --resume` (and the job's "
+            "options))")
     assert one_line(segprep("inspect", store)) == line
     viz = ("--dataset", "nuscenes", "--root", data["root"], "--store", store)
     ok(segprep("viz", "bev", *viz, "--scan", 0, "--out", tmp_path / "b.png"))  # reads no masks
@@ -292,8 +311,16 @@ def test_a_lost_masks_file_is_refused_by_the_rays_job_too(data, store, tmp_path)
     assert one_line(rays(store, data["root"], "--overwrite")) == line
     assert tree_digest(store / "rays") == before
     assert one_line(masks(store, data["root"], "--shard", "0/2")) == line  # joining it: refused too
+    image = data["root"] / str(open_store(store, reads=())["views"]["image"][9])  # view 9: in shard 2
+    hidden = image.with_name(image.name + ".away")
+    image.rename(hidden)
+    try:  # the resume needs shard 2's images: refused before the group is changed
+        assert one_line(masks(store, data["root"], "--resume")) == f"error: {image}: image not found"
+    finally:
+        hidden.rename(image)
+    assert open_store(store, reads=())["masks"]["done"][...].all()
     r = ok(masks(store, data["root"], "--resume"))
-    assert "1 finished shard of group masks absent" in r.stderr, r.stderr
+    assert "1 written shard of group masks absent" in r.stderr, r.stderr
     assert "4 images processed, 8 skipped" in r.stdout, r.stdout
     assert tree_digest(store / "masks") == data["masks"]
 

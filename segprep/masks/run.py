@@ -23,6 +23,7 @@ from segprep.errors import InputError
 from segprep.masks.store import open_masks, pack
 from segprep.prefetch import Prefetcher
 from segprep.store import open_store
+from segprep.store.integrity import missing_shard_files
 from segprep.store.sharded import DEFAULT_VIEWS_PER_SHARD, warn_if_left_undone
 
 # Test hook: seconds to sleep after each shard is written (lets tests interrupt a run between shards).
@@ -50,9 +51,10 @@ def read_image(path: Path, hw: tuple[int, int]) -> np.ndarray:
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 
-def _check_images_exist(top, root: Path, images: list[str], mode: str, shard: tuple[int, int],
+def _check_images_exist(store: Path, top, root: Path, images: list[str], mode: str, shard: tuple[int, int],
                         per_shard: int | None) -> None:
-    """Fail fast, before the group is created or changed, when an image this run needs is missing."""
+    """Fail fast, before the group is created or changed, when an image this run needs is missing (a resume
+    also needs those of the shards that lost files: it recomputes them)."""
     k, n = shard
     done = np.zeros(len(images), dtype=bool)
     if mode != "overwrite" and "masks" in top:
@@ -61,6 +63,8 @@ def _check_images_exist(top, root: Path, images: list[str], mode: str, shard: tu
             per_shard = per_shard or int(existing.attrs["views_per_shard"])
             if mode == "resume":
                 done = np.asarray(existing["done"][...], dtype=bool)
+                for row, _ in missing_shard_files(store / "masks", existing):
+                    done[row - row % per_shard:row - row % per_shard + per_shard] = False
         except Exception:  # noqa: BLE001 - open_masks explains what is wrong with the group
             pass
     per_shard = per_shard or DEFAULT_VIEWS_PER_SHARD
@@ -103,7 +107,7 @@ def run_masks(
     images = top["views"]["image"][...].tolist()
     hw = np.asarray(top["views"]["hw"][...], dtype=np.int64)
     delay = float(os.environ.get(SHARD_DELAY_ENV, "0") or 0)
-    _check_images_exist(top, root, images, mode, shard, views_per_shard)
+    _check_images_exist(store, top, root, images, mode, shard, views_per_shard)
 
     with open_masks(store, top, generator, mode=mode, shard=shard, views_per_shard=views_per_shard,
                     durable=durable) as group:

@@ -313,7 +313,7 @@ def run_segments_only(
         filled = unchanged = waiting = not_computed = shards_written = 0
         held: list[int] = []  # shards another process was writing
         group = ShardedGroup.open(store, GROUP, ray_columns(capacity), attributes, mode="resume", shard=shard,
-                                  views_per_shard=per_shard, durable=durable)
+                                  views_per_shard=per_shard, durable=durable, recompute_lost=False)
         with group:
             owned = group.owned_shards()
             for j in progress(owned):

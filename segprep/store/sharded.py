@@ -279,10 +279,11 @@ class ShardedGroup:
     @classmethod
     def open(cls, store: str | Path, name: str, columns: list[Column], attributes: dict, *, mode: str = "create",
              shard: tuple[int, int] = (0, 1), views_per_shard: int | None = None,
-             durable: bool = True) -> ShardedGroup:
+             durable: bool = True, recompute_lost: bool = True) -> ShardedGroup:
         """Create, join, resume or replace group `name` of the store at `store` (already checked).
 
         `views_per_shard` None: the existing group's, or DEFAULT_VIEWS_PER_SHARD for a new one.
+        `recompute_lost` False: a "resume" that does not compute shards refuses lost files as "create" does.
         """
         store = Path(store)
         if mode not in MODES:
@@ -337,7 +338,7 @@ class ShardedGroup:
                                             "--overwrite to recompute it")
                 elif mode == "overwrite":
                     recompute = True  # N > 1, same attributes: keep the others' shards, redo ours
-                elif (lost := missing_shard_files(gpath, root[name])) and mode != "resume":
+                elif (lost := missing_shard_files(gpath, root[name])) and not (mode == "resume" and recompute_lost):
                     raise missing_files_error(gpath, name, lost, f"copy it again, or {resume_hint(name)}")
                 elif mode == "create":  # N > 1: join the group the other processes share, if ours are undone
                     done = np.asarray(root[name]["done"][...], dtype=bool)
@@ -406,6 +407,9 @@ class ShardedGroup:
                 return f"has no array {c.name!r}"
             if a.shape != (rows, *c.shape) or np.dtype(a.dtype) != np.dtype(c.dtype):
                 return f"array {c.name} is {a.dtype} {a.shape}, expected {np.dtype(c.dtype)} {(rows, *c.shape)}"
+            per_file = (a.shards or a.chunks)[0]
+            if rows and per_file != wanted["views_per_shard"]:  # shard j must be file j of every array
+                return f"array {c.name} holds {per_file} views per file, the group's shards {wanted['views_per_shard']}"
         return None
 
     @staticmethod
@@ -531,7 +535,7 @@ class ShardedGroup:
         return claim
 
     def _forget_lost(self, lost: list[tuple[int, str]]) -> None:
-        """--resume of a group whose finished shards lost data files (`lost`: (first row, file in the group)):
+        """--resume of a group whose written shards lost data files (`lost`: (first row, file in the group)):
         our shards' done flags are cleared, so this job recomputes them whole; a shard another process holds
         is left to it, and other processes' shards to their own --resume. One warning line each."""
         by_shard: dict[int, list[str]] = {}
@@ -546,16 +550,21 @@ class ShardedGroup:
                         r = self.shard_rows(j)
                         self._arrays["done"][r.start:r.stop] = np.zeros(len(r), dtype=bool)
                         cleared.append(j)
-            except ShardHeld:  # its writer is rewriting it
-                pass
+            except ShardHeld:
+                warnings.warn(SegprepWarning(
+                    f"{self.path / by_shard[j][0]}: missing, in shard {j}, which another process holds: left to "
+                    "it (if the group is still refused once that process ends, run this --resume again)"),
+                    stacklevel=4)
+        n = self.shard[1]
+        others = sorted(by_shard.keys() - owned)
+        procs = ", ".join(f"{m}/{n}" for m in sorted({j % n for j in others}))
         for shards, what in ((cleared, "this job recomputes them"),
-                             (sorted(by_shard.keys() - owned), "the --resume of the --shard processes that own "
-                                                               "them recomputes them")):
+                             (others, f"the --resume of --shard {procs} recomputes them")):
             if shards:
                 files = [f for j in shards for f in by_shard[j]]
                 warnings.warn(SegprepWarning(
                     f"{self.path / files[0]}: missing ({_count(len(files), 'data file')} of "
-                    f"{_count(len(shards), 'finished shard')} of group {self.name} absent: copied incompletely?); "
+                    f"{_count(len(shards), 'written shard')} of group {self.name} absent: copied incompletely?); "
                     f"{what}"), stacklevel=4)
 
     def shard_in_use(self, j: int) -> bool:
@@ -609,8 +618,8 @@ def recompute_hint(name: str) -> str:
 
 def resume_hint(name: str) -> str:
     """How to recompute the finished shards of group `name` that lost files: its command's --resume."""
-    return f"recompute the lost shards with `segprep {name} --resume`" if name in ("masks", "rays") else \
-        "recompute the lost shards with --resume"
+    return f"recompute the lost shards with `segprep {name} --resume` (and the job's options)" \
+        if name in ("masks", "rays") else "recompute the lost shards with --resume"
 
 
 def _count(n: int, noun: str) -> str:
