@@ -55,8 +55,8 @@ def main() -> None:
             has = surface & (pl != IGNORE)
             covered += has.sum()
             pseudo_right += (pl[has] == gt[has]).sum()
-        print(f"| {run} | {100 * right / total:.1f} % | {100 * covered / total:.1f} % | "
-              f"{100 * pseudo_right / max(covered, 1):.1f} % |", flush=True)
+        accuracy = f"{100 * pseudo_right / covered:.1f} %" if covered else "– (none)"
+        print(f"| {run} | {100 * right / total:.1f} % | {100 * covered / total:.1f} % | {accuracy} |", flush=True)
 
 
 if __name__ == "__main__":
