@@ -211,6 +211,24 @@ def test_a_shard_left_to_a_process_that_stopped_is_told(store):
             warn_if_left_undone(g, [0])
 
 
+def test_a_shard_its_holder_finishes_during_the_end_check_is_not_told(store):
+    """The holder writes the shard's done flags, then lets go of its lock: a job whose end check first read the
+    flags while the shard was held, then found the lock free, reads them again before telling."""
+    import warnings
+
+    from segprep.store.sharded import warn_if_left_undone
+
+    with ShardedGroup.open(store, "demo", COLUMNS, {}, views_per_shard=5) as g:  # nothing done yet
+        def holder_finishes_now(j):
+            g._arrays["done"][g.shard_rows(j).start:g.shard_rows(j).stop] = True
+            return False
+
+        g.shard_in_use = holder_finishes_now
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            warn_if_left_undone(g, [0])
+
+
 # ---- 9: lost data files ---------------------------------------------------------------------
 
 def test_sharded_group_open_resumes_a_group_with_lost_files_by_recomputing_those_shards(store):

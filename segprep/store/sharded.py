@@ -149,7 +149,10 @@ def warn_if_left_undone(group: ShardedGroup, held: list[int]) -> None:
     """At the end of a job: warn when shards it left to other processes are not done and no longer held (those
     processes stopped); a shard still held is still being written."""
     done = group.done(as_stored=True)
-    undone = [j for j in held if not done[group.shard_rows(j)].all() and not group.shard_in_use(j)]
+    free = [j for j in held if not done[group.shard_rows(j)].all() and not group.shard_in_use(j)]
+    if free:  # read again after the locks: a holder that finished meanwhile wrote its done flags before letting go
+        done = group.done(as_stored=True)
+    undone = [j for j in free if not done[group.shard_rows(j)].all()]
     if undone:
         warnings.warn(SegprepWarning(
             f"{group.path}: {len(undone)} of the shards left to another process (first: {undone[0]}) are still not "
