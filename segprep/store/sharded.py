@@ -42,9 +42,10 @@ Modes
                 attributes whose views of this process are all still undone is joined (that is
                 how N processes started together share one group).
     "resume"    create the group, or continue it: views marked done are kept and skipped. An
-                existing group with other attributes is refused, naming the attribute. A finished
+                existing group with other attributes is refused, naming the attribute. A written
                 shard of this process that lost a data file (an incomplete copy) is marked not done
-                and recomputed whole, with a warning; "create" with N > 1 refuses such a group.
+                and recomputed whole, with a warning (`recompute_lost`); "create" with N > 1 refuses
+                such a group.
     "overwrite" N == 1: delete and recreate the group. N > 1: recreate it if its attributes differ,
                 else keep the other processes' shards and recompute this process's.
 """
@@ -311,7 +312,7 @@ class ShardedGroup:
         create_lock = FileLock(locks / f"{name}.create.lock")
         use_lock = FileLock(locks / f"{name}.use.lock")
         recompute = False
-        lost: list[tuple[int, str]] = []  # (first row, file) of a resumed group's finished shards
+        lost: list[tuple[int, str]] = []  # (first row, file) absent from a resumed group's written shards
         create_lock.acquire(exclusive=True, blocking=True)
         try:
             tmp = store / WORK_DIR / "tmp"
@@ -620,7 +621,7 @@ def recompute_hint(name: str) -> str:
 
 
 def resume_hint(name: str) -> str:
-    """How to recompute the finished shards of group `name` that lost files: its command's --resume."""
+    """How to recompute the written shards of group `name` that lost files: its command's --resume."""
     return f"recompute the lost shards with `segprep {name} --resume` (and the job's options)" \
         if name in ("masks", "rays") else "recompute the lost shards with --resume"
 
