@@ -110,9 +110,13 @@ def test_a_calib_table_without_its_zarr_json_is_refused(data, store):
 # ---- 8: a per-view group directory without its zarr.json -----------------------------------
 
 @pytest.mark.parametrize("group", ["masks", "rays"])
-def test_a_group_without_its_zarr_json_is_refused_by_its_readers_and_continuers(data, store, tmp_path, group):
-    (store / group / "zarr.json").unlink()
-    line = (f"error: {store}/{group}: is incomplete (its zarr.json is missing); recompute it with "
+@pytest.mark.parametrize("folder", ["", "/done", "/count"])  # the group's, or one of its arrays'
+def test_a_group_without_its_zarr_json_is_refused_by_its_readers_and_continuers(data, store, tmp_path, group,
+                                                                                folder):
+    if folder == "/count" and group == "masks":
+        folder = "/iou"
+    (store / f"{group}{folder}" / "zarr.json").unlink()
+    line = (f"error: {store}/{group}{folder}: is incomplete (its zarr.json is missing); recompute it with "
             f"`segprep {group} --overwrite`")
     before = tree_digest(store)
     for name, args in readers(store, data["root"], tmp_path / "run").items():
@@ -130,8 +134,9 @@ def test_a_group_without_its_zarr_json_is_refused_by_its_readers_and_continuers(
 
 @pytest.mark.parametrize("group", ["masks", "rays"])
 @pytest.mark.parametrize("n", [1, 2])
-def test_overwrite_recomputes_a_group_without_its_zarr_json(data, store, group, n):
-    (store / group / "zarr.json").unlink()
+@pytest.mark.parametrize("folder", ["", "/done"])
+def test_overwrite_recomputes_a_group_without_its_zarr_json(data, store, group, n, folder):
+    (store / f"{group}{folder}" / "zarr.json").unlink()
     write = masks if group == "masks" else rays
     for k in range(n):
         ok(write(store, data["root"], "--overwrite", *(("--shard", f"{k}/{n}") if n > 1 else ())))
@@ -275,7 +280,9 @@ def test_sharded_group_open_resumes_a_group_with_lost_files_by_recomputing_those
     assert [str(x.message) for x in w] == [told + "this job recomputes them"]
     assert open_store(store)["demo"]["done"][...].all()
     (store / "demo" / "value" / "c" / "2" / "0").unlink()  # a recompute of this process's shards needs no files
-    with ShardedGroup.open(store, "demo", COLUMNS, {}, mode="overwrite", shard=(0, 2)) as g:  # its shards: 0, 2
+    with pytest.warns(SegprepWarning, match=r"of group demo absent: copied incompletely\?\); this job recomputes"):
+        g = ShardedGroup.open(store, "demo", COLUMNS, {}, mode="overwrite", shard=(0, 2))  # its shards: 0, 2
+    with g:
         assert g.recompute and not g.done()[[0, 10]].any() and g.done()[5]
         for j in g.owned_shards():
             with g.claim(j):
@@ -340,6 +347,26 @@ def test_a_lost_masks_file_is_refused_by_the_rays_job_too(data, store, tmp_path)
     r = ok(masks(store, data["root"], "--resume"))
     assert "1 written shard of group masks absent" in r.stderr, r.stderr
     assert "4 images processed, 8 skipped" in r.stdout, r.stdout
+    assert tree_digest(store / "masks") == data["masks"]
+
+
+def test_a_calib_array_without_its_zarr_json_is_refused(data, store):
+    (store / "views" / "K" / "zarr.json").unlink()
+    line = (f"error: {store}/views/K: is incomplete (its zarr.json is missing); copy the store again, or rerun "
+            "`segprep calib` with --overwrite, which also deletes the masks and rays")
+    assert one_line(segprep("inspect", store)) == line
+    assert one_line(masks(store, data["root"], "--resume")) == line
+
+
+def test_overwrite_of_our_shards_tells_of_the_others_lost_files(data, store):
+    (store / "masks" / "segments" / "c" / "1" / "0" / "0").unlink()  # shard 1: --shard 1/2's
+    r = ok(masks(store, data["root"], "--overwrite", "--shard", "0/2"))
+    assert r.stderr.strip().splitlines() == [
+        f"warning: {store}/masks/segments/c/1/0/0: missing (1 data file of 1 written shard of group masks absent: "
+        "copied incompletely?); the --resume of --shard 1/2 recomputes them"], r.stderr
+    assert "store 8/12 views done" in r.stdout, r.stdout  # shard 1 is not counted
+    r = ok(masks(store, data["root"], "--resume", "--shard", "1/2"))
+    assert "store 12/12 views done" in r.stdout, r.stdout
     assert tree_digest(store / "masks") == data["masks"]
 
 

@@ -180,7 +180,7 @@ def run_masks(
             finally:
                 writer.shutdown(wait=True)
                 reader.close()
-        complete = int(np.count_nonzero(group.done(as_stored=True)))
+        complete = group.complete()
 
     return {
         "views": len(images),

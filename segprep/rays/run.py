@@ -208,7 +208,7 @@ def run_rays(
             for _ in ticks:
                 pass
             warn_if_left_undone(group, held)
-            complete = int(np.count_nonzero(group.done(as_stored=True)))
+            complete = group.complete()
 
         return _summary(store, shard, method, per_view, skipped, shards_written, complete, len(hw), compute,
                         scans.read_time, time.perf_counter() - t_start, masks is not None, len(held))

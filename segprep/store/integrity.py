@@ -107,6 +107,17 @@ def missing_shard_files(path: Path, group: zarr.Group, arrays: dict[str, zarr.Ar
     return sorted(found)
 
 
+def arrays_without_metadata(path: Path) -> list[str]:
+    """Names of the folders in the group at `path` that hold no zarr.json: arrays whose metadata file was lost
+    (zarr lists them as absent; segprep's groups hold arrays only)."""
+    try:
+        with os.scandir(path) as entries:
+            folders = sorted(e.name for e in entries if e.is_dir() and not e.name.startswith("."))
+    except (FileNotFoundError, NotADirectoryError):
+        return []
+    return [name for name in folders if not os.path.isfile(f"{path}/{name}/zarr.json")]
+
+
 def missing_files_error(path: Path, name: str, found: list[tuple[int, str]], remedy: str) -> InputError:
     """The one-line error for the absent files `found` of group `name` at `path` (the first one named)."""
     n = len(found)

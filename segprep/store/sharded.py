@@ -74,7 +74,8 @@ from zarr.storage import LocalStore
 from segprep.atomic_file import TMP_MARK, atomic_write, fsync_dir
 from segprep.errors import InputError, SegprepWarning, write_error
 from segprep.file_lock import FileLock
-from segprep.store.integrity import EVERY_CHUNK_STORED, STORE_EVERY_CHUNK, missing_files_error, missing_shard_files
+from segprep.store.integrity import (
+    EVERY_CHUNK_STORED, STORE_EVERY_CHUNK, arrays_without_metadata, missing_files_error, missing_shard_files)
 
 WORK_DIR = ".segprep"  # under the store root: locks/ and tmp/ (staging and trash of whole groups)
 DEFAULT_VIEWS_PER_SHARD = 16
@@ -321,6 +322,8 @@ class ShardedGroup:
             broken = not exists and os.path.lexists(gpath)  # e.g. its zarr.json lost in a copy
             if broken and mode != "overwrite":
                 raise incomplete_error(gpath)
+            if exists and mode != "overwrite" and (headless := arrays_without_metadata(gpath)):
+                raise incomplete_error(gpath / headless[0], name)
             if views_per_shard is None:
                 views_per_shard = DEFAULT_VIEWS_PER_SHARD
                 if exists and (mode != "overwrite" or n > 1):  # N > 1: the siblings' group
@@ -342,6 +345,7 @@ class ShardedGroup:
                                             "--overwrite to recompute it")
                 elif mode == "overwrite":
                     recompute = True  # N > 1, same attributes: keep the others' shards, redo ours
+                    lost = missing_shard_files(gpath, root[name])  # the others' are told
                 elif (lost := missing_shard_files(gpath, root[name])) and not (mode == "resume" and recompute_lost):
                     raise missing_files_error(gpath, name, lost, f"copy it again, or {resume_hint(name)}")
                 elif mode == "create":  # N > 1: join the group the other processes share, if ours are undone
@@ -472,6 +476,14 @@ class ShardedGroup:
         if self.recompute and not as_stored:
             done[[i for j in self.owned_shards() for i in self.shard_rows(j)]] = False
         return done
+
+    def complete(self) -> int:
+        """The number of views done in the store, less those of shards that lost a data file (readers refuse
+        them): a job's summary count."""
+        done = self.done(as_stored=True)
+        for row, _ in missing_shard_files(self.path, self.group):
+            done[self.shard_rows(row // self.views_per_shard)] = False
+        return int(np.count_nonzero(done))
 
     def pending(self) -> tuple[dict[int, list[int]], int]:
         """({owned shard: its views still to compute, in order}, shards with none left omitted; the number of
@@ -630,9 +642,10 @@ def _count(n: int, noun: str) -> str:
     return f"{n} {noun}{'s' if n != 1 else ''}"
 
 
-def incomplete_error(gpath: Path) -> InputError:
-    """A group directory without its metadata: unreadable, and nothing shows what made it."""
-    return InputError(gpath, f"is incomplete (its zarr.json is missing); {recompute_hint(gpath.name)}")
+def incomplete_error(path: Path, group: str | None = None) -> InputError:
+    """A group directory (or an array of group `group`) without its metadata: unreadable, and nothing shows what
+    made it."""
+    return InputError(path, f"is incomplete (its zarr.json is missing); {recompute_hint(group or path.name)}")
 
 
 def _rows(rows: int, per_shard: int, j: int) -> range:

@@ -20,7 +20,8 @@ from segprep import __version__
 from segprep.errors import InputError, write_error
 from segprep.interrupts import deferred_interrupts
 from segprep.store.integrity import (
-    EVERY_CHUNK_STORED, STORE_EVERY_CHUNK, missing_files_error, missing_shard_files, missing_table_files)
+    EVERY_CHUNK_STORED, STORE_EVERY_CHUNK, arrays_without_metadata, missing_files_error, missing_shard_files,
+    missing_table_files)
 from segprep.store.schema import SCHEMA_VERSION, describe_group, has_schema, schema_errors
 from segprep.store.sharded import WORK_DIR, hold_every_group, incomplete_error, resume_hint
 
@@ -73,6 +74,9 @@ def _check(path: Path, group: zarr.Group, reads: Iterable[str] | None = None) ->
     _raise_first(path, schema_errors("store", {"attributes": dict(group.attrs), "groups": sorted(children)}))
     for name in TABLES:
         table = children[name]
+        for array in arrays_without_metadata(path / name):
+            raise InputError(path / name / array, f"is incomplete (its zarr.json is missing); copy the store again, "
+                                                  f"or {RECALIB}")
         arrays = dict(table.arrays())
         count = table.attrs.get("count")
         _raise_first(path, _schema_problems(name, table, arrays) + [
@@ -122,6 +126,8 @@ def _raise_first(path: Path, problems: list[str]) -> None:
 
 def _group_problem(path: Path, name: str, group: zarr.Group) -> InputError | None:
     """What makes a per-view group unusable: its schema, or lost data files; None when it is fine."""
+    for array in arrays_without_metadata(path / name):
+        return incomplete_error(path / name / array, name)
     try:
         arrays = dict(group.arrays())
         _raise_first(path, _schema_problems(name, group, arrays))
