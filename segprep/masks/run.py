@@ -64,7 +64,8 @@ def _check_images_exist(store: Path, top, root: Path, images: list[str], mode: s
             if mode == "resume":
                 done = np.asarray(existing["done"][...], dtype=bool)
                 for row, _ in missing_shard_files(store / "masks", existing):
-                    done[row - row % per_shard:row - row % per_shard + per_shard] = False
+                    first = row - row % per_shard  # the lost file's shard: recomputed, so its images are needed
+                    done[first:first + per_shard] = False
         except Exception:  # noqa: BLE001 - open_masks explains what is wrong with the group
             pass
     per_shard = per_shard or DEFAULT_VIEWS_PER_SHARD
