@@ -26,7 +26,7 @@ from segprep.cli import train  # noqa: F401  (registers train, eval, predict)
 from segprep.cli import viz  # noqa: F401  (registers viz masks|rays|render|bev|parallax|all)
 from segprep.cli.app import app
 from segprep.errors import InputError, PeerFailure, ProcessLost, SegprepWarning, TrainingDiverged, failure_line
-from segprep.interrupts import Stopped, stops_raise
+from segprep.interrupts import StopRequest, Stopped, stops_raise
 
 __all__ = ["app", "main"]
 
@@ -41,10 +41,12 @@ def main() -> None:
     # and Python would print a RuntimeWarning after the error line (segprep itself has no coroutines)
     warnings.filterwarnings("ignore", message="coroutine .* was never awaited", category=RuntimeWarning)
     warnings.formatwarning = one_line_warnings(warnings.formatwarning)
+    stoppable = command_of(sys.argv[1:]) in STOPPED_AS_INTERRUPTED
+    stops = stops_raise() if stoppable else contextlib.nullcontext(StopRequest())
     try:
-        with stops_raise() if command_of(sys.argv[1:]) in STOPPED_AS_INTERRUPTED else contextlib.nullcontext():
+        with stops as stop:
             code = app(standalone_mode=False)
-    except Stopped as e:  # SIGTERM / SIGUSR1 to masks or rays: what Ctrl-C does, with the signal's exit code
+    except Stopped as e:  # SIGTERM / SIGUSR1 to calib, masks or rays: what Ctrl-C does, with the signal's exit code
         typer.echo(interrupted_line(sys.argv[1:], f"stopped by {e.name}"), err=True)
         _exit(128 + e.signal)
     except TyperException as e:  # bad options or arguments: one line, as for any other bad input
@@ -61,6 +63,9 @@ def main() -> None:
             time.sleep(PEER_EXIT_DELAY_S)
         _exit(e.exit_code)
     except Exception as e:  # bad input (2), a diverged run, the environment failing (disk full), a bug (1)
+        if stop.signal is not None:  # the Stopped turned into another error on its way up
+            typer.echo(interrupted_line(sys.argv[1:], f"stopped by {stop.name}"), err=True)
+            _exit(128 + stop.signal)
         told = isinstance(e, (InputError, TrainingDiverged, ProcessLost))
         if not told and os.environ.get("SEGPREP_DEBUG"):
             traceback.print_exc()
@@ -78,7 +83,7 @@ INTERRUPTED = 130
 PEER_EXIT_DELAY_S = 1.0
 RESUMABLE = {"masks", "rays", "train"}  # finished views / the last epoch's checkpoint are kept: --resume continues
 # a stop signal ends these as Ctrl-C does (their writes are atomic); train stops after its step, checkpointed
-STOPPED_AS_INTERRUPTED = {"masks", "rays"}
+STOPPED_AS_INTERRUPTED = {"calib", "masks", "rays"}
 
 
 def command_of(argv: list[str]) -> str:

@@ -18,13 +18,13 @@ STOP_SIGNALS = tuple(getattr(signal, name) for name in ("SIGTERM", "SIGUSR1") if
 
 
 # SIGCHLD: torch's handler (set while DataLoader workers run) raises when a worker died
-DEFERRED = (signal.SIGINT,) + ((signal.SIGCHLD,) if hasattr(signal, "SIGCHLD") else ())
+DEFERRED = (signal.SIGINT,) + STOP_SIGNALS + ((signal.SIGCHLD,) if hasattr(signal, "SIGCHLD") else ())
 
 
 @contextmanager
 def deferred_interrupts() -> Iterator[None]:
-    """A SIGINT, or a SIGCHLD with a Python handler, that arrives inside the block is acted on when the block
-    ends, as it would have been.
+    """A SIGINT, or a stop signal or SIGCHLD with a Python handler (`stops_raise`'s, `stop_requests`', torch's),
+    that arrives inside the block is acted on when the block ends, as it would have been.
 
     torch.save's zip writer turns an exception raised in its write callback (the KeyboardInterrupt of Ctrl-C,
     torch's "DataLoader worker ... is killed" from its SIGCHLD handler) into a RuntimeError ("unexpected pos"),
@@ -34,7 +34,7 @@ def deferred_interrupts() -> Iterator[None]:
         yield
         return
     previous = {s: signal.getsignal(s) for s in DEFERRED}
-    # SIGINT's default action is replayed too; SIGCHLD's (ignore, or SIG_IGN's auto-reaping) is left alone
+    # SIGINT's default action is replayed too; the others' (killing, ignoring, SIG_IGN's auto-reaping) is left alone
     guarded = {s: h for s, h in previous.items() if h is not None and (s == signal.SIGINT or callable(h))}
     held: dict = {}
     for s in guarded:
@@ -99,24 +99,26 @@ class Stopped(BaseException):
 
 
 @contextmanager
-def stops_raise(signums: tuple[int, ...] = STOP_SIGNALS) -> Iterator[None]:
+def stops_raise(signums: tuple[int, ...] = STOP_SIGNALS) -> Iterator[StopRequest]:
     """Within the block, the first of `signums` raises Stopped where the main thread is (later ones are
-    ignored, so that the cleanup it runs is not cut short). For jobs whose every write is atomic and whose
-    Ctrl-C path already finishes the write in flight (masks, rays): a scheduler's SIGTERM then ends them as
-    Ctrl-C does, with a line saying so, instead of killing them silently."""
+    ignored, so that the cleanup it runs is not cut short), and is recorded in the yielded StopRequest: Python
+    code that catches the Stopped may raise another error instead (an import it cut short raises TypeError).
+    For jobs whose every write is atomic and whose Ctrl-C path already finishes the write in flight (calib,
+    masks, rays): a scheduler's SIGTERM then ends them as Ctrl-C does, with a line saying so, instead of
+    killing them silently."""
+    request = StopRequest()
     if threading.current_thread() is not threading.main_thread():
-        yield
+        yield request
         return
-    raised = []
 
     def stop(signum, frame):
-        if not raised:
-            raised.append(signum)
+        if request.signal is None:
+            request.signal = signum
             raise Stopped(signum)
 
     previous = {s: signal.signal(s, stop) for s in signums}
     try:
-        yield
+        yield request
     finally:
         for s, handler in previous.items():
             signal.signal(s, handler if handler is not None else signal.SIG_DFL)

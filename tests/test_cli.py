@@ -67,6 +67,26 @@ def test_ctrl_c_while_the_front_end_loads_is_one_line():
     assert (r.returncode, r.stdout, r.stderr) == (130, "", "error: interrupted\n")
 
 
+def test_a_sigterm_that_turned_into_another_error_is_still_the_stop_line(tmp_path):
+    """A SIGTERM to calib raises Stopped where Python is. Code that catches it may raise another error (an
+    import cut short raises TypeError "expected a message argument"): still the stop's line and exit 143, not
+    an unexplained failure with exit 1."""
+    code = ("import os, signal, time\n"
+            "import segprep.datasets as datasets\n"
+            "def open_dataset(*args, **kwargs):\n"
+            "    try:\n"
+            "        os.kill(os.getpid(), signal.SIGTERM)\n"
+            "        time.sleep(30)\n"
+            "    except BaseException:\n"
+            "        raise TypeError('expected a message argument') from None\n"
+            "datasets.open_dataset = open_dataset\n"
+            "from segprep.cli import entry_point\n"
+            "entry_point()\n")
+    r = subprocess.run([sys.executable, "-c", code, "calib", "--dataset", "nuscenes", "--root", str(tmp_path),
+                        "--store", str(tmp_path / "s.zarr")], capture_output=True, text=True, timeout=60)
+    assert (r.returncode, r.stdout, r.stderr) == (143, "", "error: stopped by SIGTERM\n")
+
+
 def test_a_peer_failure_is_said_by_rank_0_only_with_the_failing_rank_and_its_exit_code(tmp_path):
     """A DDP process stopping for another's failure (segprep.train.distributed): rank 0 names the failing
     rank and its error, another rank prints nothing; both exit with the failing process's code. A diverged

@@ -94,13 +94,15 @@ def test_rerun_is_a_no_op_and_a_different_calibration_is_refused(tmp_path):
     assert open_store(store)["scans"].attrs["count"] == 2
 
 
-@pytest.mark.parametrize("fail", ["ctrl-c", "rename"])
+@pytest.mark.parametrize("fail", ["ctrl-c", "sigterm", "rename"])
 def test_overwrite_swaps_the_store_whole_or_keeps_the_old_one(tmp_path, monkeypatch, fail):
-    """A Ctrl-C at the first rename of the swap is held until both are done (the new store, nothing left beside
-    it); a failed second rename puts the old store back. Never no store at the path."""
+    """A Ctrl-C, or a scheduler's SIGTERM as `segprep calib` takes it, at the first rename of the swap is held
+    until both are done (the new store, nothing left beside it); a failed second rename puts the old store back.
+    Never no store at the path."""
     import os
     import signal
 
+    from segprep.interrupts import Stopped, stops_raise
     from segprep.store import store as store_module
 
     store = tmp_path / "s.zarr"
@@ -112,19 +114,19 @@ def test_overwrite_swaps_the_store_whole_or_keeps_the_old_one(tmp_path, monkeypa
     def replace(src, dst):  # os.replace is every module's: the swap's two renames are those of whole stores
         if Path(src) == store or Path(dst) == store:
             calls.append((Path(src).name, Path(dst).name))
-            if fail == "ctrl-c" and len(calls) == 1:
-                os.kill(os.getpid(), signal.SIGINT)  # arrives between the two renames
+            if fail != "rename" and len(calls) == 1:  # arrives between the two renames
+                os.kill(os.getpid(), signal.SIGINT if fail == "ctrl-c" else signal.SIGTERM)
             if fail == "rename" and len(calls) == 2:
                 raise OSError(28, "No space left on device")
         return real(src, dst)
 
     monkeypatch.setattr(store_module.os, "replace", replace)
-    with pytest.raises(KeyboardInterrupt if fail == "ctrl-c" else OSError):
+    with pytest.raises({"ctrl-c": KeyboardInterrupt, "sigterm": Stopped, "rename": OSError}[fail]), stops_raise():
         write_calibration(FakeReader(tmp_path, n_scans=2), store, set(), PARAMS, overwrite=True)
     monkeypatch.undo()
     new = _digest(store)
     assert calls[0][0] == "s.zarr" and calls[1][1] == "s.zarr"
-    assert (new != old) if fail == "ctrl-c" else (new == old)
+    assert (new != old) if fail != "rename" else (new == old)
     assert sorted(p.name for p in tmp_path.iterdir() if p.name != "samples") == ["s.zarr"]
 
 
