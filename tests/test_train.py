@@ -332,27 +332,30 @@ def test_validation_logs_every_epoch_keeps_the_best_and_leaves_training_alone(da
 
 
 def test_the_dataset_is_indexed_once_per_process(data, tmp_path, monkeypatch):
-    """The reader training opened serves its DataLoader workers and the validation: nuScenes' tables
-    (sample_data.json: ~2.6 M records on trainval) are read once per process, not once per worker."""
-    import segprep.datasets
+    """Training takes its scans from the store, and the reader it opened serves its DataLoader workers and
+    the validation: nuScenes' tables (sample_data.json: ~2.6 M records on trainval) are parsed only for a
+    validation split the store lacks, once per process, never by a worker."""
+    from segprep.datasets.nuscenes import NuScenesReader
     from segprep.train.engine import train
 
-    opened = []
-    real = segprep.datasets.open_dataset
+    parsed = []
+    real = NuScenesReader._index
 
-    def open_once(*a, **kw):
-        assert not opened, f"dataset opened again (process {os.getpid()})"  # a worker's fails its batch
-        opened.append(os.getpid())
-        return real(*a, **kw)
+    def index_once(self):
+        assert not parsed, f"tables parsed again (process {os.getpid()})"  # a worker's fails its batch
+        parsed.append((os.getpid(), self.split))
+        return real(self)
 
+    monkeypatch.setattr(NuScenesReader, "_index", index_once)
+    s = train(tiny(data, mode="sup-only", max_points=1000, workers=2, val_every=1, max_steps=2), tmp_path / "all")
+    assert parsed == [] and s["val"]["scans"] > 0  # the store of every split holds val's scans too
     # a store of the train split (the README's recipe), validated on val
     store = tmp_path / "train.zarr"
     _check(segprep_cli("calib", "--dataset", "nuscenes", "--root", data["n_root"], "--store", store, "--split",
                        "train", "--labeled-fraction", 0.5))
-    monkeypatch.setattr(segprep.datasets, "open_dataset", open_once)
     s = train(tiny(data, store=str(store), mode="sup-only", max_points=1000, workers=2, val_every=1, max_steps=2),
               tmp_path / "run")
-    assert opened == [os.getpid()] and s["steps"] == 2 and s["val"]["scans"] > 0 and s["val"]["split"] == "val"
+    assert parsed == [(os.getpid(), "val")] and s["steps"] == 2 and s["val"]["scans"] > 0 and s["val"]["split"] == "val"
 
 
 def test_a_mini_train_store_says_which_of_its_scans_training_leaves_out(tmp_path):
@@ -1047,6 +1050,33 @@ def test_sampler_shards_mixes_and_is_deterministic():
     assert list(again) == list(ranks[1])[1:]
     with pytest.raises(InputError, match="number of processes"):
         again.check_state(MixedBatchSampler(lab, unl, 1, 2, seed=5, rank=0, world_size=1).state_dict())
+
+
+def test_a_scan_drawn_twice_into_a_batch_is_two_images_to_the_confidence_sampler(data):
+    """A pool that wraps around at an epoch's end can put one scan twice into a batch, augmented twice: its
+    rays are two renders, and the confidence sampler takes each (image, segment) apart (it pooled the two
+    copies' rays when rays were keyed by the store view row). Perspective's projections alike."""
+    from segprep.train.data import UNLABELED, ScanDataset, build_index, collate
+    from segprep.train.pseudo_labels import confidence_sampler
+
+    cfg = tiny(data, max_points=2000)
+    index = build_index(cfg)
+    row = index.unlabeled[0]
+    dataset = ScanDataset(cfg, index)
+    first, second = dataset[(UNLABELED, row, 0, 0)], dataset[(UNLABELED, row, 0, 1)]
+    batch = collate([first, second])
+    R, V = len(first.ray_origin), len(index.views_of[row])
+    image = batch.ray_image.numpy()
+    assert len(np.unique(image[:R])) == len(np.unique(image[R:])) == V and not set(image[:R]) & set(image[R:])
+    # the same image ids for the same view within an item, whatever order its rays come in
+    assert all(len(set(image[:R][first.ray_view == v])) == 1 for v in index.views_of[row])
+    C = 4
+    probs = torch.zeros((2 * R, C), dtype=torch.float64)
+    probs[:R, 1], probs[R:, 2] = 1.0, 1.0  # the two copies disagree everywhere
+    pl = confidence_sampler(probs, batch.ray_image, batch.ray_segment, threshold=10.0)
+    masked = batch.ray_segment.numpy() > 0
+    assert masked[:R].any()
+    assert set(pl.labels.numpy()[:R][masked[:R]]) == {1} and set(pl.labels.numpy()[R:][masked[R:]]) == {2}
 
 
 def test_augmentation_moves_points_and_rays_alike(data):

@@ -1,7 +1,8 @@
 """Dataset readers: each lists `ScanInfo` records and loads `Scan`s (see records.py).
 
 A reader has `name`, `root`, `version`, `split`, `scans`, and the methods `verify(info) -> int`
-(stat the scan's files, return its point count) and `load(info) -> Scan`.
+(stat the scan's files, return its point count) and `load(info) -> Scan`, which need no more than the
+ScanInfo: a reader given the scans of a store reads none of the dataset's index.
 """
 
 from __future__ import annotations
@@ -13,9 +14,12 @@ from segprep.errors import InputError
 DATASETS = ("nuscenes", "semantickitti", "scribblekitti")
 
 
-def open_dataset(name: str, root: str | Path, version: str | None = None, split: str = "all", cameras: bool = True):
+def open_dataset(name: str, root: str | Path, version: str | None = None, split: str = "all", cameras: bool = True,
+                 scans: list | None = None):
     """The reader of dataset `name` at `root`, restricted to `split`; `cameras=False` for LiDAR-only work
-    (train, eval, predict), which then needs no camera image on disk."""
+    (train, eval, predict), which then needs no camera image on disk. `scans`: the records to read, e.g. a
+    store's (segprep.store.calib.read_scans), instead of the dataset's index: nuScenes' JSON tables, which
+    for v1.0-trainval take ~50 s and ~5 GB in every process that parses them, are then not read."""
     if name == "nuscenes":
         from segprep.datasets.nuscenes import NuScenesReader as Reader
     elif name == "semantickitti":
@@ -24,4 +28,4 @@ def open_dataset(name: str, root: str | Path, version: str | None = None, split:
         from segprep.datasets.semantickitti import ScribbleKittiReader as Reader
     else:
         raise InputError(None, f"unknown dataset {name!r} (expected one of {', '.join(DATASETS)})")
-    return Reader(Path(root), version=version, split=split, cameras=cameras)
+    return Reader(Path(root), version=version, split=split, cameras=cameras, scans=scans)

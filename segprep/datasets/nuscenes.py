@@ -69,7 +69,8 @@ class NuScenesReader:
 
     name = "nuscenes"
 
-    def __init__(self, root, version: str | None = None, split: str = "all", cameras: bool = True):
+    def __init__(self, root, version: str | None = None, split: str = "all", cameras: bool = True,
+                 scans: list[ScanInfo] | None = None):
         self.root = Path(root)
         self.cameras = cameras  # False: LiDAR only (views from the tables are kept; images are never opened)
         if not self.root.is_dir():
@@ -82,7 +83,12 @@ class NuScenesReader:
         if split not in allowed:
             raise InputError(None, f"split {split!r} does not belong to {self.version} (choose one of {', '.join(allowed)})")
         self.split = split
-        self.scans: list[ScanInfo] = self._index()
+        if scans is None:
+            self.scans: list[ScanInfo] = self._index()
+            return
+        self.scans = list(scans)  # e.g. a store's: their label files hold indices of this root's category table
+        if any(s.label is not None for s in self.scans):
+            self._check_categories(self._table("category"), self.table_root / "category.json")
 
     # --- tables ------------------------------------------------------------------------------------
 

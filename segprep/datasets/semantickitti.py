@@ -86,7 +86,8 @@ class SemanticKittiReader:
     name = "semantickitti"
     label_dir = "labels"
 
-    def __init__(self, root, version: str | None = None, split: str = "all", cameras: bool = True):
+    def __init__(self, root, version: str | None = None, split: str = "all", cameras: bool = True,
+                 scans: list[ScanInfo] | None = None):
         self.root = Path(root)
         self.version = None  # KITTI has no versions; accepted for a uniform reader interface
         self.cameras = cameras  # False: LiDAR only (no image_2 needed; every scan has views=())
@@ -100,12 +101,15 @@ class SemanticKittiReader:
             if not any(self.root.iterdir()):
                 raise InputError(self.root, f"{self.name} dataset root is empty")
             raise InputError(self.root, "no sequences/ folder (expected sequences/SS/velodyne/*.bin)")
+        self._calib: dict[str, dict[str, np.ndarray]] = {}
+        if scans is not None:
+            self.scans: list[ScanInfo] = list(scans)
+            return
         present = sorted(p.name for p in seq_root.iterdir() if p.is_dir() and re.fullmatch(r"\d\d", p.name))
         if not present:
             raise InputError(seq_root, "no sequence folders (expected two-digit names: 00, 01, ...)")
         wanted = [s for s in present if split == "all" or sequence_split(s) == split]
-        self._calib: dict[str, dict[str, np.ndarray]] = {}
-        self.scans: list[ScanInfo] = []
+        self.scans = []
         for seq in wanted:
             self.scans.extend(self._sequence(seq))
 
@@ -223,7 +227,9 @@ class SemanticKittiReader:
 
     # --- data --------------------------------------------------------------------------------
     def calib(self, sequence: str) -> dict[str, np.ndarray]:
-        """The parsed calib.txt of a sequence of this split: {"P0".."P3", "Tr": (3, 4)}."""
+        """The parsed calib.txt of a sequence: {"P0".."P3", "Tr": (3, 4)}."""
+        if sequence not in self._calib:  # a reader given its scans has read no calib.txt yet
+            self._calib[sequence] = self._read_sequence_calib(self.root / "sequences" / sequence / "calib.txt")
         return self._calib[sequence]
 
     def lidar_poses(self, sequence: str) -> np.ndarray:
@@ -231,7 +237,7 @@ class SemanticKittiReader:
         d = self.root / "sequences" / sequence
         n = sum(1 for s in self.scans if s.id.startswith(sequence + "/"))
         P = self._read_lines(d / "poses.txt", n, 12, "pose").reshape(n, 3, 4)
-        Tr = self._calib[sequence]["Tr"]
+        Tr = self.calib(sequence)["Tr"]
         Tr4 = make_T(Tr[:, :3], Tr[:, 3])
         P4 = np.tile(np.eye(4), (n, 1, 1))
         P4[:, :3] = P

@@ -10,6 +10,7 @@ replaces it under the segment ids being copied.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import time
 from collections.abc import Callable, Iterable
@@ -32,7 +33,7 @@ from segprep.rays.store import (
     ray_parameters,
 )
 from segprep.store import open_store
-from segprep.store.calib import read_view_calibration
+from segprep.store.calib import read_scans, read_view_calibration
 from segprep.store.sharded import ShardedGroup, hold_for_reading, warn_if_left_undone
 from segprep.voxel_grid import VoxelGrid
 
@@ -56,32 +57,35 @@ def check_parameters(method: str, stride: int | None, near: float, far: float, s
 
 class StoreScans:
     """Points of the store's scans, read through the dataset reader; the last scan is kept. LiDAR only:
-    the cameras are the store's views, so no image has to be on disk."""
+    the cameras are the store's views, so no image has to be on disk, and the scans are the store's, so
+    no dataset table is parsed."""
 
     def __init__(self, top, root: Path, dataset: str):
         meta = top.attrs["segprep"]
+        self.infos = [dataclasses.replace(s, label=None) for s in read_scans(top)]  # points only
         self.reader = open_dataset(dataset, root, version=meta.get("version"), split=meta.get("split", "all"),
-                                   cameras=False)
-        by_id = {s.id: s for s in self.reader.scans}
-        scans = top["scans"]
-        ids = scans["id"][...].tolist()
-        self.num_points = np.asarray(scans["num_points"][...], dtype=np.int64)
-        missing = [s for s in ids if s not in by_id]
-        if missing:
-            raise InputError(root, f"scan {missing[0]} of the store is not in this dataset "
-                                   f"({len(missing)} missing; another dataset root, version or split?)")
-        self.infos = [by_id[s] for s in ids]
+                                   cameras=False, scans=self.infos)
+        self.num_points = np.asarray(top["scans"]["num_points"][...], dtype=np.int64)
         self._cached: tuple[int, np.ndarray] | None = None
         self.read_time = 0.0
+        first = self.reader.root / self.infos[0].lidar
+        if not first.is_file():  # another dataset root is told before anything is written
+            raise InputError(first, f"LiDAR file of the store's first scan is missing (is {root} the dataset the "
+                                    "store was made from?)")
+
+    def check(self, k: int) -> None:
+        """Refuse scan `k` whose LiDAR file is missing or has another point count than calib saw."""
+        n = self.reader.verify(self.infos[k])
+        if n != self.num_points[k]:
+            raise InputError(self.reader.root / self.infos[k].lidar,
+                             f"scan has {n} points, the store's scans table says {self.num_points[k]} "
+                             "(files changed since calib?)")
 
     def points(self, k: int) -> np.ndarray:
         if self._cached is None or self._cached[0] != k:
             t0 = time.perf_counter()
+            self.check(k)
             pts = self.reader.load(self.infos[k]).points
-            if len(pts) != self.num_points[k]:
-                raise InputError(self.reader.root / self.infos[k].lidar,
-                                 f"scan has {len(pts)} points, the store's scans table says {self.num_points[k]} "
-                                 "(files changed since calib?)")
             self._cached = (k, np.asarray(pts[:, :3], dtype=np.float64))
             self.read_time += time.perf_counter() - t0
         return self._cached[1]

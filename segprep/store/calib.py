@@ -72,6 +72,15 @@ def read_view_calibration(top, store: str | Path, rows=slice(None),
     return out
 
 
+def read_scans(top) -> list[ScanInfo]:
+    """The store's scans table as the records calib wrote it from (views=(): the cameras are group views)."""
+    t = top["scans"]
+    columns = {c: t[c][...].tolist() for c in ("id", "token", "lidar", "label", "split", "timestamp_us")}
+    return [ScanInfo(id=str(i), lidar=str(lidar), label=str(label) or None, split=str(split), timestamp_us=int(t_us),
+                     token=str(token))
+            for i, token, lidar, label, split, t_us in zip(*columns.values())]
+
+
 def views_table(scans: list[ScanInfo]) -> dict[str, np.ndarray]:
     """Columns of group `views`: one row per (scan, camera), in scan then camera order."""
     rows = [(i, s, v) for i, s in enumerate(scans) for v in s.views]

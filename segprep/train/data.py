@@ -106,7 +106,7 @@ def build_index(cfg: TrainConfig) -> DataIndex:
     from segprep.datasets import open_dataset
     from segprep.datasets.subsets import labeled_ids
     from segprep.store import open_store
-    from segprep.store.calib import read_view_calibration
+    from segprep.store.calib import read_scans, read_view_calibration
     from segprep.voxel_grid import VoxelGrid
 
     store_path = Path(cfg.store)
@@ -115,39 +115,33 @@ def build_index(cfg: TrainConfig) -> DataIndex:
     meta = dict(top.attrs["segprep"])
     version = cfg.version if cfg.version is not None else meta.get("version")
     split = meta.get("split", "all")
-    # nuScenes: every split of the root (the store's scans are looked up by id), so that the validation takes
-    # its split from this reader too and a process parses the JSON tables once; KITTI's index is a file
-    # listing, read for the store's split only (images: in the store)
-    index_split = "all" if cfg.dataset == "nuscenes" else split
-    reader = open_dataset(cfg.dataset, cfg.root, version=version, split=index_split, cameras=False)
+    # the store's scans, whose files the reader checks below: no process (one per GPU) parses the dataset's
+    # index (nuScenes trainval's JSON tables: ~50 s, ~5 GB); the validation takes its split from them too
+    # when the store holds it (split all)
+    infos = read_scans(top)
+    reader = open_dataset(cfg.dataset, cfg.root, version=version, split=split, cameras=False, scans=infos)
     scans = top["scans"]
-    ids = [str(x) for x in scans["id"][...]]
-    splits = [str(x) for x in scans["split"][...]]
+    ids = [s.id for s in infos]
+    splits = [s.split for s in infos]
     has_labels = np.asarray(scans["has_labels"][...], dtype=bool)
     stored_labeled = np.asarray(scans["labeled"][...], dtype=bool)
-    by_id = {s.id: s for s in reader.scans}
-    missing = [i for i, s in zip(ids, splits) if s == "train" and i not in by_id]
-    if missing:
-        raise InputError(cfg.root, f"{len(missing)} train scans of the store are not in this dataset root "
-                                   f"(first: {missing[0]}): the store was made from another dataset")
     train_rows = [r for r, s in enumerate(splits) if s == "train"]
     if not train_rows:
         raise InputError(store_path, f"holds no train scans (its split is {split!r}): training needs a store "
                                      "whose split has train scans (segprep calib --split all, train or mini_train)")
     stored_points = np.asarray(scans["num_points"][...], dtype=np.int64)
     for r in train_rows:  # file sizes only (cheap, no image opened): refuse bad scans before training
-        n = reader.verify(by_id[ids[r]])
+        n = reader.verify(infos[r])
         if n != stored_points[r]:
-            raise InputError(Path(cfg.root) / by_id[ids[r]].lidar, f"scan has {n} points, the store's scans table "
-                                                                   f"says {stored_points[r]} (files changed since calib?)")
+            raise InputError(Path(cfg.root) / infos[r].lidar, f"scan has {n} points, the store's scans table says "
+                                                              f"{stored_points[r]} (files changed since calib?)")
     if cfg.labeled_fraction is not None or cfg.labeled_list is not None:
-        infos = [by_id[ids[r]] for r in train_rows]
-        chosen = labeled_ids(infos, cfg.labeled_fraction, cfg.split_seed,
+        chosen = labeled_ids([infos[r] for r in train_rows], cfg.labeled_fraction, cfg.split_seed,
                              None if cfg.labeled_list is None else Path(cfg.labeled_list))
         labeled = [r for r in train_rows if ids[r] in chosen]
     else:
         labeled = [r for r in train_rows if stored_labeled[r] and has_labels[r]]
-    labeled = [r for r in labeled if by_id[ids[r]].label is not None]
+    labeled = [r for r in labeled if infos[r].label is not None]
     if not labeled:
         raise InputError(store_path, "the labeled subset is empty: no train scan of the store is labeled "
                                      "(calib --labeled-fraction / --labeled-list, or train --labeled-fraction)")
@@ -168,7 +162,7 @@ def build_index(cfg: TrainConfig) -> DataIndex:
     K, T = calib["K"], calib[tname]
     grid = VoxelGrid.preset(cfg.dataset)
     index = DataIndex(cfg.dataset, str(cfg.root), str(cfg.store), reader.version, split, ids,
-                      {r: by_id[ids[r]] for r in train_rows}, labeled, unlabeled, views_of, hw, K, T, grid=grid,
+                      {r: infos[r] for r in train_rows}, labeled, unlabeled, views_of, hw, K, T, grid=grid,
                       reader=reader)
     if split == "mini_train" and len(train_rows) < len(ids):
         from segprep.datasets.nuscenes import official_splits
@@ -422,19 +416,21 @@ class Batch:
     ray_origin: torch.Tensor  # (R, 3) float64
     ray_direction: torch.Tensor  # (R, 3) float64
     ray_batch: torch.Tensor  # (R,) int64
-    ray_view: torch.Tensor  # (R,) int64 store view row
+    # (R,) int64 image of the ray in the batch: one id per (item, store view), so that a scan drawn twice into
+    # a batch (pools that wrap around at an epoch's end) gives two images, not one image's segments pooled
+    ray_image: torch.Tensor
     ray_segment: torch.Tensor  # (R,) int64
     ray_uv: torch.Tensor  # (R, 2) float32
     proj_point: torch.Tensor  # (Q,) int64 row into points
-    proj_view: torch.Tensor
+    proj_image: torch.Tensor  # (Q,) int64 as ray_image
     proj_segment: torch.Tensor
     lidar_point: torch.Tensor  # (L,) int64 row into points (config lidar_rays)
     lidar_origin: torch.Tensor  # (L, 3) float64 origin of each of those rays
     scan_ids: list[str]
     keys: list[tuple]
 
-    _TENSORS = ("points", "labels", "ray_origin", "ray_direction", "ray_batch", "ray_view", "ray_segment", "ray_uv",
-                "proj_point", "proj_view", "proj_segment", "lidar_point", "lidar_origin")
+    _TENSORS = ("points", "labels", "ray_origin", "ray_direction", "ray_batch", "ray_image", "ray_segment", "ray_uv",
+                "proj_point", "proj_image", "proj_segment", "lidar_point", "lidar_origin")
 
     def to(self, device, non_blocking: bool = False) -> Batch:
         kw = {n: getattr(self, n).to(device, non_blocking=non_blocking) for n in self._TENSORS}
@@ -454,27 +450,30 @@ class Batch:
 def collate(items: list[Item]) -> Batch:
     """Concatenate items (labeled first, as the sampler orders them) with batch indices."""
     pts, lab, o, d, rb, rv, rs, ruv, qp, qv, qs, lp, lo = ([] for _ in range(13))
-    offset = 0
+    offset = images = 0
     for b, it in enumerate(items):
         n = len(it.points)
         pts.append(np.concatenate([np.full((n, 1), b, np.float32), it.points], axis=1))
         lab.append(it.labels)
+        views = [v for v in (it.ray_view, it.proj_view) if v is not None]
+        views = np.unique(np.concatenate(views)) if views else np.zeros(0, np.int64)  # the item's store view rows
         if it.ray_origin is not None:
             r = len(it.ray_origin)
             o.append(it.ray_origin)
             d.append(it.ray_direction)
             rb.append(np.full(r, b, np.int64))
-            rv.append(it.ray_view)
+            rv.append(images + np.searchsorted(views, it.ray_view))
             rs.append(it.ray_segment)
             ruv.append(it.ray_uv)
         if it.proj_point is not None:
             qp.append(it.proj_point + offset)
-            qv.append(it.proj_view)
+            qv.append(images + np.searchsorted(views, it.proj_view))
             qs.append(it.proj_segment)
         if it.lidar_point is not None:
             lp.append(it.lidar_point + offset)
             lo.append(np.broadcast_to(it.lidar_origin, (len(it.lidar_point), 3)))
         offset += n
+        images += len(views)
 
     def cat(parts, shape, dtype):
         return torch.from_numpy(np.ascontiguousarray(np.concatenate(parts) if parts else np.zeros(shape, dtype)))
@@ -483,8 +482,8 @@ def collate(items: list[Item]) -> Batch:
         points=cat(pts, (0, 5), np.float32), labels=cat(lab, (0,), np.int64), batch_size=len(items),
         num_labeled=sum(1 for it in items if it.kind == LABELED),
         ray_origin=cat(o, (0, 3), np.float64), ray_direction=cat(d, (0, 3), np.float64),
-        ray_batch=cat(rb, (0,), np.int64), ray_view=cat(rv, (0,), np.int64), ray_segment=cat(rs, (0,), np.int64),
-        ray_uv=cat(ruv, (0, 2), np.float32), proj_point=cat(qp, (0,), np.int64), proj_view=cat(qv, (0,), np.int64),
+        ray_batch=cat(rb, (0,), np.int64), ray_image=cat(rv, (0,), np.int64), ray_segment=cat(rs, (0,), np.int64),
+        ray_uv=cat(ruv, (0, 2), np.float32), proj_point=cat(qp, (0,), np.int64), proj_image=cat(qv, (0,), np.int64),
         proj_segment=cat(qs, (0,), np.int64), lidar_point=cat(lp, (0,), np.int64),
         lidar_origin=cat(lo, (0, 3), np.float64), scan_ids=[it.scan_id for it in items],
         keys=[(it.kind, it.row) for it in items])

@@ -616,7 +616,7 @@ class Trainer:
                 with torch.no_grad():
                     probs = torch.softmax(ray_logits.detach(), dim=1)
                     if cfg.mode == "nerf":
-                        pl = confidence_sampler(probs, batch.ray_view, batch.ray_segment, cfg.threshold,
+                        pl = confidence_sampler(probs, batch.ray_image, batch.ray_segment, cfg.threshold,
                                                 log_base=cfg.entropy_log_base)
                         targets = pl.labels
                         values["segments"] = torch.tensor(float(pl.segment_id.numel()))
@@ -639,7 +639,7 @@ class Trainer:
         if cfg.mode == "perspective":
             with torch.no_grad():
                 probs = torch.softmax(point_logits.detach(), dim=1)
-                pp = perspective_pseudo_labels(probs, batch.proj_point, batch.proj_view, batch.proj_segment,
+                pp = perspective_pseudo_labels(probs, batch.proj_point, batch.proj_image, batch.proj_segment,
                                                threshold=cfg.threshold if cfg.perspective_entropy_filter else None,
                                                log_base=cfg.entropy_log_base)
                 plabels = torch.where(labeled_pts, IGNORE, pp.point_labels)

@@ -1,10 +1,12 @@
 """`segprep eval`: LiDAR-only inference with a run's inference model, per-class IoU and mIoU.
 
-Metric (the benchmarks' definition): over all points of the split whose ground truth is a training
+Metric (nuScenes lidarseg's, the devkit's np.nanmean): over all points of the split whose ground truth is a training
 class (ignore excluded; the prediction at those points is always one of the classes), a confusion
 matrix M[gt, pred]; IoU_c = TP / (TP + FP + FN). A class absent from both the ground truth and the
 predictions (TP + FP + FN = 0) has IoU NaN ("null" in the JSON) and is left out of the mean: mIoU is
-the mean over the other classes, x 100. nuScenes has 16 classes, SemanticKITTI / ScribbleKITTI 19.
+the mean over the other classes, x 100. semantic-kitti-api counts such a class as IoU 0 instead: the same
+mIoU whenever every class occurs in the split, as on the full sequence 08, and a higher one here otherwise.
+nuScenes has 16 classes, SemanticKITTI / ScribbleKITTI 19.
 ScribbleKITTI's val split is read from the full `labels/` (its reader does so).
 
 Outputs: RUN_DIR/eval_<split>.json (per-class IoU, mIoU, accuracy, point counts, scans, model step)
