@@ -1,5 +1,6 @@
-"""What a process pays to know the scans of a nuScenes v1.0-trainval store: the dataset's JSON tables, or
-the store's scans table (what rays, train and viz read; eval, predict and calib parse the tables).
+"""What a process pays to know the scans of nuScenes v1.0-trainval: the dataset's JSON tables, LiDAR only
+(eval, predict, a validation split the store lacks) or with the cameras (calib), or a store's scans table
+(rays, train, viz).
 
 Writes tables of trainval's size (850 scenes, 34,000 samples, 77 sample_data and ego_pose rows per sample as
 in trainval: ~2.6 M each, ~1.7 GB of JSON) and a store's scans table, then times each way in a fresh
@@ -98,7 +99,7 @@ def write_store(root: Path, store: Path) -> None:
 
 TABLES = """
 from segprep.datasets import open_dataset
-reader = open_dataset("nuscenes", ROOT, split="all", cameras=False)
+reader = open_dataset("nuscenes", ROOT, split="all", cameras={cameras})
 """
 STORE = """
 import zarr
@@ -145,7 +146,10 @@ def main() -> None:
         n = len(json.loads((root / "v1.0-trainval" / "sample.json").read_text()))
         size = sum(p.stat().st_size for p in (root / "v1.0-trainval").iterdir())
         rows = []
-        for what, code in (("the dataset's JSON tables", TABLES), ("the store's scans table", STORE)):
+        cases = (("the dataset's JSON tables, LiDAR only", TABLES.format(cameras=False)),
+                 ("the dataset's JSON tables, with the cameras", TABLES.format(cameras=True)),
+                 ("the store's scans table", STORE))
+        for what, code in cases:
             runs = [measure(code, root, store) for _ in range(a.runs)]
             assert {r[2] for r in runs} == {n}
             rows.append((what, statistics.median(r[0] for r in runs), max(r[1] for r in runs)))
@@ -153,7 +157,8 @@ def main() -> None:
     print("| scans read from | s (median) | peak RSS GiB (max) |\n|---|---|---|")
     for what, seconds, rss in rows:
         print(f"| {what} | {seconds:.2f} | {rss:.2f} |")
-    print(f"ratio: {rows[0][1] / rows[1][1]:.0f}x the time, {rows[0][2] / rows[1][2]:.0f}x the memory")
+    print(f"tables (LiDAR only) / store: {rows[0][1] / rows[-1][1]:.0f}x the time, {rows[0][2] / rows[-1][2]:.0f}x "
+          "the memory")
     print(machine_line(f"numpy {np.__version__}"))
 
 

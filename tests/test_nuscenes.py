@@ -180,6 +180,27 @@ def test_reader_returns_what_the_writer_wrote(ds, reader):
                 assert np.linalg.norm(v.T_lidar_cam[:3, 3] - v.T_lidar_cam_lidar_time[:3, 3]) > 0.01
 
 
+def test_a_lidar_only_reader_reads_no_camera_or_sweep_record(tmp_path, ds, reader):
+    """cameras=False (eval, predict, validation): the same scans without views, and the records of cameras and
+    sweeps are dropped as the tables are parsed (trainval: 2.6 M sample_data and ego_pose records): here they
+    are removed or broken, and only the reader that needs the cameras notices."""
+    import dataclasses
+
+    root = _copy(ds, tmp_path / "d")
+    poses, data = root / "v1.0-mini" / "ego_pose.json", root / "v1.0-mini" / "sample_data.json"
+    cameras = {r["token"] for r in _table(root, "calibrated_sensor") if r["camera_intrinsic"]}
+    rows = _table(root, "sample_data")
+    seen = {r["ego_pose_token"] for r in rows if r["calibrated_sensor_token"] in cameras}
+    assert seen
+    # a sweep's records (the synthetic data has none) lacking every field but the token: never looked at
+    data.write_text(json.dumps(rows + [{"token": "sweep", "is_key_frame": False}]))
+    poses.write_text(json.dumps([r for r in _table(root, "ego_pose") if r["token"] not in seen] + [{"token": "x"}]))
+    lidar_only = NuScenesReader(root, cameras=False)
+    assert lidar_only.scans == [dataclasses.replace(s, views=()) for s in reader.scans]
+    with pytest.raises(InputError, match="points to an unknown ego_pose"):
+        NuScenesReader(root)
+
+
 def test_rig_is_the_real_one():
     T = W.sensor_T("LIDAR_TOP")
     np.testing.assert_allclose(T[:3, 3], [0.986, 0.0, 1.840], atol=0.01)

@@ -422,7 +422,7 @@ def test_stride_rays(nus, tmp_path):
 # ---- bad input: one line, exit code 2, nothing written --------------------------------------
 
 def test_rays_read_the_stores_scans_and_parse_no_dataset_table(reference, nus, store, monkeypatch):
-    """rays takes the scans from the store's scans table: nuScenes trainval's JSON tables (~50 s, ~5 GB in
+    """rays takes the scans from the store's scans table: nuScenes trainval's JSON tables (~20 s, ~2 GB in
     each of the processes a sharded job starts, benchmarks/bench_index.py) are never parsed; the rays are
     the same bytes."""
     from segprep.datasets.nuscenes import NuScenesReader

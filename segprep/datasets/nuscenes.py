@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from collections.abc import Callable
 from functools import lru_cache
 from pathlib import Path
 
@@ -72,7 +73,7 @@ class NuScenesReader:
     def __init__(self, root, version: str | None = None, split: str = "all", cameras: bool = True,
                  scans: list[ScanInfo] | None = None):
         self.root = Path(root)
-        self.cameras = cameras  # False: LiDAR only (views from the tables are kept; images are never opened)
+        self.cameras = cameras  # False: LiDAR only (every scan has views=(); the camera records are not read)
         if not self.root.is_dir():
             raise InputError(self.root, "nuScenes dataset root does not exist or is not a directory")
         if not any(self.root.iterdir()):
@@ -106,7 +107,9 @@ class NuScenesReader:
             raise InputError(self.root / version, "table folder of this version does not exist")
         return version
 
-    def _table(self, name: str, required: bool = True) -> list[dict] | None:
+    def _table(self, name: str, required: bool = True, drop: Callable[[dict], bool] | None = None) -> list[dict] | None:
+        """The records of table `name`; those `drop` is true of are discarded as they are parsed (trainval's
+        sample_data and ego_pose hold 2.6 M records each, most of them of sweeps segprep never reads)."""
         path = self.table_root / f"{name}.json"
         if not path.is_file():
             if required:
@@ -114,10 +117,12 @@ class NuScenesReader:
             return None
         text = read_text(path, f"nuScenes table {name}.json")
         try:
-            rows = json.loads(text)
+            rows = json.loads(text, object_hook=None if drop is None else lambda r: None if drop(r) else r)
         except json.JSONDecodeError as e:
             raise InputError(path, f"not valid JSON ({e})") from None
         del text  # the tables of v1.0-trainval run to hundreds of MB
+        if drop is not None and isinstance(rows, list):
+            rows = [r for r in rows if r is not None]
         if not isinstance(rows, list) or not all(isinstance(r, dict) and "token" in r for r in rows):
             raise InputError(path, "not a nuScenes table (expected a JSON list of records, each with a token)")
         return rows
@@ -127,26 +132,29 @@ class NuScenesReader:
                  ("scene", "sample", "sample_data", "calibrated_sensor", "sensor", "ego_pose", "lidarseg", "category")}
         scenes = self._table("scene")
         samples = self._table("sample")
-        sample_data = self._table("sample_data")
         calibrated = self._table("calibrated_sensor")
         sensors = self._table("sensor")
-        ego_poses = self._table("ego_pose")
+        _require(sensors, ("channel",), paths["sensor"])
+        _require(calibrated, ("sensor_token",), paths["calibrated_sensor"])
+        channel_of_sensor = {r["token"]: r["channel"] for r in sensors}
+        cs_by_token = {r["token"]: r for r in calibrated}
+        channels = {LIDAR, *CAMERAS} if self.cameras else {LIDAR}
+        unread = {t for t, cs in cs_by_token.items()
+                  if cs["sensor_token"] in channel_of_sensor and channel_of_sensor[cs["sensor_token"]] not in channels}
+        # sweeps and the channels not read are dropped as they are parsed; what is kept is checked below
+        sample_data = self._table("sample_data", drop=lambda r: ("is_key_frame" in r and not r["is_key_frame"]) or
+                                  r.get("calibrated_sensor_token") in unread)
         lidarseg = self._table("lidarseg", required=False)
         if lidarseg is not None:
             self._check_categories(self._table("category"), paths["category"])
 
-        _require(sensors, ("channel",), paths["sensor"])
-        _require(calibrated, ("sensor_token",), paths["calibrated_sensor"])
         _require(scenes, ("name",), paths["scene"])
         _require(samples, ("scene_token", "timestamp"), paths["sample"])
         _require(sample_data, ("sample_token", "ego_pose_token", "calibrated_sensor_token", "filename",
                                "is_key_frame", "timestamp"), paths["sample_data"])
-        _require(ego_poses, ("translation", "rotation"), paths["ego_pose"])
         if lidarseg is not None:
             _require(lidarseg, ("sample_data_token", "filename"), paths["lidarseg"])
 
-        channel_of_sensor = {r["token"]: r["channel"] for r in sensors}
-        cs_by_token = {r["token"]: r for r in calibrated}
         scene_by_token = {r["token"]: r for r in scenes}
         sample_list = [(r["token"], r["scene_token"], _timestamp(r, paths["sample"], "sample")) for r in samples]
         # keyframe sample_data of each sample, by channel
@@ -160,9 +168,13 @@ class NuScenesReader:
             channel = channel_of_sensor.get(cs["sensor_token"])
             if channel is None:
                 raise InputError(paths["calibrated_sensor"], f"calibrated_sensor {cs['token']} points to an unknown sensor")
-            if channel == LIDAR or channel in CAMERAS:
+            if channel in channels:
                 _timestamp(r, paths["sample_data"], "sample_data")  # checked here: int() below cannot fail
                 data_of.setdefault(r["sample_token"], {})[channel] = r
+        del sample_data
+        posed = {r["ego_pose_token"] for chans in data_of.values() for r in chans.values()}
+        ego_poses = self._table("ego_pose", drop=lambda r: r.get("token") not in posed)
+        _require(ego_poses, ("translation", "rotation"), paths["ego_pose"])
         pose_by_token = {r["token"]: r for r in ego_poses}
         label_of = {} if lidarseg is None else {r["sample_data_token"]: r["filename"] for r in lidarseg}
 
@@ -195,7 +207,7 @@ class NuScenesReader:
             T_lidar_global = invert_T(T_ego_lidar) @ invert_T(T_g_ego_l)
             T_lidar_ego = invert_T(T_ego_lidar)
             views = []
-            for cam in CAMERAS:
+            for cam in CAMERAS if self.cameras else ():
                 sd = chans.get(cam)
                 if sd is None:
                     continue

@@ -116,7 +116,7 @@ def build_index(cfg: TrainConfig) -> DataIndex:
     version = cfg.version if cfg.version is not None else meta.get("version")
     split = meta.get("split", "all")
     # the store's scans, whose files the reader checks below: no process (one per GPU) parses the dataset's
-    # index (nuScenes trainval's JSON tables: ~50 s, ~5 GB); the validation takes its split from them too
+    # index (nuScenes trainval's JSON tables: ~20 s, ~2 GB); the validation takes its split from them too
     # when the store holds it (split all)
     infos = read_scans(top)
     reader = open_dataset(cfg.dataset, cfg.root, version=version, split=split, cameras=False, scans=infos)
