@@ -63,14 +63,14 @@ def main() -> None:
             time.sleep(PEER_EXIT_DELAY_S)
         _exit(e.exit_code)
     except Exception as e:  # bad input (2), a diverged run, the environment failing (disk full), a bug (1)
-        if stop.signal is not None:  # the Stopped turned into another error on its way up
+        told = isinstance(e, (InputError, TrainingDiverged, ProcessLost))
+        bug = not told and not isinstance(e, OSError)
+        if bug and stop.signal is not None:  # what the Stopped turned into (an import it cut short: TypeError)
             typer.echo(interrupted_line(sys.argv[1:], f"stopped by {stop.name}"), err=True)
             _exit(128 + stop.signal)
-        told = isinstance(e, (InputError, TrainingDiverged, ProcessLost))
         if not told and os.environ.get("SEGPREP_DEBUG"):
             traceback.print_exc()
         line, code = failure_line(e)
-        bug = not told and not isinstance(e, OSError)
         typer.echo(f"error: {line}" + (" (set SEGPREP_DEBUG=1 for a traceback)" if bug else ""), err=True)
         _exit(code)
     if code == INTERRUPTED:  # Typer's exit code for Ctrl-C, after which it prints nothing

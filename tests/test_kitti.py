@@ -190,6 +190,10 @@ def test_reader_matches_world(skitti):
     P2 = r.calib("00")["P2"]
     t2 = np.linalg.solve(P2[:, :3], P2[:, 3])
     np.testing.assert_allclose(invert_T(v.T_lidar_cam), make_T(np.eye(3), t2) @ Tr4, atol=1e-12)
+    one = SemanticKittiReader(skitti, split="train", scans=[r.scans[1]])  # as viz opens a store's scan
+    np.testing.assert_array_equal(one.lidar_poses("00"), poses)
+    np.testing.assert_array_equal(one.calib("00")["P2"], P2)
+    np.testing.assert_array_equal(one.load(r.scans[1]).points, got.points)
 
 
 def test_splits(skitti):

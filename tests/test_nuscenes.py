@@ -195,10 +195,20 @@ def test_a_lidar_only_reader_reads_no_camera_or_sweep_record(tmp_path, ds, reade
     # a sweep's records (the synthetic data has none) lacking every field but the token: never looked at
     data.write_text(json.dumps(rows + [{"token": "sweep", "is_key_frame": False}]))
     poses.write_text(json.dumps([r for r in _table(root, "ego_pose") if r["token"] not in seen] + [{"token": "x"}]))
-    lidar_only = NuScenesReader(root, cameras=False)
-    assert lidar_only.scans == [dataclasses.replace(s, views=()) for s in reader.scans]
+    expected = [dataclasses.replace(s, views=()) for s in reader.scans]
+    assert NuScenesReader(root, cameras=False).scans == expected
     with pytest.raises(InputError, match="points to an unknown ego_pose"):
         NuScenesReader(root)
+    del next(r for r in rows if r["calibrated_sensor_token"] in cameras)["filename"]
+    data.write_text(json.dumps(rows))
+    assert NuScenesReader(root, cameras=False).scans == expected
+    with pytest.raises(InputError, match="lacks the field 'filename'"):
+        NuScenesReader(root)
+    # a record is dropped whole, not a part of one: a null record or one without a token is still refused
+    for bad in (None, {"is_key_frame": False}):
+        data.write_text(json.dumps(rows + [bad]))
+        with pytest.raises(InputError, match="not a nuScenes table"):
+            NuScenesReader(root, cameras=False)
 
 
 def test_rig_is_the_real_one():

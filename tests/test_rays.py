@@ -422,22 +422,23 @@ def test_stride_rays(nus, tmp_path):
 # ---- bad input: one line, exit code 2, nothing written --------------------------------------
 
 def test_rays_read_the_stores_scans_and_parse_no_dataset_table(reference, nus, store, monkeypatch):
-    """rays takes the scans from the store's scans table: nuScenes trainval's JSON tables (~20 s, ~2 GB in
+    """rays takes the scans from the store's scans table: nuScenes trainval's JSON tables (~20 s, ~2.3 GiB in
     each of the processes a sharded job starts, benchmarks/bench_index.py) are never parsed; the rays are
     the same bytes."""
     from segprep.datasets.nuscenes import NuScenesReader
 
-    def no_tables(self):
-        raise AssertionError("the dataset's tables were parsed")
+    def no_tables(self, *args, **kwargs):
+        raise AssertionError("the dataset's tables were read")
 
     monkeypatch.setattr(NuScenesReader, "_index", no_tables)
+    monkeypatch.setattr(NuScenesReader, "_table", no_tables)
     run_rays(store, nus[0], views_per_shard=2)
     assert digest(store) == reference["plain_digest"]
 
 
 def test_bad_root_without_the_stores_scans_writes_nothing(reference, nus, store, tmp_path):
     """Another dataset root (here: one whose LiDAR files are elsewhere) is refused before the group is created
-    or an --overwrite empties it, naming the store's first scan."""
+    or an --overwrite empties it, naming the store's first scan's file."""
     other = tmp_path / "other"
     shutil.copytree(nus[0], other, ignore=shutil.ignore_patterns("*.pcd.bin"))
     done = tmp_path / "done.zarr"
@@ -445,8 +446,8 @@ def test_bad_root_without_the_stores_scans_writes_nothing(reference, nus, store,
     first = str(open_store(store)["scans"]["lidar"][0])
     for target, extra in ((store, ()), (done, ("--overwrite",))):
         line = one_error_line(rays_cli(target, other, *extra))
-        assert line == (f"error: {other / first}: LiDAR file of the store's first scan is missing (is {other} "
-                        "the dataset the store was made from?)")
+        assert line == (f"error: {other / first}: LiDAR file is missing (a scan of the store: is {other} the "
+                        "dataset the store was made from?)")
     assert not (store / "rays").exists() and digest(done) == reference["plain_digest"]
 
 

@@ -804,10 +804,9 @@ def _(ctx):
 
 
 @case("rays", "scan with other points than at calib")
-def _(ctx):  # the reader finds the scan's label file disagreeing first, and names both
-    exp = rays_scan_fault(ctx, lambda p: truncate(p, 20 * 100), r"has \d+ labels but samples/LIDAR_TOP/.* has \d+ points")
-    exp.file = nus_lidarseg(exp.file.parents[2], exp.file)
-    return exp
+def _(ctx):  # rays reads no label file: the point count disagrees with the store's
+    return rays_scan_fault(ctx, lambda p: truncate(p, 20 * 100),
+                           r"scan has \d+ points, the store's scans table says \d+ \(files changed since calib\?\)")
 
 
 @case("rays", "empty scan")

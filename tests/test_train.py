@@ -1052,31 +1052,41 @@ def test_sampler_shards_mixes_and_is_deterministic():
         again.check_state(MixedBatchSampler(lab, unl, 1, 2, seed=5, rank=0, world_size=1).state_dict())
 
 
-def test_a_scan_drawn_twice_into_a_batch_is_two_images_to_the_confidence_sampler(data):
+@pytest.mark.parametrize("mode", ["nerf", "perspective"])
+def test_a_scan_drawn_twice_into_a_batch_is_two_images_to_the_segments(data, mode):
     """A pool that wraps around at an epoch's end can put one scan twice into a batch, augmented twice: its
-    rays are two renders, and the confidence sampler takes each (image, segment) apart (it pooled the two
-    copies' rays when rays were keyed by the store view row). Perspective's projections alike."""
+    rays are two renders (its projections two predictions), and the confidence sampler (perspective's segment
+    labels) takes each (image, segment) apart; it pooled the two copies when keyed by the store view row."""
     from segprep.train.data import UNLABELED, ScanDataset, build_index, collate
-    from segprep.train.pseudo_labels import confidence_sampler
+    from segprep.train.pseudo_labels import confidence_sampler, perspective_pseudo_labels
 
-    cfg = tiny(data, max_points=2000)
+    cfg = tiny(data, max_points=2000, mode=mode)
     index = build_index(cfg)
     row = index.unlabeled[0]
     dataset = ScanDataset(cfg, index)
     first, second = dataset[(UNLABELED, row, 0, 0)], dataset[(UNLABELED, row, 0, 1)]
     batch = collate([first, second])
-    R, V = len(first.ray_origin), len(index.views_of[row])
-    image = batch.ray_image.numpy()
-    assert len(np.unique(image[:R])) == len(np.unique(image[R:])) == V and not set(image[:R]) & set(image[R:])
-    # the same image ids for the same view within an item, whatever order its rays come in
-    assert all(len(set(image[:R][first.ray_view == v])) == 1 for v in index.views_of[row])
-    C = 4
-    probs = torch.zeros((2 * R, C), dtype=torch.float64)
-    probs[:R, 1], probs[R:, 2] = 1.0, 1.0  # the two copies disagree everywhere
-    pl = confidence_sampler(probs, batch.ray_image, batch.ray_segment, threshold=10.0)
-    masked = batch.ray_segment.numpy() > 0
-    assert masked[:R].any()
-    assert set(pl.labels.numpy()[:R][masked[:R]]) == {1} and set(pl.labels.numpy()[R:][masked[R:]]) == {2}
+    views = first.ray_view if mode == "nerf" else first.proj_view
+    n = len(views)  # the first copy's rays (projections: the copies' points are drawn apart, so their counts differ)
+    image = (batch.ray_image if mode == "nerf" else batch.proj_image).numpy()
+    segment = (batch.ray_segment if mode == "nerf" else batch.proj_segment).numpy()
+    V = len(index.views_of[row])
+    assert len(set(image[:n])) == len(set(image[n:])) == V
+    assert not set(image[:n]) & set(image[n:])
+    assert all(len(set(image[:n][views == v])) == 1 for v in index.views_of[row])  # one id per view and item
+    C, masked = 4, segment > 0
+    assert masked[:n].any()
+    if mode == "nerf":
+        probs = torch.zeros((len(image), C), dtype=torch.float64)
+        probs[:n, 1], probs[n:, 2] = 1.0, 1.0  # the two copies disagree everywhere
+        labels = confidence_sampler(probs, batch.ray_image, batch.ray_segment, threshold=10.0).labels.numpy()
+    else:
+        N1 = len(first.points)
+        probs = torch.zeros((len(batch.points), C), dtype=torch.float64)
+        probs[:N1, 1], probs[N1:, 2] = 1.0, 1.0
+        pp = perspective_pseudo_labels(probs, batch.proj_point, batch.proj_image, batch.proj_segment)
+        labels = pp.segments.labels.numpy()
+    assert set(labels[:n][masked[:n]]) == {1} and set(labels[n:][masked[n:]]) == {2}
 
 
 def test_augmentation_moves_points_and_rays_alike(data):
@@ -1176,6 +1186,11 @@ def test_bad_input_is_one_line_exit_2(data, tmp_path):
     val_only = tmp_path / "val.zarr"
     _check(segprep_cli("calib", "--dataset", "nuscenes", "--root", data["n_root"], "--store", val_only, "--split", "val"))
     refused(r"holds no train scans \(its split is 'val'\)", store=str(val_only), mode="sup-only")
+    refused(r"was made from v1.0-mini, not --version v1.0-trainval", version="v1.0-trainval")  # its scans are the store's
+    elsewhere = tmp_path / "elsewhere"  # the dataset without its LiDAR files: another root
+    shutil.copytree(data["n_root"], elsewhere, ignore=shutil.ignore_patterns("*.pcd.bin"))
+    refused(rf"LiDAR file is missing \(a scan of the store: is {re.escape(str(elsewhere))} the dataset the store was "
+            r"made from\?\)", root=str(elsewhere))
     # through the CLI: one line on stderr, exit code 2
     for args, msg in [(("--mode", "foo"), "unknown mode 'foo'"), (("--store", no_rays), "no rays group"),
                       (("--split-seed", 3), "split_seed 3 seeds the labeled_fraction draw, and no labeled_fraction"),

@@ -7,7 +7,9 @@
   v1.0-trainval: all, train, val; v1.0-test: all, test. Any other combination is an InputError.
 - Scans are the LIDAR_TOP keyframes (one per sample), ordered by scene name, then timestamp.
   `ScanInfo.split` is the official split (train / val / test) of the scan's scene.
-- Views: the sample's camera keyframes in the order of `CAMERAS` (absent cameras are skipped).
+- Views: the sample's camera keyframes in the order of `CAMERAS` (absent cameras are skipped); none with
+  `cameras=False`, which then reads no camera record. Sweeps and radars are never read: their records are
+  dropped as the tables are parsed.
   `T_lidar_cam = inv(T_ego<-lidar) inv(T_global<-ego(t_lidar)) T_global<-ego(t_cam) T_ego<-cam` (what
   the devkit's `map_pointcloud_to_image` uses, inverted); `T_lidar_cam_lidar_time =
   inv(T_ego<-lidar) T_ego<-cam` (rig only, as if the camera fired at the LiDAR time).
@@ -47,6 +49,7 @@ SPLITS_OF_VERSION = {
     "v1.0-test": ("all", "test"),
 }
 LIDAR = "LIDAR_TOP"
+_DROPPED = object()  # a record NuScenesReader._table discards as it parses
 CAMERAS = ("CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT")
 POINT_BYTES = 5 * 4  # float32 x, y, z, intensity, ring
 QUAT_TOL = 1e-3
@@ -116,13 +119,16 @@ class NuScenesReader:
                 raise InputError(path, f"missing nuScenes table {name}.json")
             return None
         text = read_text(path, f"nuScenes table {name}.json")
+        # object_hook sees every JSON object: only records (those with a token) are dropped, so that a malformed
+        # table is still refused below
+        hook = None if drop is None else lambda r: _DROPPED if "token" in r and drop(r) else r
         try:
-            rows = json.loads(text, object_hook=None if drop is None else lambda r: None if drop(r) else r)
+            rows = json.loads(text, object_hook=hook)
         except json.JSONDecodeError as e:
             raise InputError(path, f"not valid JSON ({e})") from None
         del text  # the tables of v1.0-trainval run to hundreds of MB
         if drop is not None and isinstance(rows, list):
-            rows = [r for r in rows if r is not None]
+            rows = [r for r in rows if r is not _DROPPED]
         if not isinstance(rows, list) or not all(isinstance(r, dict) and "token" in r for r in rows):
             raise InputError(path, "not a nuScenes table (expected a JSON list of records, each with a token)")
         return rows

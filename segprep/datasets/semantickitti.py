@@ -235,7 +235,7 @@ class SemanticKittiReader:
     def lidar_poses(self, sequence: str) -> np.ndarray:
         """(n, 4, 4) LiDAR-frame poses T_lidar0<-lidar_k = Tr^-1 · P_k · Tr from poses.txt."""
         d = self.root / "sequences" / sequence
-        n = sum(1 for s in self.scans if s.id.startswith(sequence + "/"))
+        n = sum(1 for f in os.listdir(d / "velodyne") if f.endswith(".bin"))  # the sequence's, whatever scans were given
         P = self._read_lines(d / "poses.txt", n, 12, "pose").reshape(n, 3, 4)
         Tr = self.calib(sequence)["Tr"]
         Tr4 = make_T(Tr[:, :3], Tr[:, 3])

@@ -33,7 +33,7 @@ from segprep.rays.store import (
     ray_parameters,
 )
 from segprep.store import open_store
-from segprep.store.calib import read_scans, read_view_calibration
+from segprep.store.calib import check_root_holds, read_scans, read_view_calibration
 from segprep.store.sharded import ShardedGroup, hold_for_reading, warn_if_left_undone
 from segprep.voxel_grid import VoxelGrid
 
@@ -68,10 +68,8 @@ class StoreScans:
         self.num_points = np.asarray(top["scans"]["num_points"][...], dtype=np.int64)
         self._cached: tuple[int, np.ndarray] | None = None
         self.read_time = 0.0
-        first = self.reader.root / self.infos[0].lidar
-        if not first.is_file():  # another dataset root is told before anything is written
-            raise InputError(first, f"LiDAR file of the store's first scan is missing (is {root} the dataset the "
-                                    "store was made from?)")
+        check_root_holds(root, self.infos[0])  # before anything is written
+        self.check(0)
 
     def check(self, k: int) -> None:
         """Refuse scan `k` whose LiDAR file is missing or has another point count than calib saw."""

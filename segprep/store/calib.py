@@ -81,6 +81,15 @@ def read_scans(top) -> list[ScanInfo]:
             for i, token, lidar, label, split, t_us in zip(*columns.values())]
 
 
+def check_root_holds(root: str | Path, info: ScanInfo) -> None:
+    """Refuse a dataset root without the LiDAR file of the store's scan `info`: the root of another dataset
+    most likely, told as such before a job writes anything."""
+    path = Path(root) / info.lidar
+    if not path.is_file():
+        raise InputError(path, f"LiDAR file is missing (a scan of the store: is {root} the dataset the store was "
+                               "made from?)")
+
+
 def views_table(scans: list[ScanInfo]) -> dict[str, np.ndarray]:
     """Columns of group `views`: one row per (scan, camera), in scan then camera order."""
     rows = [(i, s, v) for i, s in enumerate(scans) for v in s.views]

@@ -89,8 +89,8 @@ class DataIndex:
     far: float | None = None
     samples: int | None = None
     grid: object = None
-    # the dataset reader opened here (nuScenes: split "all"): loading a scan reads only its files, so the
-    # DataLoader workers and the validation use this one instead of each re-reading the tables
+    # the dataset reader of the store's scans: loading a scan reads only its files, so the DataLoader workers,
+    # and the validation when the store holds its split, use this one
     reader: object = None
     notes: list[str] = field(default_factory=list)  # warnings for the user (rank 0 shows them)
 
@@ -106,17 +106,20 @@ def build_index(cfg: TrainConfig) -> DataIndex:
     from segprep.datasets import open_dataset
     from segprep.datasets.subsets import labeled_ids
     from segprep.store import open_store
-    from segprep.store.calib import read_scans, read_view_calibration
+    from segprep.store.calib import check_root_holds, read_scans, read_view_calibration
     from segprep.voxel_grid import VoxelGrid
 
     store_path = Path(cfg.store)
     top = open_store(store_path, dataset=cfg.dataset,
                      reads=("rays",) * cfg.uses_rays + ("masks",) * cfg.uses_masks)
     meta = dict(top.attrs["segprep"])
-    version = cfg.version if cfg.version is not None else meta.get("version")
+    version = meta.get("version")
+    if cfg.version is not None and cfg.version != version:  # the scans are the store's
+        raise InputError(store_path, f"was made from {version or 'a dataset without versions'}, not --version "
+                                     f"{cfg.version}")
     split = meta.get("split", "all")
     # the store's scans, whose files the reader checks below: no process (one per GPU) parses the dataset's
-    # index (nuScenes trainval's JSON tables: ~20 s, ~2 GB); the validation takes its split from them too
+    # index (nuScenes trainval's JSON tables: ~20 s, ~2.3 GiB); the validation takes its split from them too
     # when the store holds it (split all)
     infos = read_scans(top)
     reader = open_dataset(cfg.dataset, cfg.root, version=version, split=split, cameras=False, scans=infos)
@@ -130,6 +133,7 @@ def build_index(cfg: TrainConfig) -> DataIndex:
         raise InputError(store_path, f"holds no train scans (its split is {split!r}): training needs a store "
                                      "whose split has train scans (segprep calib --split all, train or mini_train)")
     stored_points = np.asarray(scans["num_points"][...], dtype=np.int64)
+    check_root_holds(cfg.root, infos[train_rows[0]])
     for r in train_rows:  # file sizes only (cheap, no image opened): refuse bad scans before training
         n = reader.verify(infos[r])
         if n != stored_points[r]:

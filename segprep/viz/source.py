@@ -94,10 +94,11 @@ def view_info(top, store: str | Path, i: int) -> ViewInfo:
 def load_scan(top, root: str | Path, scan_row: int, dataset: str, version: str | None = None):
     """The dataset reader's Scan (points (N, 4), labels) of store scan row `scan_row`."""
     from segprep.datasets import open_dataset
-    from segprep.store.calib import read_scans
+    from segprep.store.calib import check_root_holds, read_scans
 
     meta = dict(top.attrs["segprep"])
     info = read_scans(top)[scan_row]
+    check_root_holds(root, info)
     reader = open_dataset(dataset, root, version=version if version is not None else meta.get("version"),
                           split=meta.get("split", "all"), cameras=False, scans=[info])
     return reader.load(info)
