@@ -55,8 +55,9 @@ def write_tables(root: Path, scale: float) -> None:
     for name in names:
         scene = token()
         tokens = [token() for _ in range(SAMPLES_PER_SCENE)]
-        scenes.append({"token": scene, "log_token": token(), "nbr_samples": len(tokens), "first_sample_token": tokens[0],
-                       "last_sample_token": tokens[-1], "name": name, "description": "synthetic"})
+        scenes.append({"token": scene, "log_token": token(), "nbr_samples": len(tokens),
+                       "first_sample_token": tokens[0], "last_sample_token": tokens[-1], "name": name,
+                       "description": "synthetic"})
         for k, s in enumerate(tokens):
             t += 500_000
             samples.append({"token": s, "timestamp": t, "prev": tokens[k - 1] if k else "",
@@ -69,9 +70,9 @@ def write_tables(root: Path, scale: float) -> None:
                               "translation": xyz[j].tolist()})
                 camera = c.startswith("CAM")
                 sample_data.append({
-                    "token": sd, "sample_token": s, "ego_pose_token": pose, "calibrated_sensor_token": calibrated[
-                        j % len(CHANNELS)]["token"], "timestamp": t - j * 1000, "fileformat": "jpg" if camera else "pcd",
-                    "is_key_frame": j < len(CHANNELS), "height": 900 if camera else 0, "width": 1600 if camera else 0,
+                    "token": sd, "sample_token": s, "ego_pose_token": pose,
+                    "calibrated_sensor_token": calibrated[j % len(CHANNELS)]["token"], "timestamp": t - j * 1000,
+                    "fileformat": "jpg" if camera else "pcd", "is_key_frame": j < len(CHANNELS), "height": 900 if camera else 0, "width": 1600 if camera else 0,
                     "filename": f"{'samples' if j < len(CHANNELS) else 'sweeps'}/{c}/n015-2018-07-24-11-22-45+0800__"
                                 f"{c}__{t - j * 1000}.{'jpg' if camera else 'pcd.bin'}", "prev": "", "next": ""})
                 if j == 0:
