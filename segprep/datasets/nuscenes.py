@@ -202,13 +202,22 @@ class NuScenesReader:
         picked = [s for s in sample_list if s[1] in scene_split]
         picked.sort(key=lambda s: (scene_by_token[s[1]]["name"], s[2]))
 
+        # a rig's calibration serves all its scene's views (trainval: ~10k calibrated_sensor records, 238k views)
+        @lru_cache(maxsize=None)
+        def sensor_T(token: str) -> np.ndarray:
+            return self._sensor_T(cs_by_token[token], paths["calibrated_sensor"])
+
+        @lru_cache(maxsize=None)
+        def intrinsic(token: str) -> np.ndarray:
+            return self._intrinsic(cs_by_token[token], paths["calibrated_sensor"])
+
         scans = []
         for sample_token, scene_token, _ in picked:
             chans = data_of.get(sample_token, {})
             lidar = chans.get(LIDAR)
             if lidar is None:
                 raise InputError(paths["sample_data"], f"sample {sample_token} has no LIDAR_TOP keyframe")
-            T_ego_lidar = self._sensor_T(cs_by_token[lidar["calibrated_sensor_token"]], paths["calibrated_sensor"])
+            T_ego_lidar = sensor_T(lidar["calibrated_sensor_token"])
             T_g_ego_l = self._pose_T(pose_by_token, lidar, paths)
             T_lidar_global = invert_T(T_ego_lidar) @ invert_T(T_g_ego_l)
             T_lidar_ego = invert_T(T_ego_lidar)
@@ -217,9 +226,7 @@ class NuScenesReader:
                 sd = chans.get(cam)
                 if sd is None:
                     continue
-                cs = cs_by_token[sd["calibrated_sensor_token"]]
-                K = self._intrinsic(cs, paths["calibrated_sensor"])
-                T_ego_cam = self._sensor_T(cs, paths["calibrated_sensor"])
+                K, T_ego_cam = intrinsic(sd["calibrated_sensor_token"]), sensor_T(sd["calibrated_sensor_token"])
                 T_g_ego_c = self._pose_T(pose_by_token, sd, paths)
                 hw = (_integer(sd.get("height")), _integer(sd.get("width")))
                 if None in hw:
