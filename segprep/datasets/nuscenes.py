@@ -49,10 +49,10 @@ SPLITS_OF_VERSION = {
     "v1.0-test": ("all", "test"),
 }
 LIDAR = "LIDAR_TOP"
-_DROPPED = object()  # a record NuScenesReader._table discards as it parses
 CAMERAS = ("CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT")
 POINT_BYTES = 5 * 4  # float32 x, y, z, intensity, ring
 QUAT_TOL = 1e-3
+_DROPPED = object()  # a record NuScenesReader._table discards as it parses
 MAX_IMAGE_SIDE = 65535  # a JPEG frame header holds 16-bit sizes
 
 
@@ -110,7 +110,8 @@ class NuScenesReader:
             raise InputError(self.root / version, "table folder of this version does not exist")
         return version
 
-    def _table(self, name: str, required: bool = True, drop: Callable[[dict], bool] | None = None) -> list[dict] | None:
+    def _table(self, name: str, required: bool = True,
+               drop: Callable[[dict], bool] | None = None) -> list[dict] | None:
         """The records of table `name`; those `drop` is true of are discarded as they are parsed (trainval's
         sample_data and ego_pose hold 2.6 M records each, most of them of sweeps segprep never reads)."""
         path = self.table_root / f"{name}.json"
