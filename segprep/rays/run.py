@@ -33,7 +33,7 @@ from segprep.rays.store import (
     ray_parameters,
 )
 from segprep.store import open_store
-from segprep.store.calib import check_root_holds, read_scans, read_view_calibration
+from segprep.store.calib import check_root_holds, check_scan, read_scans, read_view_calibration
 from segprep.store.sharded import ShardedGroup, hold_for_reading, warn_if_left_undone
 from segprep.voxel_grid import VoxelGrid
 
@@ -69,20 +69,12 @@ class StoreScans:
         self._cached: tuple[int, np.ndarray] | None = None
         self.read_time = 0.0
         check_root_holds(root, self.infos[0])  # before anything is written
-        self.check(0)
-
-    def check(self, k: int) -> None:
-        """Refuse scan `k` whose LiDAR file is missing or has another point count than calib saw."""
-        n = self.reader.verify(self.infos[k])
-        if n != self.num_points[k]:
-            raise InputError(self.reader.root / self.infos[k].lidar,
-                             f"scan has {n} points, the store's scans table says {self.num_points[k]} "
-                             "(files changed since calib?)")
+        check_scan(self.reader, self.infos[0], self.num_points[0])
 
     def points(self, k: int) -> np.ndarray:
         if self._cached is None or self._cached[0] != k:
             t0 = time.perf_counter()
-            self.check(k)
+            check_scan(self.reader, self.infos[k], self.num_points[k])
             pts = self.reader.load(self.infos[k]).points
             self._cached = (k, np.asarray(pts[:, :3], dtype=np.float64))
             self.read_time += time.perf_counter() - t0

@@ -90,6 +90,15 @@ def check_root_holds(root: str | Path, info: ScanInfo) -> None:
                                "made from?)")
 
 
+def check_scan(reader, info: ScanInfo, stored_points: int) -> None:
+    """Refuse the store's scan `info` whose files `reader` finds missing or bad, or whose point count is not the
+    one calib stored (file sizes only: nothing is read)."""
+    n = reader.verify(info)
+    if n != stored_points:
+        raise InputError(Path(reader.root) / info.lidar, f"scan has {n} points, the store's scans table says "
+                                                         f"{stored_points} (files changed since calib?)")
+
+
 def views_table(scans: list[ScanInfo]) -> dict[str, np.ndarray]:
     """Columns of group `views`: one row per (scan, camera), in scan then camera order."""
     rows = [(i, s, v) for i, s in enumerate(scans) for v in s.views]

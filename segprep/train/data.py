@@ -106,7 +106,7 @@ def build_index(cfg: TrainConfig) -> DataIndex:
     from segprep.datasets import open_dataset
     from segprep.datasets.subsets import labeled_ids
     from segprep.store import open_store
-    from segprep.store.calib import check_root_holds, read_scans, read_view_calibration
+    from segprep.store.calib import check_root_holds, check_scan, read_scans, read_view_calibration
     from segprep.voxel_grid import VoxelGrid
 
     store_path = Path(cfg.store)
@@ -135,10 +135,7 @@ def build_index(cfg: TrainConfig) -> DataIndex:
     stored_points = np.asarray(scans["num_points"][...], dtype=np.int64)
     check_root_holds(cfg.root, infos[train_rows[0]])
     for r in train_rows:  # file sizes only (cheap, no image opened): refuse bad scans before training
-        n = reader.verify(infos[r])
-        if n != stored_points[r]:
-            raise InputError(Path(cfg.root) / infos[r].lidar, f"scan has {n} points, the store's scans table says "
-                                                              f"{stored_points[r]} (files changed since calib?)")
+        check_scan(reader, infos[r], stored_points[r])
     if cfg.labeled_fraction is not None or cfg.labeled_list is not None:
         chosen = labeled_ids([infos[r] for r in train_rows], cfg.labeled_fraction, cfg.split_seed,
                              None if cfg.labeled_list is None else Path(cfg.labeled_list))
