@@ -215,6 +215,71 @@ def test_a_killed_dataloader_worker_is_one_line_naming_the_checkpoint_to_resume_
     assert "step 6 (" in r.stdout, r.stdout
 
 
+@pytest.mark.parametrize("sigchld", ["torch's handler", "ignored"])
+def test_a_worker_dying_while_its_batch_is_received_is_told_as_its_death(data, tmp_path, monkeypatch, sigchld):
+    """The race of the test above that torch loses (in 5 to 7 % of random kills): the worker is SIGKILLed while
+    the main process receives its batch, so receiving fails (connection reset, or EOF) while the worker is not
+    reaped yet. torch's SIGCHLD handler then tells it while segprep waits for the worker, or not at all (its
+    iterator gone). Either way the run ends on the worker's death and the checkpoint kept."""
+    import errno
+    import signal
+
+    from torch.utils.data.dataloader import _MultiProcessingDataLoaderIter
+
+    from segprep.errors import ProcessLost
+    from segprep.train.engine import train
+
+    receive, calls = _MultiProcessingDataLoaderIter._try_get_data, []
+
+    def receive_from_a_dying_worker(self, *args, **kwargs):
+        calls.append(None)
+        if len(calls) == 3:
+            if sigchld == "ignored":
+                signal.signal(signal.SIGCHLD, signal.SIG_DFL)
+            os.kill(self._workers[0].pid, signal.SIGKILL)
+            raise ConnectionResetError(errno.ECONNRESET, "Connection reset by peer")
+        return receive(self, *args, **kwargs)
+
+    monkeypatch.setattr(_MultiProcessingDataLoaderIter, "_try_get_data", receive_from_a_dying_worker)
+    handler = signal.getsignal(signal.SIGCHLD)
+    try:
+        with pytest.raises(ProcessLost) as lost:
+            train(tiny(data, workers=1, epochs=3, max_points=1000, rays_per_view=30), tmp_path / "run")
+    finally:
+        signal.signal(signal.SIGCHLD, handler)
+    assert re.fullmatch(f"{re.escape(str(tmp_path / 'run'))}: " + r"DataLoader worker \(pid \d+\) is killed by signal: "
+                        r"Killed \(out of memory\? fewer --workers need less\); checkpoint.pt keeps step 2: rerun "
+                        r"with --resume to continue", str(lost.value)), lost.value
+
+
+def test_dead_worker_error_waits_for_the_worker_to_be_reaped():
+    """None while the workers live (and with none); torch's words for a worker once it is killed, even when
+    it dies only after the call began."""
+    import signal
+    import threading
+
+    from segprep.train.data import dead_worker_error
+
+    items = torch.utils.data.TensorDataset(torch.arange(8.0))
+    in_process = torch.utils.data.DataLoader(items)
+    next(iter(in_process))
+    assert dead_worker_error(in_process, wait_s=0.0) is None
+    loader = torch.utils.data.DataLoader(items, num_workers=1, persistent_workers=True,
+                                         multiprocessing_context="fork")
+    handler = signal.getsignal(signal.SIGCHLD)
+    try:
+        next(iter(loader))
+        signal.signal(signal.SIGCHLD, signal.SIG_DFL)  # the death is for dead_worker_error to find
+        pid = loader._iterator._workers[0].pid
+        assert dead_worker_error(loader, wait_s=0.05) is None
+        threading.Timer(0.2, os.kill, (pid, signal.SIGKILL)).start()
+        told = dead_worker_error(loader, wait_s=30)
+        assert str(told) == f"DataLoader worker (pid {pid}) is killed by signal: Killed."
+    finally:
+        signal.signal(signal.SIGCHLD, handler)
+        del loader
+
+
 # ---- exact resume ---------------------------------------------------------------------------------
 
 def test_resume_continues_to_the_same_weights(data, tmp_path):

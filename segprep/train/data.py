@@ -40,6 +40,7 @@ from __future__ import annotations
 import math
 import signal
 import sys
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -60,6 +61,7 @@ __all__ = [
     "augmentation",
     "build_index",
     "collate",
+    "dead_worker_error",
     "make_loader",
 ]
 
@@ -602,3 +604,23 @@ def make_loader(dataset: ScanDataset, sampler: MixedBatchSampler, workers: int, 
                                        persistent_workers=True, prefetch_factor=int(prefetch_factor),
                                        worker_init_fn=_worker_init,
                                        multiprocessing_context="fork" if sys.platform.startswith("linux") else None)
+
+
+def dead_worker_error(loader, wait_s: float = 2.0) -> RuntimeError | None:
+    """An error in torch's words for a worker of `make_loader`'s `loader` that died, waiting up to `wait_s`
+    for one to be reaped; None while every worker lives on. Called after receiving from the workers failed
+    (connection reset, EOF): a worker killed mid-transfer closes its sockets before the kernel lets it be
+    reaped, so torch's own check on that failure can still find it alive."""
+    batches = getattr(loader, "_iterator", None)  # persistent workers: torch keeps their one iterator
+    workers = getattr(batches, "_workers", [])  # torch's multiprocessing iterator; none with workers=0
+    deadline = time.monotonic() + wait_s
+    while workers:
+        dead = next((w for w in workers if w.exitcode not in (None, 0)), None)
+        if dead is not None:
+            how = (f"is killed by signal: {signal.strsignal(-dead.exitcode)}." if dead.exitcode < 0
+                   else f"exited unexpectedly with exit code {dead.exitcode}.")
+            return RuntimeError(f"DataLoader worker (pid {dead.pid}) {how}")
+        if time.monotonic() >= deadline:
+            return None
+        time.sleep(0.01)
+    return None

@@ -92,7 +92,7 @@ from segprep.interrupts import STOP_SIGNALS, StopRequest, deferred_interrupts, s
 from segprep.labels import CLASSES, IGNORE, num_classes
 from segprep.store.sharded import hold_for_reading
 from segprep.train.config import CONFIG_NAME, TrainConfig
-from segprep.train.data import MixedBatchSampler, ScanDataset, build_index, make_loader
+from segprep.train.data import MixedBatchSampler, ScanDataset, build_index, dead_worker_error, make_loader
 from segprep.train.distributed import DistInfo, any_process, collective_device, failing_together
 from segprep.train.losses import combined_loss, semantic_loss
 from segprep.train.model import (
@@ -464,7 +464,7 @@ class Trainer:
             self._raise_pending()  # after the save: the checkpoint of the step is kept
         self._checkpoint_step = self.step
 
-    def worker_lost(self, e: RuntimeError) -> ProcessLost | None:
+    def worker_lost(self, e: BaseException) -> ProcessLost | None:
         """torch's error for a DataLoader worker that died ("DataLoader worker (pid N) is killed by signal:
         Killed.", "... exited unexpectedly"), raised in the next batch or by its SIGCHLD handler wherever the
         main thread is, as the line to tell; None for any other error."""
@@ -474,6 +474,23 @@ class Trainer:
         if text.endswith(("signal: Killed", "exited unexpectedly")):  # SIGKILL: the out-of-memory killer's
             text += " (out of memory? fewer --workers need less)"
         return ProcessLost(f"{self.run_dir}: {text}; {self._checkpoint_kept()}")
+
+    def _from_workers(self, receive):
+        """receive() (the next batch, or the workers' reset) with a DataLoader worker's death told as
+        ProcessLost; raised inside an agreement, so all ranks stop and rank 0 names it."""
+        try:
+            return receive()
+        except (RuntimeError, OSError, EOFError) as e:
+            lost = self.worker_lost(e)
+            if lost is None:  # receiving from a worker being killed fails (connection reset, EOF) before torch
+                try:  # can see it dead
+                    died = dead_worker_error(self.loader)
+                except RuntimeError as told:  # by torch's SIGCHLD handler, meanwhile
+                    died = told
+                lost = None if died is None else self.worker_lost(died)
+            if lost is None:
+                raise
+            raise lost from None
 
     def peer_lost(self, e: RuntimeError) -> ProcessLost | None:
         """gloo's error in a collective whose peer is gone (a rank killed, or failed outside an agreement) as
@@ -752,19 +769,15 @@ class Trainer:
             stopped = not self._validate(request)  # resumed where a validation was stopped (or newly asked for)
             while not self.done() and not stopped:
                 self.sampler.set_epoch(self.epoch, self.step_in_epoch)
-                it = iter(self.loader)
+                it = None
                 try:
                     while self.step_in_epoch < self.steps_per_epoch and not self.done():
                         t0 = time.perf_counter()
                         with failing_together(self.dist):  # a bad scan or chunk one process reads stops all
                             self._raise_pending()
-                            try:
-                                batch = next(it)
-                            except RuntimeError as e:  # told inside the agreement: all ranks stop, rank 0 names it
-                                lost = self.worker_lost(e)
-                                if lost is None:
-                                    raise
-                                raise lost from None
+                            if it is None:  # resets the persistent workers, waiting for each
+                                it = self._from_workers(lambda: iter(self.loader))
+                            batch = self._from_workers(lambda: next(it))
                             if isinstance(batch, CarriedInputError):
                                 raise batch.error()
                         t1 = time.perf_counter()
