@@ -215,7 +215,7 @@ def test_a_killed_dataloader_worker_is_one_line_naming_the_checkpoint_to_resume_
     assert "step 6 (" in r.stdout, r.stdout
 
 
-@pytest.mark.parametrize("sigchld", ["torch's handler", "ignored"])
+@pytest.mark.parametrize("sigchld", ["torch-handler", "ignored"])
 def test_a_worker_dying_while_its_batch_is_received_is_told_as_its_death(data, tmp_path, monkeypatch, sigchld):
     """The race of the test above that torch loses (in 5 to 7 % of random kills): the worker is SIGKILLed while
     the main process receives its batch, so receiving fails (connection reset, or EOF) while the worker is not
@@ -894,6 +894,51 @@ def _agree_in_a_process(store_path, rank, fails, results):
                 results.put((rank, case, ("own", str(e))))
     finally:
         dist.destroy_process_group()
+
+
+def _build_a_rank(cfg, run, rank: int, port: int, results) -> None:
+    from segprep.datasets.nuscenes import NuScenesReader
+    from segprep.train.engine import Trainer
+
+    os.environ.update(RANK=str(rank), LOCAL_RANK=str(rank), WORLD_SIZE="2", MASTER_ADDR="127.0.0.1",
+                      MASTER_PORT=str(port))
+    parsed, index = [], NuScenesReader._index
+    NuScenesReader._index = lambda self: parsed.append(self.split) or index(self)
+    try:
+        trainer = Trainer(cfg, run)
+        try:
+            results.put((rank, parsed, trainer.val_set.scans))
+        finally:
+            trainer.close()
+    except BaseException as e:  # noqa: BLE001 -- told to the test
+        results.put((rank, repr(e), None))
+
+
+def test_ddp_validation_scans_come_from_rank_0(data, tmp_path):
+    """A validation split training's store lacks (val; the store holds train): rank 0 alone finds its scans
+    in nuScenes' tables (~20 s and ~2.3 GiB a process on trainval) and hands them to rank 1."""
+    import multiprocessing as mp
+
+    from segprep.train.evaluate import labeled_split
+
+    store = tmp_path / "train.zarr"
+    _check(segprep_cli("calib", "--dataset", "nuscenes", "--root", data["n_root"], "--store", store, "--split",
+                       "train", "--labeled-fraction", 0.5))
+    cfg = tiny(data, store=str(store), mode="sup-only", val_every=1, device="cpu", deterministic=False)
+    ctx = mp.get_context("fork")
+    results = ctx.Queue()
+    port = 32500 + os.getpid() % 1000
+    procs = [ctx.Process(target=_build_a_rank, args=(cfg, tmp_path / "run", r, port, results)) for r in (0, 1)]
+    for p in procs:
+        p.start()
+    try:
+        got = dict((rank, (parsed, scans)) for rank, parsed, scans in (results.get(timeout=120) for _ in procs))
+    finally:
+        for p in procs:
+            p.join(timeout=30)
+            p.kill()
+    _, want = labeled_split("nuscenes", data["n_root"], None, "val")
+    assert got[0] == (["val"], want) and got[1] == ([], want), got
 
 
 def test_failing_together_stops_every_process_and_names_the_first_failure(tmp_path):

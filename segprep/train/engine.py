@@ -94,6 +94,7 @@ from segprep.store.sharded import hold_for_reading
 from segprep.train.config import CONFIG_NAME, TrainConfig
 from segprep.train.data import MixedBatchSampler, ScanDataset, build_index, dead_worker_error, make_loader
 from segprep.train.distributed import DistInfo, any_process, collective_device, failing_together
+from segprep.train.evaluate import holds_split
 from segprep.train.losses import combined_loss, semantic_loss
 from segprep.train.model import (
     CHECKPOINT_NAME,
@@ -309,9 +310,20 @@ class Trainer:
             for note in self.index.notes if self.dist.main else ():
                 warnings.warn(SegprepWarning(note), stacklevel=2)
             self.val_set = None
-            if cfg.val_every:
+            # a split training's reader lacks is found in the dataset's index (nuScenes: ~20 s and ~2.3 GiB
+            # of tables) by rank 0 alone, which hands its scans to the others
+            val_shared = self.dist.world_size > 1 and not holds_split(self.index.reader, self.index.version,
+                                                                       cfg.val_split)
+            if cfg.val_every and (self.dist.main or not val_shared):
                 self.val_set = ValidationSet(cfg.dataset, cfg.root, self.index.version, cfg.val_split, cfg.workers,
                                              self.index.reader)
+        if cfg.val_every and val_shared:
+            scans = [self.val_set.scans if self.dist.main else None]
+            dist.broadcast_object_list(scans, src=0)
+            with failing_together(self.dist):
+                if not self.dist.main:
+                    self.val_set = ValidationSet(cfg.dataset, cfg.root, self.index.version, cfg.val_split,
+                                                 cfg.workers, scans=scans[0])
         self._prepare_run_dir()
         resume = self._resuming  # rank 0's decision, made under the lock
         self.num_classes = num_classes(cfg.dataset)

@@ -71,19 +71,24 @@ def iou_summary(cm: np.ndarray, dataset: str) -> dict:
             "classes_in_mean": int((~np.isnan(iou)).sum())}
 
 
-def labeled_split(dataset: str, root, version: str | None, split: str, reader=None):
+def holds_split(reader, version: str | None, split: str) -> bool:
+    """Whether an open reader (training's) holds every scan of `split` of this `version`: opened with that
+    split, or with "all" for an official train / val / test split."""
+    return reader is not None and version in (None, reader.version) and (
+        reader.split == split or (reader.split == "all" and split in ("train", "val", "test")))
+
+
+def labeled_split(dataset: str, root, version: str | None, split: str, reader=None, scans=None):
     """(reader, the split's scans with labels) for LiDAR-only inference; InputError when there are none or
     a scan's LiDAR or label file has the wrong size.
 
     reader: an open LiDAR-only reader of this dataset and root (training's) to take the scans from when it
-    holds the whole split (opened with `split`, or with "all" for an official train / val / test split);
-    otherwise one is opened."""
+    `holds_split`; otherwise one is opened, on `scans` (this function's scans, e.g. as another process
+    found them) when given, else on the dataset's index."""
     from segprep.datasets import open_dataset
 
-    usable = reader is not None and version in (None, reader.version) and (
-        reader.split == split or (reader.split == "all" and split in ("train", "val", "test")))
-    if not usable:
-        reader = open_dataset(dataset, root, version=version, split=split, cameras=False)
+    if not holds_split(reader, version, split):
+        reader = open_dataset(dataset, root, version=version, split=split, cameras=False, scans=scans)
     scans = [s for s in reader.scans if s.label is not None and (reader.split == split or s.split == split)]
     if not scans:
         raise InputError(root, f"split {split!r} has no labeled scans to evaluate on")

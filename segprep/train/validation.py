@@ -45,9 +45,10 @@ def validation_due(epochs_done: int, val_every: int, epochs: int) -> bool:
 class ValidationSet:
     """The labeled scans of one split, read as `segprep eval` reads them (InputError when there are none)."""
 
-    def __init__(self, dataset: str, root, version: str | None, split: str, workers: int = 0, reader=None):
+    def __init__(self, dataset: str, root, version: str | None, split: str, workers: int = 0, reader=None,
+                 scans=None):
         self.dataset, self.split, self.workers = dataset, split, int(workers)
-        self.reader, self.scans = labeled_split(dataset, root, version, split, reader)  # reader: as there
+        self.reader, self.scans = labeled_split(dataset, root, version, split, reader, scans)  # as there
 
     def confusion(self, model, device: torch.device, info: DistInfo, stop: Callable[[], bool]) -> np.ndarray | None:
         """(C, C) confusion matrix of `model` (in eval mode; float32 like `segprep eval`, not the training's
