@@ -215,41 +215,66 @@ def test_a_killed_dataloader_worker_is_one_line_naming_the_checkpoint_to_resume_
     assert "step 6 (" in r.stdout, r.stdout
 
 
+@pytest.mark.parametrize("at", ["batch", "reset"])
 @pytest.mark.parametrize("sigchld", ["torch-handler", "ignored"])
-def test_a_worker_dying_while_its_batch_is_received_is_told_as_its_death(data, tmp_path, monkeypatch, sigchld):
+def test_a_worker_dying_while_receiving_from_it_is_told_as_its_death(data, tmp_path, monkeypatch, sigchld, at):
     """The race of the test above that torch loses (in 5 to 7 % of random kills): the worker is SIGKILLed while
-    the main process receives its batch, so receiving fails (connection reset, or EOF) while the worker is not
-    reaped yet. torch's SIGCHLD handler then tells it while segprep waits for the worker, or not at all (its
-    iterator gone). Either way the run ends on the worker's death and the checkpoint kept."""
+    the main process receives from it (step 3's batch, or its reply to epoch 2's reset of the persistent
+    workers), so receiving fails (connection reset, or EOF) while the worker is not reaped yet. torch's SIGCHLD
+    handler then tells it while segprep waits for the worker, or not at all (its iterator gone). Either way the
+    run ends on the worker's death and epoch 1's checkpoint (2 steps per epoch)."""
     import errno
     import signal
 
+    from torch.utils.data._utils.worker import _ResumeIteration
     from torch.utils.data.dataloader import _MultiProcessingDataLoaderIter
 
     from segprep.errors import ProcessLost
     from segprep.train.engine import train
 
-    receive, calls = _MultiProcessingDataLoaderIter._try_get_data, []
+    receive, batches, replaced = _MultiProcessingDataLoaderIter._try_get_data, [], []
 
     def receive_from_a_dying_worker(self, *args, **kwargs):
-        calls.append(None)
-        if len(calls) == 3:
-            if sigchld == "ignored":
-                signal.signal(signal.SIGCHLD, signal.SIG_DFL)
-            os.kill(self._workers[0].pid, signal.SIGKILL)
-            raise ConnectionResetError(errno.ECONNRESET, "Connection reset by peer")
-        return receive(self, *args, **kwargs)
+        ok, got = receive(self, *args, **kwargs)  # (False, None) on torch's 5 s timeouts: not counted
+        if ok and isinstance(got[0], _ResumeIteration) == (at == "reset"):
+            batches.append(None)
+            if at == "reset" or len(batches) == 3:
+                if sigchld == "ignored":
+                    replaced.append(signal.signal(signal.SIGCHLD, signal.SIG_DFL))
+                else:
+                    assert callable(signal.getsignal(signal.SIGCHLD))  # torch's
+                os.kill(self._workers[0].pid, signal.SIGKILL)
+                raise ConnectionResetError(errno.ECONNRESET, "Connection reset by peer")
+        return ok, got
 
     monkeypatch.setattr(_MultiProcessingDataLoaderIter, "_try_get_data", receive_from_a_dying_worker)
-    handler = signal.getsignal(signal.SIGCHLD)
     try:
         with pytest.raises(ProcessLost) as lost:
             train(tiny(data, workers=1, epochs=3, max_points=1000, rays_per_view=30), tmp_path / "run")
     finally:
-        signal.signal(signal.SIGCHLD, handler)
+        for handler in replaced:  # torch's, which it installs once per process
+            signal.signal(signal.SIGCHLD, handler)
     assert re.fullmatch(f"{re.escape(str(tmp_path / 'run'))}: " + r"DataLoader worker \(pid \d+\) is killed by signal: "
                         r"Killed \(out of memory\? fewer --workers need less\); checkpoint.pt keeps step 2: rerun "
                         r"with --resume to continue", str(lost.value)), lost.value
+
+
+def test_an_error_a_live_worker_raises_is_not_waited_on_as_a_death(data, tmp_path, monkeypatch):
+    """A bug in a worker (torch re-raises it as "Caught RuntimeError in DataLoader worker process 0") is the
+    worker's own error: raised as it is, without looking for a dead worker."""
+    import segprep.train.engine as engine
+    from segprep.train.data import ScanDataset
+
+    def broken(self, key):
+        raise RuntimeError("a bug in the dataset")
+
+    def no_death_to_look_for(loader, wait_s=2.0):
+        raise AssertionError("looked for a dead worker")
+
+    monkeypatch.setattr(ScanDataset, "__getitem__", broken)
+    monkeypatch.setattr(engine, "dead_worker_error", no_death_to_look_for)
+    with pytest.raises(RuntimeError, match=r"(?s)Caught RuntimeError in DataLoader worker process 0.*a bug in the "):
+        engine.train(tiny(data, workers=1, max_steps=1, max_points=1000, rays_per_view=30), tmp_path / "run")
 
 
 def test_dead_worker_error_waits_for_the_worker_to_be_reaped():
@@ -266,10 +291,9 @@ def test_dead_worker_error_waits_for_the_worker_to_be_reaped():
     assert dead_worker_error(in_process, wait_s=0.0) is None
     loader = torch.utils.data.DataLoader(items, num_workers=1, persistent_workers=True,
                                          multiprocessing_context="fork")
-    handler = signal.getsignal(signal.SIGCHLD)
+    next(iter(loader))  # torch's SIGCHLD handler is installed by now
+    handler = signal.signal(signal.SIGCHLD, signal.SIG_DFL)  # the death is for dead_worker_error to find
     try:
-        next(iter(loader))
-        signal.signal(signal.SIGCHLD, signal.SIG_DFL)  # the death is for dead_worker_error to find
         pid = loader._iterator._workers[0].pid
         assert dead_worker_error(loader, wait_s=0.05) is None
         threading.Timer(0.2, os.kill, (pid, signal.SIGKILL)).start()
@@ -896,12 +920,14 @@ def _agree_in_a_process(store_path, rank, fails, results):
         dist.destroy_process_group()
 
 
-def _build_a_rank(cfg, run, rank: int, port: int, results) -> None:
+def _build_a_rank(cfg, run, rank: int, rendezvous: str, results) -> None:
+    import torch.distributed as dist
+
     from segprep.datasets.nuscenes import NuScenesReader
     from segprep.train.engine import Trainer
 
-    os.environ.update(RANK=str(rank), LOCAL_RANK=str(rank), WORLD_SIZE="2", MASTER_ADDR="127.0.0.1",
-                      MASTER_PORT=str(port))
+    os.environ.update(RANK=str(rank), LOCAL_RANK=str(rank), WORLD_SIZE="2")
+    dist.init_process_group("gloo", store=dist.FileStore(rendezvous, 2), rank=rank, world_size=2)  # no port
     parsed, index = [], NuScenesReader._index
     NuScenesReader._index = lambda self: parsed.append(self.split) or index(self)
     try:
@@ -916,7 +942,8 @@ def _build_a_rank(cfg, run, rank: int, port: int, results) -> None:
 
 def test_ddp_validation_scans_come_from_rank_0(data, tmp_path):
     """A validation split training's store lacks (val; the store holds train): rank 0 alone finds its scans
-    in nuScenes' tables (~20 s and ~2.3 GiB a process on trainval) and hands them to rank 1."""
+    in nuScenes' tables (~20 s and ~2.3 GiB a process on trainval) and hands them to rank 1 (which still
+    reads category.json, to check the label files' indices)."""
     import multiprocessing as mp
 
     from segprep.train.evaluate import labeled_split
@@ -927,8 +954,8 @@ def test_ddp_validation_scans_come_from_rank_0(data, tmp_path):
     cfg = tiny(data, store=str(store), mode="sup-only", val_every=1, device="cpu", deterministic=False)
     ctx = mp.get_context("fork")
     results = ctx.Queue()
-    port = 32500 + os.getpid() % 1000
-    procs = [ctx.Process(target=_build_a_rank, args=(cfg, tmp_path / "run", r, port, results)) for r in (0, 1)]
+    procs = [ctx.Process(target=_build_a_rank, args=(cfg, tmp_path / "run", r, str(tmp_path / "rendezvous"), results))
+             for r in (0, 1)]
     for p in procs:
         p.start()
     try:

@@ -494,8 +494,10 @@ class Trainer:
             return receive()
         except (RuntimeError, OSError, EOFError) as e:
             lost = self.worker_lost(e)
-            if lost is None:  # receiving from a worker being killed fails (connection reset, EOF) before torch
-                try:  # can see it dead
+            # receiving from a worker being killed fails (connection reset, EOF) before torch can see it dead;
+            # an error the worker raised (torch: "Caught ... in DataLoader worker process N") came from a live one
+            if lost is None and "in DataLoader worker process" not in str(e):
+                try:
                     died = dead_worker_error(self.loader)
                 except RuntimeError as told:  # by torch's SIGCHLD handler, meanwhile
                     died = told
@@ -787,7 +789,7 @@ class Trainer:
                         t0 = time.perf_counter()
                         with failing_together(self.dist):  # a bad scan or chunk one process reads stops all
                             self._raise_pending()
-                            if it is None:  # resets the persistent workers, waiting for each
+                            if it is None:  # starts the persistent workers, or resets them (waiting for each)
                                 it = self._from_workers(lambda: iter(self.loader))
                             batch = self._from_workers(lambda: next(it))
                             if isinstance(batch, CarriedInputError):
