@@ -15,8 +15,8 @@ def rays(
     dataset: Format = typer.Option(..., "--dataset", help="Dataset format of --root (must match the store)."),
     root: Optional[Path] = typer.Option(None, "--root", help="Dataset root (the scans' points are read from it)."),
     store: Path = typer.Option(..., "--store", help="Store written by `segprep calib`."),
-    min_cover: bool = typer.Option(False, "--min-cover", help="Fewest rays such that every visible voxel is traversed "
-                                                             "(the default)."),
+    min_cover: bool = typer.Option(False, "--min-cover", help="Fewest rays such that every visible voxel a ray "
+                                                             "through the image can reach is traversed (the default)."),
     stride: Optional[int] = typer.Option(None, "--stride", min=1, help="Instead: rays through the centres of every "
                                                                       "N-th pixel in both directions."),
     near: Optional[float] = typer.Option(None, help=f"Nearest sample distance from the camera centre (m; "
@@ -87,6 +87,9 @@ def format_rays_summary(s: dict) -> str:
                      f"{100.0 * s['worst_coverage']:.1f} %" + (f"; {s['aimed_total']} voxels no point's ray reached "
                                                                   "got rays aimed inside them" if s["aimed_total"]
                                                                   else ""))
+        if s["unreachable_total"]:
+            lines.append(f"  {s['unreachable_total']} visible voxels no ray through the image can traverse (their "
+                         "points are seen, their cells lie outside the view), left uncovered")
         if s["have_masks"]:
             lines.append(f"  segments: {s['with_segments']} views with mask segment ids, {n - s['with_segments']} "
                          "waiting for their masks (fill them later with --segments-only)")

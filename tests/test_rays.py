@@ -19,19 +19,24 @@ import pytest
 from shared import tree_digest
 import zarr
 
+from segprep.cli.rays import format_rays_summary
 from segprep.datasets import open_dataset
 from segprep.errors import InputError
+from segprep.geometry import invert_T, pose_T
 from segprep.rays.bundle import pixel_directions, sample_points
 from segprep.rays.cover import (
     Camera,
+    CoarseSampling,
     Sampling,
     aimed_rays,
     greedy_cover,
     march,
+    min_cover,
+    project_points,
     traversals,
     visible_voxels,
 )
-from segprep.rays.run import run_rays, run_segments_only
+from segprep.rays.run import _pack, _summary, run_rays, run_segments_only
 from segprep.rays.store import load_view_rays, masks_source_id
 from segprep.store import open_store
 from segprep.store.calib import write_calibration
@@ -246,7 +251,8 @@ def test_aimed_rays_reach_a_voxel_point_rays_miss():
     _, _, ok = traversals(cam.origin, point_ray.astype(np.float32), seen_uv[:, :2] / seen_uv[:, 2:], cam,
                           np.array([lin]), sampling, pairs=(np.zeros(1, np.int64), np.zeros(1, np.int64)))
     assert not ok.any()  # the point's own ray runs along the phi face, inside the margin
-    uv32, d32 = aimed_rays(np.array([lin]), point, np.array([lin]), cam, sampling)
+    uv32, d32, unreachable = aimed_rays(np.array([lin]), point, np.array([lin]), cam, sampling)
+    assert len(unreachable) == 0
     r, _, ok = traversals(cam.origin, d32, uv32, cam, np.array([lin]), sampling,
                           pairs=(np.arange(len(d32)), np.zeros(len(d32), np.int64)))
     assert ok.all() and 1 <= len(r) <= 3
@@ -257,8 +263,53 @@ def test_aimed_rays_reach_a_voxel_point_rays_miss():
     top = int(voxel_ids(top_point)[0])
     assert grid.unravel(np.array([top]))[0].tolist() == [80, 89, 19]
     assert top not in sample_ids(sample_points(cam.origin, top_point / np.linalg.norm(top_point), NEAR, FAR, M))
-    _, d32 = aimed_rays(np.array([top]), top_point, np.array([top]), cam, sampling)
-    assert top in sample_ids(sample_points(cam.origin, d32, NEAR, FAR, M))
+    _, d32, unreachable = aimed_rays(np.array([top]), top_point, np.array([top]), cam, sampling)
+    assert top in sample_ids(sample_points(cam.origin, d32, NEAR, FAR, M)) and len(unreachable) == 0
+
+
+def test_a_seen_voxel_whose_cell_lies_outside_the_image_is_left_uncovered_not_an_error():
+    """nuScenes' CAM_FRONT (scene-0061's calibration, pitched): a facade point 6.6 m up projects 0.3 px inside the
+    right edge, but the top layer's cell [2, 2.316) m it is clipped into lies 4-70 px outside: no ray reaches it.
+    The view's other voxels are still covered; the unreachable one is counted, not raised."""
+    K = np.array([[1266.417203046554, 0.0, 816.2670197447984], [0.0, 1266.417203046554, 491.50706579294757],
+                  [0.0, 0.0, 1.0]])
+    T_ego_lidar = pose_T([0.985793, 0.0, 1.84019], [0.706749235646644, -0.015300993788500868, 0.01739745181256607,
+                                                     -0.7070846669051719])
+    T_ego_cam = pose_T([1.70079118954, 0.0159456324149, 1.51095763913], [0.4998015430569128, -0.5030316162024876,
+                                                                          0.4997798114386805, -0.49737083824542755])
+    cam = Camera(K, invert_T(T_ego_lidar) @ T_ego_cam, (900, 1600))
+    sampling = Sampling(VoxelGrid.preset("nuscenes"))
+    high = np.array([[12.017, 20.227, 6.582]])
+    uv, _, seen = project_points(high, cam, NEAR, FAR)
+    assert seen.all() and 1599 < uv[0, 0] < 1600
+    # the same point's vertical, lower down, and points across the image: all reachable
+    rng = np.random.default_rng(0)
+    low = np.array([[12.017, 20.227, 0.5]])
+    spread = pixel_directions(K, cam.T_lidar_cam, rng.uniform([0, 0], [1600, 900], (200, 2)))
+    spread = cam.origin + spread * rng.uniform(3, 45, (200, 1))
+    pts = np.concatenate([high, low, spread])
+    top = int(voxel_ids(high)[0])
+    assert SIZE[2] - 1 == VoxelGrid.preset("nuscenes").unravel(np.array([top]))[0, 2]
+    vr = min_cover(pts, cam, sampling)
+    vis, _, _, _ = visible_voxels(pts, cam, sampling)
+    traversed = np.unique(sample_ids(sample_points(vr.origin, vr.directions, NEAR, FAR, M)))
+    assert top in vis and top not in traversed
+    assert vr.stats["unreachable"] == 1 and vr.visible == len(vis) and vr.covered == len(vis) - 1
+    np.testing.assert_array_equal(np.setdiff1d(vis, traversed), [top])
+    # the closing summary counts it
+    n = len(vr.uv)
+    data = {"uv": np.zeros((1, n, 2), np.float32), "direction": np.zeros((1, n, 3), np.float32),
+            "origin": np.zeros((1, 3)), "count": np.zeros(1, np.int32), "visible_voxels": np.zeros(1, np.int32),
+            "covered_voxels": np.zeros(1, np.int32)}
+    view = _pack(data, 0, vr, n, None, None, 0, 0, cam.hw)
+    s = _summary("s.zarr", (0, 1), "min-cover", [view], 0, 1, 1, 1, 0.1, 0.1, 0.2, False, 0)
+    assert s["unreachable_total"] == 1 and s["covered_total"] == s["visible_total"] - 1
+    assert ("1 visible voxels no ray through the image can traverse (their points are seen, their cells lie outside "
+            "the view), left uncovered") in format_rays_summary(s)
+    # the user's own sampling: an unreachable cell is still no error, a cell no sample distance reaches is one
+    assert min_cover(pts, cam, Sampling(VoxelGrid.preset("nuscenes"), samples=600)).stats["unreachable"] == 1
+    with pytest.raises(CoarseSampling, match="m apart\\) miss it"):
+        min_cover(pts, cam, Sampling(VoxelGrid.preset("nuscenes"), samples=40))
 
 
 def test_greedy_cover_small_instance():

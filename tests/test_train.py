@@ -1154,6 +1154,20 @@ def test_cuda_device_backend_and_autocast_choices(monkeypatch):
     assert engine.resolve_backend("auto", torch.device("cpu")) == "torch"
 
 
+def test_deterministic_sets_a_fixed_cublas_workspace_unless_the_user_chose_one(monkeypatch):
+    """torch's deterministic cuBLAS needs CUBLAS_WORKSPACE_CONFIG before the first matmul on the GPU."""
+    from segprep.train import engine
+
+    monkeypatch.setenv("CUBLAS_WORKSPACE_CONFIG", "")
+    monkeypatch.delenv("CUBLAS_WORKSPACE_CONFIG")
+    engine.use_deterministic_algorithms()
+    assert os.environ["CUBLAS_WORKSPACE_CONFIG"] == ":4096:8"
+    assert torch.are_deterministic_algorithms_enabled() and torch.is_deterministic_algorithms_warn_only_enabled()
+    monkeypatch.setenv("CUBLAS_WORKSPACE_CONFIG", ":16:8")
+    engine.use_deterministic_algorithms()
+    assert os.environ["CUBLAS_WORKSPACE_CONFIG"] == ":16:8"
+
+
 def test_voxel_majority_is_cylinder3ds_vote():
     from segprep.train.engine import voxel_majority
 

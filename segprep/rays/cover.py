@@ -12,9 +12,10 @@ Definitions (README "Rays", schemas/rays.schema.json):
   bin index (`VoxelGrid.cartesian_sample_ids`) is the voxel. Samples are not clipped (training reads
   nothing outside the grid); the clipped-in points of the last layers (z >= 2 m, rho >= 50 m) are
   reached through those layers' cells [2, 2.316) m and [50, 50.21) m.
-- --min-cover guarantees more: every visible voxel is traversed by a sample at least `margin`
-  (default 1e-3) bins inside its cell on every axis (`VoxelGrid.inside_with_margin`), so
-  re-evaluating the samples in float32 (GPU training) finds the same voxel.
+- --min-cover guarantees more: every visible voxel a ray can reach (step 3 below) is traversed by
+  a sample at least `margin` (default 1e-3) bins inside its cell on every axis
+  (`VoxelGrid.inside_with_margin`), so re-evaluating the samples in float32 (GPU training) finds
+  the same voxel.
 
 How the cover is found (`min_cover`):
 
@@ -29,13 +30,18 @@ How the cover is found (`min_cover`):
 3. Voxels no candidate traverses with the margin (a point near a face whose ray's samples step
    over the cell; a top-layer voxel whose points all stand above the cell) get extra rays aimed
    inside them: aim points on ever finer lattices inside the cell (and at its points), projected
-   to pixels, until one traverses it. A visible voxel no
-   ray can reach raises RuntimeError: that would be a bug, not a statistic.
+   to pixels, until one traverses it. A visible voxel no aim reaches is UNREACHABLE: no ray
+   through the image traverses its cell. This is geometry, not a bug: a point above 2 m is seen
+   near the image's side edge while the top layer's cell [2, 2.316) m below it lies outside the
+   image (the vertical through a point leans in a pitched camera's image). Such voxels stay
+   visible and uncovered (`stats["unreachable"]`).
+   Only a sampling the user chose (--near / --far / --samples) whose sample distances miss a
+   visible voxel's cell entirely is an error (CoarseSampling, exit 2): a denser sampling fixes it.
 4. Set cover: candidates that alone reach some voxel are taken first, then lazy greedy (largest
    number of still uncovered voxels first, ties to the lower candidate index), then picks whose
    voxels are all covered by other picks are dropped, last pick first.
 5. Verification: the chosen rays are marched in full (all M samples, exact voxel function); a
-   visible voxel left uncovered raises RuntimeError.
+   visible voxel left uncovered that is not unreachable raises RuntimeError (a bug).
 
 Everything is deterministic: the same inputs give bit-identical rays in every process.
 """
@@ -512,37 +518,40 @@ class CoarseSampling(InputError):
     """The user's sampling (--near / --far / --samples) misses visible voxels: no ray can traverse them."""
 
 
-def _unreachable(voxels: np.ndarray, cam: Camera, sampling: Sampling) -> Exception:
-    """The error for visible voxels (sorted linear ids) no ray can traverse: the user's sampling, or a bug."""
+def _coarse_sampling(voxels: np.ndarray, cam: Camera, sampling: Sampling) -> CoarseSampling:
+    """The error for visible voxels (sorted linear ids) whose cells no sample distance of the user's sampling reaches."""
     grid, s, lin = sampling.grid, sampling, int(voxels[0])
-    what = (f"visible voxel {tuple(grid.unravel(np.array([lin]))[0].tolist())} (id {lin}) cannot be traversed by "
-            f"any ray of the image (camera at {cam.origin.round(3).tolist()}; {len(voxels)} such voxels)")
-    if (s.near, s.far, s.samples) != (DEFAULT_NEAR, DEFAULT_FAR, DEFAULT_SAMPLES):  # the user's sampling
-        return CoarseSampling(None, f"{what}: the samples of --near {s.near:g} --far {s.far:g} --samples "
-                                    f"{s.samples} ({(s.far - s.near) / (s.samples - 1):.3g} m apart) miss it; sample "
-                                    "the voxels' range more densely")
-    return RuntimeError(f"{what}: a bug in the visibility or sampling definitions")
+    return CoarseSampling(None, f"visible voxel {tuple(grid.unravel(np.array([lin]))[0].tolist())} (id {lin}) cannot "
+                                f"be traversed by any ray of the image (camera at {cam.origin.round(3).tolist()}; "
+                                f"{len(voxels)} such voxels): the samples of --near {s.near:g} --far {s.far:g} "
+                                f"--samples {s.samples} ({(s.far - s.near) / (s.samples - 1):.3g} m apart) miss it; "
+                                "sample the voxels' range more densely")
 
 
 def aimed_rays(voxels: np.ndarray, points: np.ndarray, point_ids: np.ndarray, cam: Camera, sampling: Sampling,
-               levels=(3, 5, 9, 17, 33), per_voxel: int = 3, batch: int = 1 << 18) -> tuple[np.ndarray, np.ndarray]:
+               levels=(3, 5, 9, 17, 33), per_voxel: int = 3,
+               batch: int = 1 << 18) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Stored rays (uv float32, directions float32) aimed inside the cells of `voxels`, up to
-    `per_voxel` per voxel, each traversing its voxel with the margin.
+    `per_voxel` per voxel, each traversing its voxel with the margin, and the sorted ids of the voxels
+    no aim reaches (unreachable: module docstring, step 3).
 
     Aim points: the voxel's points that lie in its cell, then n^3 lattices over the cell for n in
-    `levels` (a level is tried only for voxels the previous ones did not reach). RuntimeError for
-    a voxel no aim reaches (a bug: visible voxels are always reachable in practice).
+    `levels` (a level is tried only for voxels the previous ones did not reach). Voxels whose cells
+    no sample distance reaches are unreachable at once; with the user's sampling they are an error
+    (CoarseSampling).
     """
     grid = sampling.grid
     voxels = np.asarray(voxels, dtype=np.int64)
     out_uv, out_d = [np.zeros((0, 2), np.float32)], [np.zeros((0, 3), np.float32)]
     if not len(voxels):
-        return out_uv[0], out_d[0]
+        return out_uv[0], out_d[0], voxels
     pts = np.asarray(points, dtype=np.float64)[:, :3]
     pending = np.sort(voxels)
     hopeless = unsampled_voxels(pending, cam, sampling)  # found at once, not after every lattice level
-    if hopeless.any():
-        raise _unreachable(pending[hopeless], cam, sampling)
+    if hopeless.any() and (sampling.near, sampling.far, sampling.samples) != (DEFAULT_NEAR, DEFAULT_FAR,
+                                                                              DEFAULT_SAMPLES):
+        raise _coarse_sampling(pending[hopeless], cam, sampling)
+    unreachable, pending = pending[hopeless], pending[~hopeless]
     # first the points themselves (those inside their voxel's cell), then lattices
     sel = np.isin(point_ids, pending)
     sel[sel] = grid.cartesian_sample_ids(pts[sel]) == point_ids[sel]
@@ -586,9 +595,7 @@ def aimed_rays(voxels: np.ndarray, points: np.ndarray, point_ids: np.ndarray, ca
         reached = np.zeros(len(pending), dtype=bool)
         reached[v] = True
         pending = pending[~reached]
-    if len(pending):
-        raise _unreachable(pending, cam, sampling)
-    return np.concatenate(out_uv), np.concatenate(out_d)
+    return np.concatenate(out_uv), np.concatenate(out_d), np.union1d(unreachable, pending)
 
 
 # --------------------------------------------------------------------------------------------
@@ -596,7 +603,7 @@ def aimed_rays(voxels: np.ndarray, points: np.ndarray, point_ids: np.ndarray, ca
 # --------------------------------------------------------------------------------------------
 
 def min_cover(points: np.ndarray, cam: Camera, sampling: Sampling, return_incidence: bool = False) -> ViewRays:
-    """The fewest rays we can find such that every visible voxel is traversed (with the margin)."""
+    """The fewest rays we can find such that every visible voxel a ray can reach is traversed (with the margin)."""
     clock = time.perf_counter
     t0 = clock()
     pts = np.asarray(points, dtype=np.float64)[:, :3]
@@ -618,8 +625,9 @@ def min_cover(points: np.ndarray, cam: Camera, sampling: Sampling, return_incide
     missing = vis[~reached]
     n_aimed = len(missing)
     n_aimed_rays = 0
+    unreachable = missing[:0]
     if n_aimed:
-        extra_uv, extra_d = aimed_rays(missing, pts, ids, cam, sampling)
+        extra_uv, extra_d, unreachable = aimed_rays(missing, pts, ids, cam, sampling)
         base = len(uv32)
         n_aimed_rays = len(extra_uv)
         er, ev, eok = traversals(origin, extra_d, extra_uv, cam, vis, sampling)
@@ -634,9 +642,10 @@ def min_cover(points: np.ndarray, cam: Camera, sampling: Sampling, return_incide
     picks.sort()
     t4 = clock()
     out_uv, out_d = uv32[picks], d32[picks]
-    covered = _covered(origin, out_d, vis, sampling)
+    covered = _covered(origin, out_d, np.setdiff1d(vis, unreachable), vis, sampling)
     t5 = clock()
     stats = {"candidates": len(first) + n_aimed_rays, "aimed": n_aimed, "aimed_rays": n_aimed_rays,
+             "unreachable": int(len(unreachable)),
              "seen_points": int(seen.sum()),
              "pairs": int(len(r)), "ms": {"visible": 1e3 * (t1 - t0), "traverse": 1e3 * (t2 - t1),
                                           "aim": 1e3 * (t3 - t2), "cover": 1e3 * (t4 - t3),
@@ -645,13 +654,14 @@ def min_cover(points: np.ndarray, cam: Camera, sampling: Sampling, return_incide
                     (r, v, len(uv32)) if return_incidence else None)
 
 
-def _covered(origin, d32, vis, sampling: Sampling) -> int:
-    """Visible voxels the rays traverse, by marching every sample; every visible voxel must be traversed
+def _covered(origin, d32, reachable, vis, sampling: Sampling) -> int:
+    """Visible voxels (`vis`) the rays traverse, by marching every sample; every `reachable` one must be traversed
     with the margin (RuntimeError otherwise: the cover is checked, not trusted)."""
     exact, strong = marched_cover(origin, d32, vis, sampling)
-    if len(strong) != len(vis):
-        lost = np.setdiff1d(vis, strong)
-        raise RuntimeError(f"ray cover misses {len(lost)} of {len(vis)} visible voxels (e.g. id {int(lost[0])}): a bug")
+    lost = np.setdiff1d(reachable, strong)
+    if len(lost):
+        raise RuntimeError(f"ray cover misses {len(lost)} of {len(reachable)} reachable visible voxels "
+                           f"(e.g. id {int(lost[0])}): a bug")
     return int(len(exact))
 
 

@@ -235,7 +235,7 @@ def _pack(data: dict, r: int, vr, capacity: int, masks, masks_done, masks_id: in
         data["segment"][r, :n] = segment_ids(seg, vr.uv)
         data["masks_source"][r] = masks_id
     return {"rays": n, "visible": vr.visible, "covered": vr.covered, "seen": vr.stats.get("seen_points", 0),
-            "aimed": vr.stats.get("aimed", 0), "segments": filled}
+            "aimed": vr.stats.get("aimed", 0), "unreachable": vr.stats.get("unreachable", 0), "segments": filled}
 
 
 def _summary(store, shard, method, per_view, skipped, shards_written, complete, views, compute, reading, wall,
@@ -265,6 +265,7 @@ def _summary(store, shard, method, per_view, skipped, shards_written, complete, 
         "covered_total": int(covered.sum()),
         "worst_coverage": float(ratio.min()) if n else 1.0,
         "aimed_total": int(sum(p["aimed"] for p in per_view)),
+        "unreachable_total": int(sum(p["unreachable"] for p in per_view)),
         "with_segments": int(sum(p["segments"] for p in per_view)),
         "have_masks": have_masks,
         "compute_s": compute,

@@ -74,6 +74,7 @@ from __future__ import annotations
 import contextlib
 import json
 import math
+import os
 import random
 import time
 import warnings
@@ -153,6 +154,17 @@ def resolve_device(name: str, local_rank: int = 0, world_size: int = 1) -> torch
             raise InputError(None, f"--device {name}: this machine has {torch.cuda.device_count()} CUDA device(s)")
         torch.cuda.set_device(dev)
     return dev
+
+
+def use_deterministic_algorithms() -> None:
+    """torch's deterministic algorithms (warn_only: an op without one warns, it does not stop a run) and cuDNN's.
+    cuBLAS is deterministic only with a fixed workspace (torch.use_deterministic_algorithms' docs), which torch reads
+    from CUBLAS_WORKSPACE_CONFIG once, at the first cuBLAS call: set here, before training's first matmul, unless the
+    user chose one."""
+    os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
+    torch.use_deterministic_algorithms(True, warn_only=True)
+    torch.backends.cudnn.deterministic = True
+    torch.backends.cudnn.benchmark = False
 
 
 def resolve_backend(backend: str, device: torch.device, deterministic: bool = False) -> str:
@@ -289,9 +301,7 @@ class Trainer:
         if cfg.threads is not None:
             torch.set_num_threads(int(cfg.threads))
         if cfg.deterministic:
-            torch.use_deterministic_algorithms(True, warn_only=True)
-            torch.backends.cudnn.deterministic = True
-            torch.backends.cudnn.benchmark = False
+            use_deterministic_algorithms()
         self._resume_asked = resume
         with failing_together(self.dist):  # all input checks, on every process, before anything is written
             # False also when a run stopped before its first checkpoint: it starts over
