@@ -125,16 +125,12 @@ def parallax(
     """
     import json
 
-    from segprep.parallax import camera_summary, format_parallax, parallax_report
+    from segprep.parallax import format_parallax, parallax_json, parallax_report
 
     report = parallax_report(store, root, dataset=dataset.value, near=near, far=far,
                              progress=progress("parallax", "view"))
     if json_out:
-        views = [{"camera": report["camera"][i], "scan": report["scan"][i], "dt_us": int(report["dt_us"][i]),
-                  "displacement_m": float(report["displacement_m"][i]), "shift_px": float(report["shift_px"][i]),
-                  "points": int(report["points"][i])} for i in range(len(report["camera"]))]
-        doc = {"views": views, "cameras": camera_summary(report)} if per_view else {"cameras": camera_summary(report)}
-        typer.echo(json.dumps(doc, indent=1))
+        typer.echo(json.dumps(parallax_json(report, per_view), indent=1, allow_nan=False))
     else:
         typer.echo(format_parallax(report, per_view=per_view))
     if plot is not None:

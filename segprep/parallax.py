@@ -9,7 +9,8 @@ Per view:
   the points that are seen under both (inside the image, in front, distance within [near, far]);
 - points: how many points that median is over.
 
-The library returns arrays; `format_parallax` makes the tables `segprep parallax` prints.
+The library returns arrays; `format_parallax` makes the tables `segprep parallax` prints, `parallax_json`
+its --json document.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from segprep.rays.bundle import DEFAULT_FAR, DEFAULT_NEAR
+from segprep.rays.bundle import DEFAULT_FAR, DEFAULT_NEAR, check_distance_range
 from segprep.rays.cover import Camera, project_points
 from segprep.store import open_store
 from segprep.store.calib import read_view_calibration
@@ -42,6 +43,8 @@ def parallax_report(store: str | Path, root: str | Path, *, dataset: str | None 
                     far: float = DEFAULT_FAR, progress: Callable[[Iterable], Iterable] = lambda it: it) -> dict:
     """Per-view arrays (see the module doc) for every view of the store; scans read from `root`."""
     from segprep.rays.run import StoreScans
+
+    check_distance_range(near, far)
 
     top = open_store(store, mode="r", dataset=dataset, reads=())  # the views table only
     views = top["views"]
@@ -87,6 +90,21 @@ def camera_summary(report: dict) -> list[dict]:
             "shift_px_max": float(finite.max()) if len(finite) else float("nan"),
         })
     return rows
+
+
+def parallax_json(report: dict, per_view: bool = True) -> dict:
+    """The report as a JSON document (`segprep parallax --json`): the camera summary, and the views; a shift no
+    point gives is null, not NaN (which strict JSON parsers refuse)."""
+    def number(x: float) -> float | None:
+        return float(x) if np.isfinite(x) else None
+
+    cameras = [{k: number(v) if isinstance(v, float) else v for k, v in row.items()} for row in camera_summary(report)]
+    if not per_view:
+        return {"cameras": cameras}
+    views = [{"camera": report["camera"][i], "scan": report["scan"][i], "dt_us": int(report["dt_us"][i]),
+              "displacement_m": number(report["displacement_m"][i]), "shift_px": number(report["shift_px"][i]),
+              "points": int(report["points"][i])} for i in range(len(report["camera"]))]
+    return {"views": views, "cameras": cameras}
 
 
 def format_parallax(report: dict, per_view: bool = True) -> str:

@@ -502,6 +502,23 @@ def test_bad_root_without_the_stores_scans_writes_nothing(reference, nus, store,
     assert not (store / "rays").exists() and digest(done) == reference["plain_digest"]
 
 
+def test_a_bad_scan_of_a_later_shard_is_refused_before_an_overwrite_replaces_the_rays(reference, nus, tmp_path):
+    """Every scan the run reads is checked (its size, no read) before the group is created or replaced: a scan
+    truncated since calib, in the last shard, leaves a finished group whole."""
+    root = tmp_path / "root"
+    shutil.copytree(nus[0], root)
+    done = tmp_path / "done.zarr"
+    shutil.copytree(reference["plain"], done)
+    last = root / str(open_store(done)["scans"]["lidar"][-1])
+    os.truncate(last, last.stat().st_size - 20)
+    for extra in (("--overwrite",), ("--overwrite", "--stride", 8), ("--overwrite", "--shard", "1/2")):
+        line = one_error_line(rays_cli(done, root, *extra))
+        assert line.startswith(f"error: {last}: ") and "the store's scans table says" in line, line
+        assert digest(done) == reference["plain_digest"]
+    # a resume of the finished group reads no scan, so it is not stopped by it
+    assert rays_cli(done, root, "--resume").returncode == 0 and digest(done) == reference["plain_digest"]
+
+
 def test_bad_store_without_views(nus, store):
     shutil.rmtree(store / "views")
     line = one_error_line(rays_cli(store, nus[0]))
@@ -579,6 +596,11 @@ def test_bad_options(nus, store):
     assert rays_cli(store, root).returncode == 0
     before = digest(store)
     assert "(2.5 m apart) miss it" in one_error_line(rays_cli(store, root, *coarse, "--overwrite"))
+    assert digest(store) == before
+    # a grid finer than the samples can reach (cells 0.05 m thick, samples 0.1 m apart): the same, before the
+    # group is replaced
+    line = one_error_line(rays_cli(store, root, "--grid", "960,720,80", "--overwrite"))
+    assert "cannot be traversed by any ray of the image" in line and "or use a coarser --grid" in line
     assert digest(store) == before
     # samples beyond the grid, where only a few clipped voxels of some views are missed: found at that view
     line = one_error_line(rays_cli(store, root, "--near", 60, "--far", 70, "--overwrite"))
@@ -660,6 +682,15 @@ def test_parallax_report(nus, kitti):
         assert r.returncode == 0, r.stderr
         doc = json.loads(r.stdout)
         assert sorted(doc) == keys and len(doc["cameras"]) == 6 and len(doc.get("views", [None] * 12)) == 12
+    # a range no point lies in: no shift, null in strict JSON (not NaN)
+    r = cli("parallax", "--dataset", "nuscenes", "--root", nus[0], "--store", nus[1], "--json", "--far", 2.31)
+    doc = json.loads(r.stdout, parse_constant=lambda c: pytest.fail(f"{c} in the JSON"))
+    assert r.returncode == 0 and {v["shift_px"] for v in doc["views"]} == {None}
+    assert {c["shift_px_median"] for c in doc["cameras"]} == {None} and doc["views"][0]["points"] == 0
+    for near, far in ((50, 2), (-5, 10), (2, "nan")):
+        line = one_error_line(cli("parallax", "--dataset", "nuscenes", "--root", nus[0], "--store", nus[1],
+                                  "--near", near, "--far", far))
+        assert line == f"error: need 0 <= near < far, got near={float(near)}, far={float(far)}", line
 
 
 def test_distance_bounds_are_the_cells_exact_distance_range():

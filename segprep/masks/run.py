@@ -23,8 +23,7 @@ from segprep.errors import InputError
 from segprep.masks.store import open_masks, pack
 from segprep.prefetch import Prefetcher
 from segprep.store import open_store
-from segprep.store.integrity import missing_shard_files
-from segprep.store.sharded import DEFAULT_VIEWS_PER_SHARD, warn_if_left_undone
+from segprep.store.sharded import rows_to_compute, warn_if_left_undone
 
 # Test hook: seconds to sleep after each shard is written (lets tests interrupt a run between shards).
 SHARD_DELAY_ENV = "SEGPREP_MASKS_SHARD_DELAY"
@@ -53,26 +52,10 @@ def read_image(path: Path, hw: tuple[int, int]) -> np.ndarray:
 
 def _check_images_exist(store: Path, top, root: Path, images: list[str], mode: str, shard: tuple[int, int],
                         per_shard: int | None) -> None:
-    """Fail fast, before the group is created or changed, when an image this run needs is missing (a resume
-    also needs those of the shards that lost files: it recomputes them)."""
-    k, n = shard
-    done = np.zeros(len(images), dtype=bool)
-    if mode != "overwrite" and "masks" in top:
-        try:
-            existing = top["masks"]
-            per_shard = per_shard or int(existing.attrs["views_per_shard"])
-            if mode == "resume":
-                done = np.asarray(existing["done"][...], dtype=bool)
-                for row, _ in missing_shard_files(store / "masks", existing):
-                    first = row - row % per_shard  # the lost file's shard: recomputed, so its images are needed
-                    done[first:first + per_shard] = False
-        except Exception:  # noqa: BLE001 - open_masks explains what is wrong with the group
-            pass
-    per_shard = per_shard or DEFAULT_VIEWS_PER_SHARD
-    for j in range(k, -(-len(images) // per_shard), n):
-        for i in range(j * per_shard, min((j + 1) * per_shard, len(images))):
-            if not done[i] and not (root / images[i]).is_file():
-                raise InputError(root / images[i], "image not found")
+    """Fail fast, before the group is created or changed, when an image this run needs is missing."""
+    for i in np.flatnonzero(rows_to_compute(store, top, "masks", len(images), mode, shard, per_shard)):
+        if not (root / images[i]).is_file():
+            raise InputError(root / images[i], "image not found")
 
 
 def _write_and_release(group, j: int, data: dict, claim) -> None:

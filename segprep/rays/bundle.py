@@ -22,9 +22,17 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from segprep.errors import InputError
+
 DEFAULT_NEAR = 2.3  # metres (paper, Implementation Details)
 DEFAULT_FAR = 50.0
 DEFAULT_SAMPLES = 458
+
+
+def check_distance_range(near: float, far: float) -> None:
+    """InputError unless 0 <= near < far, both finite (metres from the camera centre)."""
+    if not (np.isfinite(near) and np.isfinite(far) and 0 <= near < far):
+        raise InputError(None, f"need 0 <= near < far, got near={near}, far={far}")
 
 
 def sample_distances(near: float = DEFAULT_NEAR, far: float = DEFAULT_FAR, samples: int = DEFAULT_SAMPLES) -> np.ndarray:

@@ -65,6 +65,7 @@ from segprep.rays.bundle import (
     stride_pixels,
 )
 from segprep.voxel_grid import (
+    PRESETS,
     VoxelGrid,
     cartesian_to_cylindrical,
     cylindrical_to_cartesian,
@@ -109,6 +110,12 @@ class Sampling:
     @property
     def step(self) -> float:
         return (self.far - self.near) / (self.samples - 1)
+
+    @property
+    def chosen(self) -> bool:
+        """The user chose the sampling or the grid: visible voxels its sample distances miss are the user's to fix."""
+        return ((self.near, self.far, self.samples) != (DEFAULT_NEAR, DEFAULT_FAR, DEFAULT_SAMPLES)
+                or self.grid not in {VoxelGrid.preset(d) for d in PRESETS})
 
 
 @dataclass
@@ -515,17 +522,21 @@ def unsampled_voxels(voxels: np.ndarray, cam: Camera, sampling: Sampling) -> np.
 
 
 class CoarseSampling(InputError):
-    """The user's sampling (--near / --far / --samples) misses visible voxels: no ray can traverse them."""
+    """The user's sampling (--near / --far / --samples) or grid (--grid / --range) misses visible voxels: no sample
+    distance reaches their cells."""
 
 
 def _coarse_sampling(voxels: np.ndarray, cam: Camera, sampling: Sampling) -> CoarseSampling:
     """The error for visible voxels (sorted linear ids) whose cells no sample distance of the user's sampling reaches."""
     grid, s, lin = sampling.grid, sampling, int(voxels[0])
+    lo, hi = grid.voxel_bounds(grid.unravel(voxels[:1]))
+    d_min, d_max = distance_bounds(cam.origin, lo, hi)
     return CoarseSampling(None, f"visible voxel {tuple(grid.unravel(np.array([lin]))[0].tolist())} (id {lin}) cannot "
                                 f"be traversed by any ray of the image (camera at {cam.origin.round(3).tolist()}; "
-                                f"{len(voxels)} such voxels): the samples of --near {s.near:g} --far {s.far:g} "
-                                f"--samples {s.samples} ({(s.far - s.near) / (s.samples - 1):.3g} m apart) miss it; "
-                                "sample the voxels' range more densely")
+                                f"{len(voxels)} such voxels; its cell lies {d_min[0]:.3f}-{d_max[0]:.3f} m from the "
+                                f"camera): the samples of --near {s.near:g} --far {s.far:g} --samples {s.samples} "
+                                f"({(s.far - s.near) / (s.samples - 1):.3g} m apart) miss it; sample the voxels' range "
+                                "more densely, or use a coarser --grid")
 
 
 def aimed_rays(voxels: np.ndarray, points: np.ndarray, point_ids: np.ndarray, cam: Camera, sampling: Sampling,
@@ -548,8 +559,7 @@ def aimed_rays(voxels: np.ndarray, points: np.ndarray, point_ids: np.ndarray, ca
     pts = np.asarray(points, dtype=np.float64)[:, :3]
     pending = np.sort(voxels)
     hopeless = unsampled_voxels(pending, cam, sampling)  # found at once, not after every lattice level
-    if hopeless.any() and (sampling.near, sampling.far, sampling.samples) != (DEFAULT_NEAR, DEFAULT_FAR,
-                                                                              DEFAULT_SAMPLES):
+    if hopeless.any() and sampling.chosen:
         raise _coarse_sampling(pending[hopeless], cam, sampling)
     unreachable, pending = pending[hopeless], pending[~hopeless]
     # first the points themselves (those inside their voxel's cell), then lattices

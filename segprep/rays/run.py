@@ -21,7 +21,7 @@ import numpy as np
 
 from segprep.datasets import open_dataset
 from segprep.errors import InputError
-from segprep.rays.bundle import DEFAULT_FAR, DEFAULT_NEAR, DEFAULT_SAMPLES, segment_ids
+from segprep.rays.bundle import DEFAULT_FAR, DEFAULT_NEAR, DEFAULT_SAMPLES, check_distance_range, segment_ids
 from segprep.rays.cover import DEFAULT_MARGIN, Camera, CoarseSampling, Sampling, min_cover, stride_rays
 from segprep.rays.store import (
     GROUP,
@@ -34,7 +34,7 @@ from segprep.rays.store import (
 )
 from segprep.store import open_store
 from segprep.store.calib import check_root_holds, check_scan, read_scans, read_view_calibration
-from segprep.store.sharded import ShardedGroup, hold_for_reading, warn_if_left_undone
+from segprep.store.sharded import ShardedGroup, hold_for_reading, rows_to_compute, warn_if_left_undone
 from segprep.voxel_grid import VoxelGrid
 
 # Test hook: seconds to sleep after each shard is written (lets tests interrupt a run between shards).
@@ -47,8 +47,7 @@ def check_parameters(method: str, stride: int | None, near: float, far: float, s
         raise InputError(None, f"unknown ray mode {method!r} (expected one of {', '.join(METHODS)})")
     if method == "stride" and (stride is None or int(stride) < 1):
         raise InputError(None, f"--stride needs a positive pixel step, got {stride}")
-    if not (np.isfinite(near) and np.isfinite(far) and 0 <= near < far):
-        raise InputError(None, f"need 0 <= near < far, got near={near}, far={far}")
+    check_distance_range(near, far)
     if int(samples) < 2:
         raise InputError(None, f"need at least 2 samples per ray, got {samples}")
     if not 0 <= margin < 0.25:
@@ -71,10 +70,14 @@ class StoreScans:
         check_root_holds(root, self.infos[0])  # before anything is written
         check_scan(self.reader, self.infos[0], self.num_points[0])
 
+    def check(self, k: int) -> None:
+        """Refuse scan k if its file is missing or not the size calib found (a stat, nothing read)."""
+        check_scan(self.reader, self.infos[k], self.num_points[k])
+
     def points(self, k: int) -> np.ndarray:
         if self._cached is None or self._cached[0] != k:
             t0 = time.perf_counter()
-            check_scan(self.reader, self.infos[k], self.num_points[k])
+            self.check(k)
             pts = self.reader.load(self.infos[k]).points
             self._cached = (k, np.asarray(pts[:, :3], dtype=np.float64))
             self.read_time += time.perf_counter() - t0
@@ -143,7 +146,7 @@ def run_rays(
         params = ray_parameters(method, stride if method == "stride" else None, near, far, samples, grid, margin)
         capacity = capacity_for(method, stride, scans.num_points, hw, grid)
         sampling = Sampling(grid, near, far, samples, margin)
-        if method == "min-cover" and len(hw) and (near, far, samples) != (DEFAULT_NEAR, DEFAULT_FAR, DEFAULT_SAMPLES):
+        if method == "min-cover" and len(hw) and sampling.chosen:
             # The user's sampling may be too coarse for the voxels: find out on one view before the group is
             # created or an --overwrite replaces it. That view's other problems are for its shard's process.
             try:
@@ -153,6 +156,9 @@ def run_rays(
                 raise
             except InputError:
                 pass
+        # every scan this run reads, before the group is created or an --overwrite replaces it
+        for k in np.unique(scan_index[rows_to_compute(store, top, GROUP, len(hw), mode, shard, views_per_shard)]):
+            scans.check(int(k))
         delay = float(os.environ.get(SHARD_DELAY_ENV, "0") or 0)
 
         per_view: list[dict] = []

@@ -652,6 +652,30 @@ def _rows(rows: int, per_shard: int, j: int) -> range:
     return range(j * per_shard, min((j + 1) * per_shard, rows))
 
 
+def rows_to_compute(store: Path, top, name: str, rows: int, mode: str, shard: tuple[int, int],
+                    per_shard: int | None) -> np.ndarray:
+    """(rows,) bool: the views a run of `mode` on `shard` computes into group `name` (its shards' views not done; a
+    resume also recomputes the shards that lost files), known before the group is opened or replaced, so that the
+    inputs they need are checked first."""
+    done = np.zeros(rows, dtype=bool)
+    if mode != "overwrite" and name in top:
+        try:
+            existing = top[name]
+            per_shard = per_shard or int(existing.attrs["views_per_shard"])
+            if mode == "resume":
+                done = np.asarray(existing["done"][...], dtype=bool)
+                for row, _ in missing_shard_files(Path(store) / name, existing):
+                    first = row - row % per_shard
+                    done[first:first + per_shard] = False
+        except Exception:  # noqa: BLE001 - opening the group explains what is wrong with it
+            pass
+    per_shard = per_shard or DEFAULT_VIEWS_PER_SHARD
+    todo = np.zeros(rows, dtype=bool)
+    for j in _owned(rows, per_shard, shard):
+        todo[j * per_shard:(j + 1) * per_shard] = True
+    return todo & ~done
+
+
 def _owned(rows: int, per_shard: int, shard: tuple[int, int]) -> list[int]:
     k, n = shard
     return list(range(k, -(-rows // per_shard), n))
