@@ -22,8 +22,14 @@ class Provider(str, Enum):
     tensorrt = "tensorrt"
 
 
+SAM_ONLY = ("points_per_side", "points_per_batch", "pred_iou_thresh", "stability_score_thresh", "stability_score_offset",
+            "box_nms_thresh", "crop_n_layers", "crop_nms_thresh", "crop_overlap_ratio", "crop_n_points_downscale_factor",
+            "min_mask_region_area")
+
+
 @app.command()
 def masks(
+    ctx: typer.Context,
     dataset: Format = typer.Option(..., "--dataset", help="Dataset format of --root (must match the store)."),
     root: Path = typer.Option(..., "--root", help="Dataset root; the views' image paths are relative to it."),
     store: Path = typer.Option(..., "--store", help="Store written by `segprep calib`."),
@@ -61,6 +67,13 @@ def masks(
     k_n = shard_option(shard)
     if resume and overwrite:
         raise typer.BadParameter("use either --resume or --overwrite, not both")
+    # an option of the other generator would be ignored: refused instead
+    given = [name for name in ctx.params if ctx.get_parameter_source(name).name == "COMMANDLINE"]
+    foreign = [n for n in given if n.startswith("slic_")] if generator is Generator.sam else \
+        [n for n in given if n in SAM_ONLY]
+    if foreign:
+        raise typer.BadParameter(f"--{foreign[0].replace('_', '-')} is for --generator "
+                                 f"{'slic' if generator is Generator.sam else 'sam'}")
     if generator is Generator.slic:
         if model is not None:
             raise typer.BadParameter("--model is for --generator sam; slic needs no model")

@@ -518,6 +518,16 @@ def test_cli_resume_with_other_parameters_and_existing_group(store, root):
     assert r.returncode == 2 and r.stderr.strip().splitlines() == [
         "error: python -m segprep masks: Invalid value: --provider cuda is for --generator sam; slic runs on the CPU "
         "(see `python -m segprep masks --help`)"], r.stderr
+    # an option of the other generator, which it would ignore, is refused
+    for extra, line in ((("--points-per-side", 8), "--points-per-side is for --generator sam"),
+                        (("--min-mask-region-area", 10), "--min-mask-region-area is for --generator sam")):
+        r = slic(store, root, "--resume", *extra)
+        assert r.returncode == 2 and r.stderr.strip().splitlines() == [
+            f"error: python -m segprep masks: Invalid value: {line} (see `python -m segprep masks --help`)"], r.stderr
+    r = cli("--dataset", "nuscenes", "--root", root, "--store", store, "--model", store, "--slic-sigma", 2)
+    assert r.returncode == 2 and "--slic-sigma is for --generator slic" in r.stderr and len(r.stderr.splitlines()) == 1
+    r = slic(store, root, "--overwrite", "--slic-n-segments", 100000)
+    assert r.returncode == 2 and "(use a smaller --slic-n-segments)" in r.stderr
 
 
 def test_too_many_masks_is_a_bug(store, root):

@@ -87,8 +87,19 @@ def test_rerun_is_a_no_op_and_a_different_calibration_is_refused(tmp_path):
     write_calibration(FakeReader(tmp_path), store, set(), PARAMS)
     before = _digest(store)
     assert write_calibration(FakeReader(tmp_path), store, set(), PARAMS)["unchanged"]
-    with pytest.raises(InputError, match="different calibration"):
+    # refused, saying what differs
+    with pytest.raises(InputError, match=r"different calibration \(its scans table has 3 rows, this run's 2;"):
         write_calibration(FakeReader(tmp_path, n_scans=2), store, set(), PARAMS)
+    with pytest.raises(InputError, match=r"\(1 of its 3 scans rows differ in scans/labeled;"):
+        write_calibration(FakeReader(tmp_path), store, {"lidar1"}, PARAMS)
+    with pytest.raises(InputError, match=r"\(6 of its 6 views rows differ in views/K;"):
+        write_calibration(FakeReader(tmp_path, focal=1000.0), store, set(), PARAMS)
+    other = FakeReader(tmp_path)
+    other.split = "train"
+    with pytest.raises(InputError, match=r"\(its split is 'all', this run's 'train';"):
+        write_calibration(other, store, set(), PARAMS)
+    with pytest.raises(InputError, match=r"\(its calib options are \{.*'split_seed': 0.*\}, this run's \{.*'split_seed': 1"):
+        write_calibration(FakeReader(tmp_path), store, set(), {**PARAMS, "split_seed": 1})
     assert _digest(store) == before
     write_calibration(FakeReader(tmp_path, n_scans=2), store, set(), PARAMS, overwrite=True)
     assert open_store(store)["scans"].attrs["count"] == 2

@@ -51,8 +51,10 @@ def mask_bound(generator) -> int:
             raise ValueError(f"generator {generator.name!r} states no max_masks")
     bound = int(bound)
     if not 1 <= bound <= MAX_IDS:
+        fewer = {"slic": "use a smaller --slic-n-segments", "sam": "use fewer points or crop layers"}.get(generator.name,
+                                                                                                  "ask for fewer")
         raise InputError(None, f"{generator.name} with these parameters can return up to {bound} masks per image; "
-                               f"segment ids are uint16, so at most {MAX_IDS} (use fewer points or crop layers)")
+                               f"segment ids are uint16, so at most {MAX_IDS} ({fewer})")
     return bound
 
 

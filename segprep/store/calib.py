@@ -171,10 +171,11 @@ def write_calibration(
     summary = {"scans": len(scans), "views": len(views["scan"]), "labeled": len(labeled), "unchanged": False}
     if Path(store).exists() and not overwrite:
         existing = open_store(store, dataset=reader.name, reads=())  # refuses other datasets and schema versions
-        if not _same_calibration(existing, attrs, table, views):
-            raise InputError(store, "already holds a different calibration (use --overwrite to replace the store, "
-                                    "which deletes its masks and rays; for another labeled subset only, pass "
-                                    "--labeled-fraction / --labeled-list to segprep train instead)")
+        difference = calibration_difference(existing, attrs, table, views)
+        if difference is not None:
+            raise InputError(store, f"already holds a different calibration ({difference}; use --overwrite to replace "
+                                    "the store, which deletes its masks and rays; for another labeled subset only, "
+                                    "pass --labeled-fraction / --labeled-list to segprep train instead)")
         return {**summary, "unchanged": True}
     with atomic_store(store, overwrite) as group:
         group.attrs.update(attrs)
@@ -183,13 +184,21 @@ def write_calibration(
     return summary
 
 
-def _same_calibration(group, attrs: dict, scans: dict, views: dict) -> bool:
-    """True when an existing store already holds exactly these tables and attributes."""
-    if dict(group.attrs).get("segprep") != attrs["segprep"]:
-        return False
+def calibration_difference(group, attrs: dict, scans: dict, views: dict) -> str | None:
+    """What an existing store holds otherwise than these tables and attributes (the first difference), or None."""
+    held, wanted = dict(group.attrs).get("segprep") or {}, attrs["segprep"]
+    for key, value in wanted.items():
+        if held.get(key) != value:
+            what = {"version": "dataset version", "segprep_version": "made by segprep",
+                    "parameters": "calib options"}.get(key, key.replace("_", " "))
+            return f"its {what} is {held.get(key)!r}, this run's {value!r}" if key != "parameters" else \
+                f"its {what} are {held.get(key)}, this run's {value}"
     for name, columns in (("scans", scans), ("views", views)):
         for col, values in columns.items():
             stored = group[name][col][...]
-            if stored.shape != values.shape or not np.array_equal(stored.astype(values.dtype), values):
-                return False
-    return True
+            if stored.shape != values.shape:
+                return f"its {name} table has {len(stored)} rows, this run's {len(values)}"
+            if not np.array_equal(stored.astype(values.dtype), values):
+                changed = int(np.count_nonzero((stored.astype(values.dtype) != values).reshape(len(values), -1).any(1)))
+                return f"{changed} of its {len(values)} {name} rows differ in {name}/{col}"
+    return None
