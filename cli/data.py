@@ -17,9 +17,9 @@ def synth(
     out: Path = typer.Option(..., "--out", help="Output dataset root (created; must not exist unless --overwrite)."),
     scans: int = typer.Option(2, min=1, help="Scans (keyframes) per sequence."),
     sequences: int = typer.Option(1, min=1, help="Sequences (nuScenes scenes / KITTI sequences)."),
-    seed: int = typer.Option(0, help="Seed of the procedural scenes."),
+    seed: int = typer.Option(0, min=0, help="Seed of the procedural scenes."),
     image_scale: float = typer.Option(1.0, min=0.05, max=1.0, help="Shrink images and intrinsics together."),
-    overwrite: bool = typer.Option(False, help="Replace an existing output directory."),
+    overwrite: bool = typer.Option(False, help="Replace an existing synthetic dataset (one segprep synth wrote)."),
 ) -> None:
     """Write a synthetic dataset in the real nuScenes / SemanticKITTI / ScribbleKITTI layout."""
     from segprep.errors import write_error
@@ -43,7 +43,7 @@ def calib(
     version: Optional[str] = typer.Option(None, help="nuScenes version (v1.0-mini, v1.0-trainval); default: the one present."),
     split: Split = typer.Option(Split.all, help="Official split to include."),
     labeled_fraction: Optional[float] = typer.Option(None, help="Labeled subset: floor(p * N) train scans drawn uniformly."),
-    split_seed: Optional[int] = typer.Option(None, help="Seed of the --labeled-fraction draw (default 0)."),
+    split_seed: Optional[int] = typer.Option(None, min=0, help="Seed of the --labeled-fraction draw (default 0)."),
     labeled_list: Optional[Path] = typer.Option(None, help="Labeled subset from a LaserMix-style list file."),
     check_points: bool = typer.Option(True, help="Read every scan to refuse corrupt or non-finite points (else check file sizes only)."),
     overwrite: bool = typer.Option(False, help="Replace an existing store."),

@@ -29,7 +29,8 @@ def export_sam(
     checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="Official .pth checkpoint of --model-type."),
     model_type: Optional[ModelType] = typer.Option(None, "--model-type", help="Encoder of --checkpoint."),
     tiny: bool = typer.Option(False, "--tiny", help="Instead of a checkpoint: a tiny random model (tests, benchmarks)."),
-    seed: int = typer.Option(0, "--seed", help="Seed of the --tiny model's weights."),
+    seed: int = typer.Option(0, "--seed", min=0, max=2**64 - 1,  # what numpy and torch.manual_seed both take
+                             help="Seed of the --tiny model's weights."),
     opset: int = typer.Option(17, "--opset", min=13, help="ONNX opset."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing model directory."),
 ) -> None:

@@ -33,7 +33,7 @@ def train(
     labeled_fraction: Optional[float] = typer.Option(None, help="Labeled subset: floor(p * N) train scans "
                                                                 "(default: the store's scans/labeled)."),
     labeled_list: Optional[Path] = typer.Option(None, help="Labeled subset from a LaserMix-style list file."),
-    split_seed: Optional[int] = typer.Option(None, help="Seed of the --labeled-fraction draw (default 0)."),
+    split_seed: Optional[int] = typer.Option(None, min=0, help="Seed of the --labeled-fraction draw (default 0)."),
     config: Optional[Path] = typer.Option(None, "--config", help="JSON / YAML file of settings (TrainConfig fields); "
                                                                   "options given here override it."),
     epochs: Optional[int] = typer.Option(None, help="Epochs (default 40); gamma and the LR schedule follow them."),
@@ -43,7 +43,8 @@ def train(
     batch_unlabeled: Optional[int] = typer.Option(None, help="Unlabeled scans per batch and process (default 1)."),
     workers: Optional[int] = typer.Option(None, help="DataLoader worker processes (default 0); the validation "
                                                      "reads its scans in as many threads."),
-    seed: Optional[int] = typer.Option(None, help="Seed of initialisation, sampling and augmentation (default 0)."),
+    seed: Optional[int] = typer.Option(None, min=0, help="Seed of initialisation, sampling and augmentation "
+                                                         "(default 0)."),
     device: Optional[str] = typer.Option(None, help="auto | cpu | cuda (default auto)."),
     lr: Optional[float] = typer.Option(None, help="Peak learning rate of the one-cycle schedule (default 1e-3)."),
     amp: Optional[str] = typer.Option(None, help="auto | bf16 | fp16 | off (CUDA only; default auto)."),

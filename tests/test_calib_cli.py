@@ -209,3 +209,86 @@ def test_split_seed_without_a_fraction_is_refused(datasets, tmp_path):
     assert r.returncode == 2 and r.stderr == ("error: --split-seed seeds the --labeled-fraction draw: give "
                                               "--labeled-fraction too\n"), r.stderr
     assert not (tmp_path / "s.zarr").exists()
+
+
+KITTI_1 = ("synth", "--format", "semantickitti", "--scans", 1, "--image-scale", 0.1)
+
+
+def test_synth_overwrite_replaces_only_a_dataset_it_wrote(tmp_path):
+    """--overwrite replaces a dataset synth wrote (its segprep_gt/ and only what synth writes), without following
+    the links it holds; any other folder, a link, a file, or a dataset with somebody's file added is refused with
+    one line, exit 2, every file kept (before: removed, whatever it was)."""
+    def files():
+        return sorted((p, p.read_bytes()) for p in tmp_path.rglob("*") if p.is_file())
+
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "thesis.tex").write_text("precious")
+    added = tmp_path / "added"
+    assert segprep(*KITTI_1, "--out", added).returncode == 0
+    (added / "thesis.tex").write_text("precious")
+    fake_gt = tmp_path / "fake_gt"  # segprep_gt/ must be the folder's own, not a link to a dataset's
+    fake_gt.mkdir()
+    (fake_gt / "thesis.tex").write_text("precious")
+    (fake_gt / "segprep_gt").symlink_to(added / "segprep_gt")
+    link = tmp_path / "link"
+    link.symlink_to(added)
+    a_file = tmp_path / "a_file"
+    a_file.write_text("precious")
+    before = files()
+    for out, problem in ((mine, "is not a synthetic dataset (no segprep_gt/)"), (fake_gt, "is not a synthetic dataset"),
+                         (added, "holds 'thesis.tex', which segprep synth does not write"),
+                         (link, "is a symbolic link"), (a_file, "exists and is not a directory")):
+        r = segprep(*KITTI_1, "--out", out, "--overwrite")
+        assert r.returncode == 2 and r.stderr.count("\n") == 1, r.stderr
+        assert r.stderr.startswith(f"error: {out}: {problem}"), r.stderr
+    assert files() == before and not list(tmp_path.glob(".*.tmp-*"))
+
+    # a dataset synth wrote, holding links out of it (at the top and deeper): replaced, the links' targets kept
+    fresh, ours = tmp_path / "fresh", tmp_path / "ours"
+    assert segprep(*KITTI_1, "--out", fresh).returncode == 0
+    assert segprep("synth", "--format", "nuscenes", "--scans", 1, "--image-scale", 0.1, "--out", ours).returncode == 0
+    (ours / "samples").rename(tmp_path / "elsewhere")
+    (ours / "samples").symlink_to(tmp_path / "elsewhere")
+    (ours / "segprep_gt" / "mine").symlink_to(mine)
+    r = segprep(*KITTI_1, "--out", ours, "--overwrite")
+    assert r.returncode == 0, r.stderr
+    assert (mine / "thesis.tex").read_text() == "precious" and any((tmp_path / "elsewhere").rglob("*.jpg"))
+    listing = lambda d: sorted((p.relative_to(d), p.read_bytes()) for p in d.rglob("*") if p.is_file())  # noqa: E731
+    assert listing(ours) == listing(fresh) and not any(p.is_symlink() for p in ours.rglob("*"))
+
+
+@pytest.mark.parametrize("fmt, args, problem", [
+    ("semantickitti", ("--sequences", 30), "error: sequences must be in 1..11, got 30\n"),
+    ("nuscenes", ("--sequences", 11), "error: sequences must be in 1..10 (the v1.0-mini scene names), got 11\n"),
+    ("nuscenes", ("--seed", -1), "segprep synth: Invalid value for '--seed': "),
+    ("semantickitti", ("--seed", -1), "segprep synth: Invalid value for '--seed': "),
+])
+def test_synth_settings_out_of_range_are_bad_input(tmp_path, fmt, args, problem):
+    """One line, exit 2, nothing written (before: a ValueError, exit 1)."""
+    r = segprep("synth", "--format", fmt, "--out", tmp_path / "d", "--scans", 1, "--image-scale", 0.1, *args)
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and r.stderr.startswith("error: ") and problem in r.stderr
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("fmt", ["nuscenes", "semantickitti"])
+@pytest.mark.parametrize("setting, value, problem", [
+    ("seed", -1, "seed must be >= 0, got -1"), ("scans", 0, "scans must be >= 1, got 0"),
+    ("sequences", 12, "sequences must be in 1..1"), ("image_scale", float("nan"), "image_scale must be a finite"),
+    ("image_scale", 0.0, "image_scale must be a finite number > 0, got 0.0")])
+def test_synthesize_refuses_settings_out_of_range_as_input_errors(tmp_path, fmt, setting, value, problem):
+    """The library's range checks are InputErrors (the CLI's exit 2)."""
+    from segprep.errors import InputError
+    from segprep.synth import synthesize
+
+    with pytest.raises(InputError, match=re.escape(problem)) as e:
+        synthesize(fmt, tmp_path / "d", **{"scans": 1, "image_scale": 0.1, setting: value})
+    assert e.value.path is None and list(tmp_path.iterdir()) == []
+
+
+def test_negative_split_seed_is_a_usage_error(datasets, tmp_path):
+    r = segprep("calib", "--dataset", "nuscenes", "--root", datasets / "nuscenes", "--store", tmp_path / "s.zarr",
+                "--labeled-fraction", 0.5, "--split-seed", -1)
+    assert r.returncode == 2 and r.stderr.count("\n") == 1, r.stderr
+    assert r.stderr.startswith("error: ") and "segprep calib: Invalid value for '--split-seed': " in r.stderr, r.stderr
+    assert not (tmp_path / "s.zarr").exists()

@@ -185,3 +185,40 @@ def test_option_choices_are_the_librarys():
     assert values(Variant) == list(VARIANTS) and values(ModelType) == [e for e in ENCODERS if e != "tiny"]
     assert values(Layout) == list(LAYOUTS)
     assert set(values(Split)) == {s for splits in SPLITS_OF_VERSION.values() for s in splits}
+
+
+def _seed_options():
+    """(command, option) of every option of every command whose name says it is a seed."""
+    import typer.main
+
+    from segprep.cli.main import app
+
+    def walk(group, path):
+        for name, cmd in getattr(group, "commands", {}).items():
+            yield from walk(cmd, (*path, name))
+        for p in getattr(group, "params", []):
+            if "seed" in p.name:
+                yield " ".join(path), max(p.opts, key=len)
+
+    return sorted(walk(typer.main.get_command(app), ()))
+
+
+def test_seed_options_are_known():
+    assert _seed_options() == [("calib", "--split-seed"), ("export-sam", "--seed"), ("synth", "--seed"),
+                               ("train", "--seed"), ("train", "--split-seed")]
+
+
+@pytest.mark.parametrize("command, option", _seed_options())
+def test_a_negative_seed_is_a_usage_error(command, option):
+    """numpy seeds non-negative integers only: every seed option refuses a negative one as bad usage (one line,
+    exit 2), told before the options the command misses (before: a ValueError, exit 1, once train had written its
+    run directory)."""
+    r = run(*command.split(), option, -1)
+    assert r.returncode == 2 and r.stdout == "", r.stderr
+    [line] = r.stderr.splitlines()
+    assert line.startswith("error: ") and f"{command}: Invalid value for '{option}': " in line, line
+
+
+def test_a_tiny_sam_seed_torch_cannot_take_is_a_usage_error():
+    r = run("export-sam", "--tiny", "--variant", "sam", "--seed", 2**64)  # torch.manual_seed: below 2**64
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "export-sam: Invalid value for '--seed': " in r.stderr

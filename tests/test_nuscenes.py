@@ -96,7 +96,7 @@ def test_layout_and_tables(ds):
 
 
 def test_scene_limit(tmp_path):
-    with pytest.raises(ValueError, match="sequences"):
+    with pytest.raises(InputError, match="sequences must be in 1..10"):
         W.write_nuscenes(tmp_path, sequences=11)
 
 
@@ -520,3 +520,23 @@ def test_table_with_a_byte_order_mark_read(tmp_path, ds, reader):
         path = root / "v1.0-mini" / f"{name}.json"
         path.write_bytes(b"\xef\xbb\xbf" + path.read_bytes())
     assert [(s.id, s.timestamp_us) for s in NuScenesReader(root).scans] == [(s.id, s.timestamp_us) for s in reader.scans]
+
+
+@pytest.mark.parametrize("what", ["lidar", "label", "image", "sample.json", "lidarseg.json"])
+def test_a_directory_in_place_of_a_file(tmp_path, ds, what):
+    """A directory where a data file or table should be is told as such (before: its st_size, 4096 bytes, was
+    "not a multiple of 20" or 4096 labels, an image "is missing", a table "missing", lidarseg.json absent)."""
+    root = _copy(ds, tmp_path / "d")
+    info = NuScenesReader(root).scans[0]
+    rel = {"lidar": info.lidar, "label": info.label, "image": info.views[0].image,
+           "sample.json": "v1.0-mini/sample.json", "lidarseg.json": "v1.0-mini/lidarseg.json"}[what]
+    path = root / rel
+    path.unlink()
+    path.mkdir()
+    with pytest.raises(InputError) as e:
+        r = NuScenesReader(root)
+        r.verify(info)
+    assert (e.value.path, e.value.problem) == (str(path), "is a directory, not a file")
+    if what in ("lidar", "label"):
+        with pytest.raises(InputError, match="is a directory, not a file"):
+            r.load(info)

@@ -1540,3 +1540,35 @@ def test_perspective_projection_lands_on_the_points_own_class(data):
         agree += int((gt[ok] == lab[ok]).sum())
         total += int(ok.sum())
     assert total > 5000 and agree / total > 0.9, agree / total  # ~96 % (plain rig transform: ~94 %)
+
+
+@pytest.mark.parametrize("setting", ["seed", "split_seed"])
+@pytest.mark.parametrize("value", [-1, 2**64])
+def test_a_seed_numpy_or_torch_cannot_take_is_a_bad_setting(data, setting, value):
+    """numpy seeds non-negative integers only and torch.manual_seed none from 2**64 on; such a seed used to fail at
+    the first step (ValueError, exit 1) with config.json written, which then refused the rerun."""
+    from segprep.train.config import resolve_config
+
+    with pytest.raises(InputError, match=re.escape(f"{setting} must be a non-negative integer below 2**64, got {value}")):
+        resolve_config({**tiny(data).to_dict(), "labeled_fraction": 0.5, setting: value})
+
+
+def test_a_bad_seed_through_the_cli_writes_no_run(data, tmp_path):
+    conf = tmp_path / "c.json"
+    conf.write_text(json.dumps({"seed": -1}))
+    run = tmp_path / "run"
+    args = ("train", "--dataset", "nuscenes", "--root", data["n_root"], "--store", data["n_store"], "--out", run,
+            "--mode", "sup-only", "--width", 4, "--max-steps", 1)
+    r = segprep_cli(*args, "--config", conf)  # the file's value: told with the file
+    assert r.returncode == 2 and r.stderr == f"error: {conf}: seed must be a non-negative integer below 2**64, got -1\n"
+    r = segprep_cli(*args, "--seed", 2**64)
+    assert r.returncode == 2 and r.stderr == f"error: seed must be a non-negative integer below 2**64, got {2**64}\n"
+    r = segprep_cli(*args, "--seed", -1)  # the option's own range: a usage error
+    assert r.returncode == 2 and "train: Invalid value for '--seed': " in r.stderr and r.stderr.count("\n") == 1
+    assert not run.exists()
+    # a library caller's config is validated by the trainer, before the run directory is written
+    from segprep.train.engine import train
+
+    with pytest.raises(InputError, match="seed must be a non-negative integer"):
+        train(dataclasses.replace(tiny(data), seed=-1), run)
+    assert not run.exists()

@@ -16,8 +16,8 @@ import cv2
 import numpy as np
 
 from segprep.labels import synth_to_raw
+from segprep.synth import GT_DIR
 
-GT_DIR = "segprep_gt"
 NO_SURFACE = 255
 
 

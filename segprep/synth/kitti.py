@@ -23,11 +23,13 @@ ring by ring (top beam first), each ring in increasing azimuth atan2(y, x) from 
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from segprep.errors import InputError
 from segprep.geometry import invert_T, make_T
 from segprep.labels import IGNORE, raw_to_train, synth_to_raw
 from segprep.synth.groundtruth import write_image_gt
@@ -141,11 +143,13 @@ def write_kitti(out: Path, scans: int = 2, sequences: int = 1, seed: int = 0,
 
     out = Path(out)
     if not 1 <= sequences <= len(SEQUENCE_ORDER):
-        raise ValueError(f"sequences must be in 1..{len(SEQUENCE_ORDER)}, got {sequences}")
+        raise InputError(None, f"sequences must be in 1..{len(SEQUENCE_ORDER)}, got {sequences}")
     if scans < 1:
-        raise ValueError(f"scans must be >= 1, got {scans}")
-    if image_scale <= 0:
-        raise ValueError(f"image_scale must be > 0, got {image_scale}")
+        raise InputError(None, f"scans must be >= 1, got {scans}")
+    if not 0 < image_scale < math.inf:
+        raise InputError(None, f"image_scale must be a finite number > 0, got {image_scale}")
+    if seed < 0:  # numpy seeds non-negative integers only
+        raise InputError(None, f"seed must be >= 0, got {seed}")
     dataset = "scribblekitti" if scribbles else "semantickitti"
     T_ego_lidar = make_T(np.eye(3), [0.0, 0.0, LIDAR_HEIGHT_M])
 

@@ -33,6 +33,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from segprep.errors import InputError
 from segprep.geometry import pose_T, rot_to_quat, rot_z
 from segprep.labels import NUSCENES_CATEGORIES, SYNTH_MATERIALS, synth_to_raw
 from segprep.synth.groundtruth import write_image_gt
@@ -272,14 +273,16 @@ def write_nuscenes(out: Path, scans: int = 2, sequences: int = 1, seed: int = 0,
     """
     out = Path(out)
     if not 1 <= sequences <= MAX_SEQUENCES:
-        raise ValueError(f"sequences must be 1..{MAX_SEQUENCES} (the v1.0-mini scene names), got {sequences}")
+        raise InputError(None, f"sequences must be in 1..{MAX_SEQUENCES} (the v1.0-mini scene names), got {sequences}")
     if scans < 1:
-        raise ValueError(f"scans must be >= 1, got {scans}")
-    if not image_scale > 0:
-        raise ValueError(f"image_scale must be > 0, got {image_scale}")
+        raise InputError(None, f"scans must be >= 1, got {scans}")
+    if not 0 < image_scale < math.inf:
+        raise InputError(None, f"image_scale must be a finite number > 0, got {image_scale}")
+    if seed < 0:  # as write_kitti, which cannot seed numpy with one
+        raise InputError(None, f"seed must be >= 0, got {seed}")
     W, H = image_size(image_scale)
     if W < 1 or H < 1:
-        raise ValueError(f"image_scale {image_scale} gives an empty image")
+        raise InputError(None, f"image_scale {image_scale} gives an empty image")
 
     tables: dict[str, list[dict]] = {name: [] for name in (
         "attribute", "calibrated_sensor", "category", "ego_pose", "instance", "log", "map", "sample",

@@ -229,6 +229,11 @@ class TrainConfig:
             bad(f"pct_start must be in (0, 1), got {self.pct_start}", "pct_start")
         if self.entropy_log_base <= 1:
             bad(f"entropy_log_base must be above 1, got {self.entropy_log_base}", "entropy_log_base")
+        # numpy takes non-negative seeds only, torch.manual_seed none from 2**64 on: a bad seed would fail at the
+        # first step, with config.json written (a rerun is refused: "already holds a run")
+        for name in ("seed", "split_seed"):
+            if not 0 <= getattr(self, name) < 2**64:
+                bad(f"{name} must be a non-negative integer below 2**64, got {getattr(self, name)}", name)
         if self.labeled_fraction is not None and not 0 < self.labeled_fraction <= 1:
             bad(f"--labeled-fraction must be in (0, 1], got {self.labeled_fraction}")
         if self.split_seed != 0 and self.labeled_fraction is None:  # it would be ignored (0: the default, recorded)

@@ -304,6 +304,7 @@ class Trainer:
             use_deterministic_algorithms()
         self._resume_asked = resume
         with failing_together(self.dist):  # all input checks, on every process, before anything is written
+            cfg.validate()  # the CLI's configs are validated already; a library caller's may not be
             # False also when a run stopped before its first checkpoint: it starts over
             self._resuming = self._check_run_dir(resume)
             # groups read all run long: no --overwrite replaces them meanwhile, nor between their check and the run
