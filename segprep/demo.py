@@ -91,6 +91,8 @@ class DemoSettings:
                      "nerf_steps", "sup_steps"):
             if int(getattr(self, name)) < 1:
                 raise InputError(None, f"demo setting {name} must be at least 1")
+        if not 0 <= int(self.seed) < 2**64:  # what numpy and torch.manual_seed both take (as TrainConfig)
+            raise InputError(None, f"demo setting seed must be a non-negative integer below 2**64, got {self.seed}")
         if self.sequences * self.scans < 2:
             raise InputError(None, "the demo needs at least 2 scans (1 labeled + 1 unlabeled train scan)")
         if self.sam_model is not None:

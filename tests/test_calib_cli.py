@@ -258,6 +258,18 @@ def test_synth_overwrite_replaces_only_a_dataset_it_wrote(tmp_path):
     assert listing(ours) == listing(fresh) and not any(p.is_symlink() for p in ours.rglob("*"))
 
 
+def test_synth_into_the_current_directory(tmp_path):
+    """`--out .` (and `a/..`) has no name to build the dataset beside: it is built beside the folder it names."""
+    here = tmp_path / "here"
+    here.mkdir()
+    r = segprep(*KITTI_1, "--out", ".", cwd=here)
+    assert r.returncode == 0 and (here / "segprep_gt").is_dir(), r.stderr
+    (tmp_path / "a").mkdir()
+    assert segprep(*KITTI_1, "--out", here / ".." / "a" / "..", "--overwrite").returncode == 2  # tmp_path: not synth's
+    assert segprep(*KITTI_1, "--out", tmp_path / "a" / ".." / "here", "--overwrite").returncode == 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a", "here"]
+
+
 @pytest.mark.parametrize("fmt, args, problem", [
     ("semantickitti", ("--sequences", 30), "error: sequences must be in 1..11, got 30\n"),
     ("nuscenes", ("--sequences", 11), "error: sequences must be in 1..10 (the v1.0-mini scene names), got 11\n"),

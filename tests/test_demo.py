@@ -119,9 +119,11 @@ def test_the_interrupted_demo_line_says_how_to_continue():
 
 
 def test_bad_setting_is_exit_2(tmp_path):
-    r = demo("--out", tmp_path / "d", "--set", "nonsense=1")
-    assert r.returncode == 2 and "unknown demo setting" in r.stderr and "Traceback" not in r.stderr
-    assert not (tmp_path / "d").exists()
+    for setting, problem in (("nonsense=1", "unknown demo setting"),
+                             ("seed=-1", "demo setting seed must be a non-negative integer below 2**64, got -1")):
+        r = demo("--out", tmp_path / "d", "--set", setting)
+        assert r.returncode == 2 and problem in r.stderr and "Traceback" not in r.stderr, r.stderr
+        assert not (tmp_path / "d").exists()
 
 
 def test_semantickitti_demo_with_a_given_sam_model(tmp_path, tiny_sam):

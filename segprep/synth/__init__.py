@@ -47,7 +47,7 @@ def synthesize(format: str, out: str | Path, scans: int = 2, sequences: int = 1,
     """Write a synthetic dataset at `out`, atomically: built beside it, then renamed into place.
 
     An existing `out` is replaced only when empty or, with `overwrite`, a dataset synth wrote."""
-    out = Path(out)
+    out = Path(os.path.abspath(out))  # "." and "a/.." have no name to build the new dataset beside
     if format not in FORMATS:
         raise InputError(None, f"unknown format {format!r} (expected one of {', '.join(FORMATS)})")
     _check_target(out, overwrite)
