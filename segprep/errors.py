@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import codecs
 import errno
+import os
+import stat
 from pathlib import Path
 
 
@@ -77,6 +79,24 @@ def read_text(path: str | Path, what: str = "file") -> str:
         at = e.start + (len(codecs.BOM_UTF8) if data.startswith(codecs.BOM_UTF8) else 0)  # counted after a BOM
         line = data.count(b"\n", 0, at) + 1
         raise InputError(path, f"not UTF-8 text (byte 0x{data[at]:02x} at offset {at}, line {line})") from None
+
+
+def file_stat(path: str | Path, missing: str) -> os.stat_result:
+    """The stat of the input file `path` (links followed), for every reader that sizes or opens a data file.
+
+    Nothing there is InputError(path, `missing`); a directory (or a FIFO, a device) in its place is bad input
+    too: its st_size (a directory's 4096 bytes) is no file size, so a reader would count 256 points in it, or
+    mistake it for a missing file. The check reads the st_mode of the stat a reader takes anyway: no extra call.
+    """
+    try:
+        st = os.stat(path)
+    except (FileNotFoundError, NotADirectoryError):  # NotADirectoryError: a file where a parent directory is
+        raise InputError(path, missing) from None
+    except OSError as e:  # no permission to search a parent, a symlink loop: unusable input, as read_text says
+        raise InputError(path, f"cannot read the file ({e.strerror or e})") from None
+    if not stat.S_ISREG(st.st_mode):
+        raise InputError(path, "is a directory, not a file" if stat.S_ISDIR(st.st_mode) else "is not a regular file")
+    return st
 
 
 # a location this user cannot write (permission, read-only file system), or one a file or directory is in the

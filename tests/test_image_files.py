@@ -89,3 +89,12 @@ def test_missing_file(tmp_path):
         jpeg_size(tmp_path / "none.jpg")
     with pytest.raises(InputError, match="image missing"):
         png_size(tmp_path / "none.png")
+
+
+def test_a_directory_in_place_of_an_image(tmp_path):
+    """A directory where an image should be is told as such (before: "cannot read image (Is a directory)")."""
+    for name, size in (("x.jpg", jpeg_size), ("x.png", png_size)):
+        (tmp_path / name).mkdir()
+        with pytest.raises(InputError) as e:
+            size(tmp_path / name)
+        assert (e.value.path, e.value.problem) == (str(tmp_path / name), "is a directory, not a file")

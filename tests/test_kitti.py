@@ -486,3 +486,35 @@ def test_text_files_with_a_byte_order_mark_read(copy):
     for key, m in before.calib("00").items():
         np.testing.assert_array_equal(r.calib("00")[key], m)
     np.testing.assert_array_equal(r.lidar_poses("00"), before.lidar_poses("00"))
+
+
+@pytest.mark.parametrize("rel", ["velodyne/000001.bin", "labels/000001.label", "image_2/000001.png",
+                                 "image_2/000000.png", "calib.txt", "poses.txt", "times.txt"])
+def test_a_directory_in_place_of_a_file(copy, rel):
+    """A directory where a data or text file should be is told as such, by the index or by every reader of the
+    scan (before: its st_size, 4096 bytes, passed for 256 points or 1024 labels; calib.txt was "missing")."""
+    path = copy / "sequences/00" / rel
+    path.unlink()
+    path.mkdir()
+    try:
+        r = SemanticKittiReader(copy, split="train")
+    except InputError as e:  # the text files and the sequence's first image: read by the index
+        assert (e.path, e.problem) == (str(path), "is a directory, not a file")
+        return
+    info = r.scans[1]
+    calls = (r.num_points, r.verify, r.load) if rel.startswith("velodyne") else \
+        (r.verify, r.load) if rel.startswith("labels") else (r.verify,)
+    for fn in calls:
+        with pytest.raises(InputError) as e:
+            fn(info)
+        assert (e.value.path, e.value.problem) == (str(path), "is a directory, not a file")
+
+
+def test_a_directory_in_place_of_calib_txt_for_a_reader_given_its_scans(copy):
+    scans = SemanticKittiReader(copy, split="train").scans
+    path = copy / "sequences/00/calib.txt"
+    path.unlink()
+    path.mkdir()
+    with pytest.raises(InputError) as e:
+        SemanticKittiReader(copy, scans=scans).calib("00")
+    assert (e.value.path, e.value.problem) == (str(path), "is a directory, not a file")

@@ -549,11 +549,15 @@ def _damage(root: Path, store: Path, i: int, how: str) -> Path:
         image.write_bytes(b"not an image at all" * 10)
     elif how == "resized":
         cv2.imwrite(str(image), cv2.resize(cv2.imread(str(image)), (123, 45)))
+    elif how == "directory":
+        image.unlink()
+        image.mkdir()
     return image
 
 
 @pytest.mark.parametrize("how, problem", [
     ("missing", "image not found"),
+    ("directory", "is a directory, not a file"),
     ("truncated", "truncated JPEG (no end-of-image marker)"),
     ("garbage", "cannot decode the image (corrupt, or not an image)"),
     ("resized", "image is 123x45 (WxH), the store's views table says 400x225 (images changed since calib?)"),
@@ -566,7 +570,7 @@ def test_bad_image_is_one_line_and_keeps_earlier_shards(store, own_root, how, pr
         r = fake(store, own_root)
     assert r.returncode == 2, r.stderr
     assert r.stderr.strip().splitlines() == [f"error: {image}: {problem}"]
-    if how == "missing":  # found before anything is written
+    if how in ("missing", "directory"):  # found before anything is written
         assert not (store / "masks").exists()
     else:
         done = open_store(store)["masks"]["done"][...]

@@ -500,6 +500,8 @@ def test_bad_root_without_the_stores_scans_writes_nothing(reference, nus, store,
         assert line == (f"error: {other / first}: LiDAR file is missing (a scan of the store: is {other} the "
                         "dataset the store was made from?)")
     assert not (store / "rays").exists() and digest(done) == reference["plain_digest"]
+    (other / first).mkdir(parents=True)  # a directory in the file's place
+    assert one_error_line(rays_cli(store, other)) == f"error: {other / first}: is a directory, not a file"
 
 
 def test_a_bad_scan_of_a_later_shard_is_refused_before_an_overwrite_replaces_the_rays(reference, nus, tmp_path):

@@ -243,3 +243,97 @@ def test_a_gpu_provider_that_does_not_start_is_an_error_not_a_silent_cpu_run(mod
     ours = [w for w in caught if issubclass(w.category, SegprepWarning)]
     assert len(ours) == 2 and all("encoder.onnx" in str(w.message) or "decoder.onnx" in str(w.message) for w in ours)
     assert m.encoder.get_providers() == m.decoder.get_providers() == ["CPUExecutionProvider"]
+
+
+def _del(dotted):
+    def edit(m):
+        *parents, key = dotted.split(".")
+        for p in parents:
+            m = m[p]
+        del m[key]
+    return edit
+
+
+def _set(dotted, value):
+    def edit(m):
+        *parents, key = dotted.split(".")
+        for p in parents:
+            m = m[p]
+        m[key] = value
+    return edit
+
+
+@pytest.mark.parametrize("edit, problem", [
+    (_set("format_version", 99), "format_version 99 is not supported (this segprep reads version 1); export the model "
+                                 "again with `segprep export-sam`"),
+    (_set("format_version", True), "format_version true is not supported"),
+    (_del("format_version"), "format_version is missing"),
+    (_del("decoder.masks_per_prompt"), "decoder.masks_per_prompt is missing"),
+    (_set("decoder.masks_per_prompt", 3.0), "decoder.masks_per_prompt is 3.0, expected an integer > 0"),
+    (_set("preprocessing.pixel_std", [0, 0, 0]), "preprocessing.pixel_std is [0, 0, 0], expected 3 numbers > 0"),
+    (_set("preprocessing.pixel_std", [58.4, 57.1, float("nan")]), "preprocessing.pixel_std is [58.4, 57.1, NaN], "
+                                                                   "expected 3 numbers > 0"),
+    (_set("preprocessing.pixel_std", [58.4, 57.1]), "preprocessing.pixel_std is [58.4, 57.1], expected 3 numbers > 0"),
+    (_set("preprocessing.pixel_mean", "grey"), "preprocessing.pixel_mean is \"grey\", expected 3 numbers in [0, 255]"),
+    (_set("preprocessing.target_length", 0), "preprocessing.target_length is 0, expected an integer > 0"),
+    (_set("preprocessing.target_length", 1024.0), "preprocessing.target_length is 1024.0, expected an integer > 0"),
+    (_set("decoder.mask_threshold", "0"), "decoder.mask_threshold is \"0\", expected a finite number"),
+    (_set("decoder.mask_threshold", float("inf")), "decoder.mask_threshold is Infinity, expected a finite number"),
+    (_del("decoder.mask_threshold"), "decoder.mask_threshold is missing"),
+    (_set("decoder.low_res_size", 0), "decoder.low_res_size is 0, expected an integer > 0"),
+    (_set("decoder.low_res_size", 128), "decoder.low_res_size 128 is not 4 x encoder.onnx's embedding size 64"),
+    (_set("encoder.inputs", "image"), "encoder.inputs is \"image\", expected a list of names"),
+    (_del("encoder"), "'encoder' is missing or not an object"),
+    (_set("source", []), "'source' is missing or not an object"),
+    (_set("source.kind", "download"), "source.kind is \"download\", expected 'tiny' or 'checkpoint'"),
+    (_del("model_type"), "model_type is missing"),
+    (lambda m: m["checksums"].update({"encoder.onnx": 5}), 'checksums["encoder.onnx"] is 5, expected a sha256'),
+    (lambda m: m["checksums"].update({"../model.json": m["checksums"]["encoder.onnx"]}),
+     'checksums lists "../model.json", expected the name of a file of the model directory')])
+def test_model_json_fields_are_checked_when_the_directory_is_opened(models, tmp_path, edit, problem):
+    """Every field segprep reads from model.json: before, format_version 99 was accepted, a deleted field was a
+    KeyError (exit 1), and a zero pixel_std gave masks of inf input with a numpy RuntimeWarning."""
+    d = _copy(models, tmp_path)
+    meta = json.loads((d / "model.json").read_text())
+    edit(meta)
+    (d / "model.json").write_text(json.dumps(meta))
+    with pytest.raises(InputError) as e:
+        load_model_dir(d, provider="cpu")
+    assert e.value.path == str(d / "model.json") and e.value.problem.startswith(problem), e.value.message
+
+
+@pytest.mark.parametrize("name", ["model.json", "decoder.onnx"])
+def test_a_directory_in_place_of_a_model_file(models, tmp_path, name):
+    d = _copy(models, tmp_path)
+    (d / name).unlink()
+    (d / name).mkdir()
+    with pytest.raises(InputError) as e:
+        load_model_dir(d, provider="cpu")
+    assert (e.value.path, e.value.problem) == (str(d / name), "is a directory, not a file")
+
+
+def test_masks_refuses_a_bad_model_json_in_one_line_writing_nothing(models, tmp_path):
+    """Through the CLI (before: exit 0 for format_version 99 and for a zero pixel_std, its RuntimeWarning on two
+    lines; exit 1 `KeyError: 'masks_per_prompt'`): exit 2, one line naming model.json, no masks group."""
+    import cli_process
+
+    def segprep(*args):
+        return cli_process.run(args, cwd=tmp_path)
+
+    assert segprep("synth", "--format", "nuscenes", "--out", "nu", "--scans", 1, "--image-scale", 0.25).returncode == 0
+    assert segprep("calib", "--dataset", "nuscenes", "--root", "nu", "--store", "s.zarr").returncode == 0
+    for edit, problem in [(_set("format_version", 99), "format_version 99 is not supported"),
+                          (_del("decoder.masks_per_prompt"), "decoder.masks_per_prompt is missing"),
+                          (_set("preprocessing.pixel_std", [0, 0, 0]), "preprocessing.pixel_std is [0, 0, 0]")]:
+        d = tmp_path / "m2"
+        shutil.rmtree(d, ignore_errors=True)
+        shutil.copytree(models / "sam", d)
+        meta = json.loads((d / "model.json").read_text())
+        edit(meta)
+        (d / "model.json").write_text(json.dumps(meta))
+        r = segprep("masks", "--dataset", "nuscenes", "--root", "nu", "--store", "s.zarr", "--model", "m2",
+                    "--points-per-side", 2, "--provider", "cpu")
+        assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+        assert r.stderr.strip().splitlines() == [r.stderr.strip()], r.stderr
+        assert r.stderr.startswith(f"error: m2/model.json: {problem}"), r.stderr
+        assert not (tmp_path / "s.zarr" / "masks").exists()

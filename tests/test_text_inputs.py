@@ -102,3 +102,24 @@ def test_labeled_list_not_utf8(datasets, tmp_path, command):
     line = refused(segprep(*args, cwd=tmp_path))
     assert line.startswith("error: ") and line.endswith("list.txt: not UTF-8 text (byte 0xff at offset 33, line 2)")
     assert not out.exists() or not any(out.iterdir())
+
+
+@pytest.mark.parametrize("fmt, rel, options", [
+    ("semantickitti", "sequences/00/velodyne/000001.bin", ()),
+    ("semantickitti", "sequences/00/velodyne/000001.bin", ("--no-check-points",)),
+    ("semantickitti", "sequences/00/labels/000001.label", ()),
+    ("semantickitti", "sequences/00/calib.txt", ()),
+    ("nuscenes", "lidar", ("--no-check-points",))])
+def test_calib_refuses_a_directory_in_place_of_a_file(datasets, tmp_path, fmt, rel, options):
+    """Before: exit 1 "Is a directory" (a KITTI scan read), or, with --no-check-points, a store recording 256
+    points for it (its st_size, 4096 bytes); "1024 labels for N points"; calib.txt "missing"; nuScenes "size 4096
+    bytes is not a multiple of 20"."""
+    shutil.copytree(datasets / fmt, tmp_path / fmt, ignore=shutil.ignore_patterns("segprep_gt"))
+    if rel == "lidar":
+        rel = "samples/LIDAR_TOP/" + sorted(p.name for p in (tmp_path / fmt / "samples/LIDAR_TOP").iterdir())[0]
+    path = tmp_path / fmt / rel
+    path.unlink()
+    path.mkdir()
+    r = segprep("calib", "--dataset", fmt, "--root", fmt, "--store", "s.zarr", *options, cwd=tmp_path)
+    assert refused(r) == f"error: {fmt}/{rel}: is a directory, not a file"
+    assert not (tmp_path / "s.zarr").exists()

@@ -79,6 +79,8 @@ def _open(path: Path):
         return open(path, "rb")
     except FileNotFoundError:
         raise InputError(path, "image missing") from None
+    except IsADirectoryError:  # told as the other readers tell it (segprep.errors.file_stat), at no extra cost
+        raise InputError(path, "is a directory, not a file") from None
     except OSError as e:
         raise InputError(path, f"cannot read image ({e.strerror})") from None
 

@@ -21,9 +21,9 @@ root, no or several table folders, a missing / non-UTF-8 / unparsable / malforme
 a timestamp that is not an integer (a fraction, NaN, Infinity) or not below 2^62 µs, an image height / width
 outside 1..65535, a camera_intrinsic with a non-positive focal length, a non-unit rotation quaternion, a .pcd.bin whose
 size is not a multiple of 20 bytes, a lidarseg file whose length differs from the point count, a
-missing data file, a camera image that is not a JPEG, is cut short or has another size than its
-sample_data (`verify`), and points with non-finite coordinates or intensity: such scans are refused (not
-repaired), the message says how many points are non-finite.
+missing data file or table (or a directory in its place: segprep.errors.file_stat), a camera image that is
+not a JPEG, is cut short or has another size than its sample_data (`verify`), and points with non-finite
+coordinates or intensity: such scans are refused (not repaired), the message says how many points are non-finite.
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ import numpy as np
 
 from segprep.datasets.image_files import jpeg_size
 from segprep.datasets.records import MAX_ABS_TIME_US, Scan, ScanInfo, View
-from segprep.errors import InputError, read_text
+from segprep.errors import InputError, file_stat, read_text
 from segprep.geometry import invert_T, pose_T
 from segprep.labels import NUSCENES_CATEGORIES, raw_to_train
 
@@ -115,10 +115,9 @@ class NuScenesReader:
         """The records of table `name`; those `drop` is true of are discarded as they are parsed (trainval's
         sample_data and ego_pose hold 2.6 M records each, most of them of sweeps segprep never reads)."""
         path = self.table_root / f"{name}.json"
-        if not path.is_file():
-            if required:
-                raise InputError(path, f"missing nuScenes table {name}.json")
+        if not required and not path.exists():  # a directory named lidarseg.json is refused, not taken for absent
             return None
+        file_stat(path, f"missing nuScenes table {name}.json")
         text = read_text(path, f"nuScenes table {name}.json")
         # object_hook sees every JSON object: only records (those with a token) are dropped, so that a malformed
         # table is still refused below
@@ -309,10 +308,7 @@ class NuScenesReader:
     def num_points(self, info: ScanInfo) -> int:
         """Point count of the scan, from the .pcd.bin file size (checked to be a multiple of 20 bytes)."""
         path = self.root / info.lidar
-        try:
-            size = path.stat().st_size
-        except OSError:
-            raise InputError(path, "LiDAR file is missing") from None
+        size = file_stat(path, "LiDAR file is missing").st_size
         if size % POINT_BYTES:
             raise InputError(path, f"size {size} bytes is not a multiple of {POINT_BYTES} (float32 x 5 per point)")
         if size == 0:
@@ -325,16 +321,12 @@ class NuScenesReader:
         n = self.num_points(info)
         if info.label is not None:
             path = self.root / info.label
-            try:
-                size = path.stat().st_size
-            except OSError:
-                raise InputError(path, "lidarseg label file is missing") from None
+            size = file_stat(path, "lidarseg label file is missing").st_size
             if size != n:
                 raise InputError(path, f"has {size} labels but {info.lidar} has {n} points")
         for v in info.views if self.cameras else ():
             path = self.root / v.image
-            if not path.is_file():
-                raise InputError(path, f"{v.camera} image is missing")
+            file_stat(path, f"{v.camera} image is missing")
             hw = jpeg_size(path)
             if hw != v.hw:
                 raise InputError(path, f"image is {hw[1]}x{hw[0]}, sample_data says {v.hw[1]}x{v.hw[0]}")

@@ -18,7 +18,8 @@
   sign or order is accepted (nothing relies on it), |t| must be below records.MAX_ABS_TIME_US. The values
   of calib.txt, poses.txt and times.txt must be finite (NaN, inf, or past float64 like 1e400, is refused
   with its line); the text files must be UTF-8 (segprep.errors.read_text).
-- Bad input raises segprep.errors.InputError(path, problem). Points that are not finite (NaN or
+- Bad input raises segprep.errors.InputError(path, problem), a directory where a file should be too
+  (segprep.errors.file_stat). Points that are not finite (NaN or
   inf) are refused by load(), not dropped: dropping would silently misalign them with the labels.
 """
 
@@ -30,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from segprep.errors import InputError, read_text
+from segprep.errors import InputError, file_stat, read_text
 from segprep.geometry import RIGID_TOL, invert_T, is_rotation, make_T
 from segprep.labels import raw_to_train
 from segprep.datasets.image_files import png_size
@@ -54,8 +55,7 @@ def sequence_split(sequence: str) -> str:
 
 def read_calib(path: Path) -> dict[str, np.ndarray]:
     """calib.txt -> {"P0".."P3", "Tr": (3, 4)} (only the keys present; "Tr_velo_to_cam" read as "Tr")."""
-    if not path.is_file():
-        raise InputError(path, "calibration file missing")
+    file_stat(path, "calibration file missing")
     out = {}
     for n, line in enumerate(read_text(path, "calibration file").splitlines(), 1):
         if not line.strip():
@@ -182,8 +182,7 @@ class SemanticKittiReader:
     def _read_table(path: Path, n_scans: int, n_cols: int, what: str) -> tuple[np.ndarray, np.ndarray, list[int]]:
         """(n_scans, n_cols) finite float64 values of a one-row-per-scan text file, their text, and the file's
         line number of each row (blank lines are skipped, so messages count the file's lines, not the rows)."""
-        if not path.is_file():
-            raise InputError(path, "file missing")
+        file_stat(path, "file missing")
         rows = [(n, ln.split()) for n, ln in enumerate(read_text(path).splitlines(), 1) if ln.strip()]
         if len(rows) != n_scans:
             raise InputError(path, f"{len(rows)} line(s) for {n_scans} scan(s) in velodyne/")
@@ -248,10 +247,7 @@ class SemanticKittiReader:
 
     def num_points(self, info: ScanInfo) -> int:
         path = self._path(info.lidar)
-        try:
-            size = path.stat().st_size
-        except FileNotFoundError:
-            raise InputError(path, "point cloud missing") from None
+        size = file_stat(path, "point cloud missing").st_size
         if size % _POINT_BYTES:
             raise InputError(path, f"size {size} bytes is not a multiple of {_POINT_BYTES} (float32 x, y, z, remission)")
         if size == 0:
@@ -272,10 +268,7 @@ class SemanticKittiReader:
 
     @staticmethod
     def _check_label_size(path: Path, n: int) -> None:
-        try:
-            size = path.stat().st_size
-        except FileNotFoundError:
-            raise InputError(path, "label file missing") from None
+        size = file_stat(path, "label file missing").st_size
         if size != 4 * n:
             got = f"{size // 4} labels" if size % 4 == 0 else f"{size} bytes (not a multiple of 4)"
             raise InputError(path, f"{got} for {n} points")

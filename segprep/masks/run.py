@@ -19,7 +19,7 @@ import cv2
 import numpy as np
 
 from segprep.datasets.image_files import truncation
-from segprep.errors import InputError
+from segprep.errors import InputError, file_stat
 from segprep.masks.store import open_masks, pack
 from segprep.prefetch import Prefetcher
 from segprep.store import open_store
@@ -54,8 +54,7 @@ def _check_images_exist(store: Path, top, root: Path, images: list[str], mode: s
                         per_shard: int | None) -> None:
     """Fail fast, before the group is created or changed, when an image this run needs is missing."""
     for i in np.flatnonzero(rows_to_compute(store, top, "masks", len(images), mode, shard, per_shard)):
-        if not (root / images[i]).is_file():
-            raise InputError(root / images[i], "image not found")
+        file_stat(root / images[i], "image not found")
 
 
 def _write_and_release(group, j: int, data: dict, claim) -> None:

@@ -29,6 +29,7 @@ import segprep
 from segprep.errors import InputError
 from segprep.sam.model_dir import (
     FORMAT,
+    FORMAT_VERSION,
     MODEL_JSON,
     VARIANTS,
     preprocess,
@@ -335,7 +336,7 @@ def export_model(model: nn.Module, variant: str, model_type: str, arch: dict, ou
     if source.get("file") and (out / source["file"]).is_file():
         checksums[source["file"]] = source["sha256"]
     meta = {
-        "format": FORMAT, "format_version": 1, "variant": variant, "model_type": model_type,
+        "format": FORMAT, "format_version": FORMAT_VERSION, "variant": variant, "model_type": model_type,
         "architecture": arch,
         "preprocessing": {"target_length": arch["image_size"], "pixel_mean": PIXEL_MEAN, "pixel_std": PIXEL_STD,
                           "resize": "longest side to target_length, new size int(x * s + 0.5), PIL bilinear",

@@ -28,16 +28,19 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
+import re
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from segprep.errors import InputError, SegprepWarning
+from segprep.errors import InputError, SegprepWarning, file_stat
 
 MODEL_JSON = "model.json"
 FORMAT = "segprep-sam-onnx"
+FORMAT_VERSION = 1  # of model.json: what export.py writes, the only one read_model_json accepts
 VARIANTS = ("sam", "hq")
 PROVIDERS = {"cpu": "CPUExecutionProvider", "cuda": "CUDAExecutionProvider", "tensorrt": "TensorrtExecutionProvider"}
 
@@ -96,25 +99,93 @@ def select_providers(provider: str = "auto") -> list[str]:
     return [name] + [p for p in chain if p in available]
 
 
+def _integer(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)  # JSON true is no number, though Python's True == 1
+
+
+def _number(v) -> bool:  # finite: Python's json reads NaN, Infinity and 1e400 (inf) too
+    return (_integer(v) or isinstance(v, float)) and math.isfinite(v)
+
+
+def _rgb(ok):
+    return lambda v: isinstance(v, list) and len(v) == 3 and all(_number(x) and ok(x) for x in v)
+
+
+def _names(v) -> bool:
+    return isinstance(v, list) and all(isinstance(x, str) for x in v)
+
+
+def _sha256(v) -> bool:
+    return isinstance(v, str) and re.fullmatch("[0-9a-f]{64}", v) is not None
+
+
+def _file_name(v) -> bool:  # of a file in the model directory: verify_files reads no other
+    return isinstance(v, str) and v not in ("", ".", "..") and Path(v).name == v and "\\" not in v
+
+
+# Every field of model.json segprep reads, with what it must be (the others are for people: resize, prompt ...):
+# an edited or foreign file is refused when the directory is opened, not mid-job with a KeyError, or masks computed
+# from inf (a zero pixel_std). The objects these lie in are checked first.
+FIELDS = (
+    ("model_type", lambda v: isinstance(v, str) and v != "", "a model type name"),
+    ("preprocessing.target_length", lambda v: _integer(v) and v > 0, "an integer > 0"),
+    ("preprocessing.pixel_mean", _rgb(lambda x: 0 <= x <= 255), "3 numbers in [0, 255] (of 0-255 RGB)"),
+    ("preprocessing.pixel_std", _rgb(lambda x: x > 0), "3 numbers > 0"),
+    ("encoder.inputs", _names, "a list of names"),
+    ("encoder.outputs", _names, "a list of names"),
+    ("decoder.inputs", _names, "a list of names"),
+    ("decoder.outputs", _names, "a list of names"),
+    ("decoder.masks_per_prompt", lambda v: _integer(v) and v > 0, "an integer > 0"),
+    ("decoder.low_res_size", lambda v: _integer(v) and v > 0, "an integer > 0"),
+    ("decoder.mask_threshold", _number, "a finite number"),
+    ("source.kind", lambda v: v in ("tiny", "checkpoint"), "'tiny' or 'checkpoint'"),
+    ("source.file", _file_name, "a file name"),
+    ("source.sha256", _sha256, "a sha256 (64 hex digits)"),
+)
+
+
+def _shown(v) -> str:
+    text = json.dumps(v)
+    return text if len(text) <= 80 else text[:77] + "..."
+
+
 def read_model_json(path: str | Path) -> dict:
-    """model.json of a model directory, checked for the fields a loader needs."""
+    """model.json of a model directory, checked for every field segprep reads (FIELDS): presence, type, range."""
     path = Path(path)
     mj = path / MODEL_JSON
     if not path.is_dir():
         raise InputError(path, "missing" if not path.exists() else "not a directory")
-    if not mj.is_file():
-        raise InputError(mj, "missing")
+    file_stat(mj, "missing")
     try:
         meta = json.loads(mj.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise InputError(mj, f"not valid JSON ({e})") from None
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
         raise InputError(mj, f"not a segprep model directory (format is not '{FORMAT}')")
+    if "format_version" not in meta:
+        raise InputError(mj, "format_version is missing")
+    if not (_integer(meta["format_version"]) and meta["format_version"] == FORMAT_VERSION):  # a newer segprep's
+        raise InputError(mj, f"format_version {_shown(meta['format_version'])} is not supported (this segprep reads "
+                             f"version {FORMAT_VERSION}); export the model again with `segprep export-sam`")
     if meta.get("variant") not in VARIANTS:
         raise InputError(mj, f"unknown variant '{meta.get('variant')}'")
-    for key in ("checksums", "architecture", "preprocessing", "decoder"):
+    for key in ("checksums", "architecture", "preprocessing", "encoder", "decoder", "source"):
         if not isinstance(meta.get(key), dict):
             raise InputError(mj, f"'{key}' is missing or not an object")
+    for dotted, ok, what in FIELDS:
+        *parents, key = dotted.split(".")
+        where = meta
+        for name in parents:
+            where = where[name]
+        if key not in where:
+            raise InputError(mj, f"{dotted} is missing")
+        if not ok(where[key]):
+            raise InputError(mj, f"{dotted} is {_shown(where[key])}, expected {what}")
+    for name, digest in meta["checksums"].items():
+        if not _file_name(name):
+            raise InputError(mj, f"checksums lists {_shown(name)}, expected the name of a file of the model directory")
+        if not _sha256(digest):
+            raise InputError(mj, f"checksums[{_shown(name)}] is {_shown(digest)}, expected a sha256 (64 hex digits)")
     return meta
 
 
@@ -122,8 +193,7 @@ def verify_files(path: str | Path, meta: dict) -> None:
     """Every file model.json lists exists and has its sha256."""
     for name, digest in meta["checksums"].items():
         f = Path(path) / name
-        if not f.is_file():
-            raise InputError(f, "missing")
+        file_stat(f, "missing")
         if sha256_file(f) != digest:
             raise InputError(f, f"checksum mismatch (model.json says {digest[:12]}...)")
 
@@ -290,6 +360,11 @@ def check_interface(path: Path, meta: dict, encoder, decoder) -> None:
     if isinstance(size, int) and size != meta["preprocessing"]["target_length"]:
         raise InputError(path / MODEL_JSON, f"preprocessing.target_length {meta['preprocessing']['target_length']} "
                                             f"is not encoder.onnx's input size {size}")
+    embedding = dict((o.name, o.shape) for o in encoder.get_outputs()).get("image_embeddings")
+    low_res = meta["decoder"]["low_res_size"]  # read on a GPU only (decode_torch): checked here for every run
+    if embedding and isinstance(embedding[-1], int) and low_res != 4 * embedding[-1]:  # SAM's decoder upscales 4x
+        raise InputError(path / MODEL_JSON, f"decoder.low_res_size {low_res} is not 4 x encoder.onnx's embedding size "
+                                            f"{embedding[-1]}")
     per_prompt = decoder.get_outputs()[names(decoder.get_outputs()).index("iou_predictions")].shape[-1] \
         if "iou_predictions" in names(decoder.get_outputs()) else None
     if isinstance(per_prompt, int) and per_prompt != meta["decoder"]["masks_per_prompt"]:

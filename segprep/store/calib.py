@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from segprep.datasets.records import ScanInfo
-from segprep.errors import InputError
+from segprep.errors import InputError, file_stat
 from segprep.geometry import rigid_mask
 from segprep.store.store import atomic_store, open_store, root_attributes, write_table
 
@@ -85,9 +85,7 @@ def check_root_holds(root: str | Path, info: ScanInfo) -> None:
     """Refuse a dataset root without the LiDAR file of the store's scan `info`: the root of another dataset
     most likely, told as such before a job writes anything."""
     path = Path(root) / info.lidar
-    if not path.is_file():
-        raise InputError(path, f"LiDAR file is missing (a scan of the store: is {root} the dataset the store was "
-                               "made from?)")
+    file_stat(path, f"LiDAR file is missing (a scan of the store: is {root} the dataset the store was made from?)")
 
 
 def check_scan(reader, info: ScanInfo, stored_points: int) -> None:
