@@ -65,6 +65,12 @@ def calib(
     if unlabeled:  # every train scan of these datasets has labels: a partial download or copy
         typer.echo(f"warning: {root}: {len(unlabeled)} of {len(train)} train scans have no label file (first: scan "
                    f"{unlabeled[0].id}, {unlabeled[0].lidar}); they can only be unlabeled", err=True)
+    cameras = list(dict.fromkeys(v.camera for s in reader.scans for v in s.views))
+    short = [s for s in reader.scans if len(s.views) < len(cameras)]
+    if short:  # every sample of these datasets has every camera: an edited table, or a partial copy
+        lacking = [c for c in cameras if c not in {v.camera for v in short[0].views}]
+        typer.echo(f"warning: {root}: {len(short)} of {len(reader.scans)} scans lack a camera view the others have "
+                   f"(first: scan {short[0].id}, no {', '.join(lacking)}); their other views are kept", err=True)
     params = {"labeled_fraction": labeled_fraction, "split_seed": split_seed,
               "labeled_list": None if labeled_list is None else labeled_list.name}
     summary = write_calibration(reader, store, labeled, params, overwrite=overwrite, check_points=check_points,

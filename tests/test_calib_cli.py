@@ -1,6 +1,7 @@
 """`segprep synth` -> `calib` -> `inspect` through the real CLI, and calib's answer to bad input:
 one line naming the file and the problem, exit code 2, no traceback, no store written."""
 
+import json
 import re
 import shutil
 from pathlib import Path
@@ -203,6 +204,22 @@ def test_train_scans_without_labels_are_told(datasets, tmp_path):
     assert "1 in the labeled subset" in r.stdout
 
 
+def test_scans_lacking_a_camera_are_told(datasets, tmp_path):
+    """Every nuScenes sample has all six cameras: a camera keyframe missing from sample_data is a warning naming
+    the first such scan and camera; the scan's other views are kept."""
+    root = tmp_path / "n"
+    shutil.copytree(datasets / "nuscenes", root)
+    table = root / "v1.0-mini" / "sample_data.json"
+    records = json.loads(table.read_text())
+    gone = next(r for r in records if r["is_key_frame"] and "/CAM_BACK/" in r["filename"])
+    table.write_text(json.dumps([r for r in records if r is not gone]))
+    lidar = next(r for r in records if r["sample_token"] == gone["sample_token"] and "LIDAR_TOP" in r["filename"])
+    r = segprep("calib", "--dataset", "nuscenes", "--root", root, "--store", tmp_path / "a.zarr")
+    assert r.returncode == 0 and "11 views" in r.stdout, r.stdout
+    assert r.stderr == (f"warning: {root}: 1 of 2 scans lack a camera view the others have (first: scan "
+                        f"{lidar['token']}, no CAM_BACK); their other views are kept\n"), r.stderr
+
+
 def test_split_seed_without_a_fraction_is_refused(datasets, tmp_path):
     r = segprep("calib", "--dataset", "nuscenes", "--root", datasets / "nuscenes", "--store", tmp_path / "s.zarr",
                 "--split-seed", 3)
@@ -296,6 +313,14 @@ def test_synthesize_refuses_settings_out_of_range_as_input_errors(tmp_path, fmt,
     with pytest.raises(InputError, match=re.escape(problem)) as e:
         synthesize(fmt, tmp_path / "d", **{"scans": 1, "image_scale": 0.1, setting: value})
     assert e.value.path is None and list(tmp_path.iterdir()) == []
+
+
+def test_a_version_for_kitti_is_refused_not_ignored(datasets, tmp_path):
+    r = segprep("calib", "--dataset", "semantickitti", "--root", datasets / "semantickitti", "--store",
+                tmp_path / "s.zarr", "--version", "v1.0-mini")
+    assert r.returncode == 2 and r.stderr == ("error: SemanticKITTI has no versions (--version is for nuScenes), got "
+                                              "'v1.0-mini'\n"), r.stderr
+    assert not (tmp_path / "s.zarr").exists()
 
 
 def test_negative_split_seed_is_a_usage_error(datasets, tmp_path):

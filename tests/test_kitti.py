@@ -201,7 +201,8 @@ def test_splits(skitti):
     assert {s.id[:2] for s in SemanticKittiReader(skitti, split="val").scans} == {"08"}
     assert SemanticKittiReader(skitti, split="test").scans == []
     assert len(SemanticKittiReader(skitti, split="all").scans) == 4
-    assert {s.split for s in SemanticKittiReader(skitti, version="v1.0-ignored").scans} == {"train", "val"}
+    with pytest.raises(InputError, match=r"SemanticKITTI has no versions \(--version is for nuScenes\), got 'v1.0-mini'"):
+        SemanticKittiReader(skitti, version="v1.0-mini")  # it would be ignored
     with pytest.raises(InputError, match="split"):
         SemanticKittiReader(skitti, split="mini")
 

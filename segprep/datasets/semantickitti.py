@@ -89,7 +89,9 @@ class SemanticKittiReader:
     def __init__(self, root, version: str | None = None, split: str = "all", cameras: bool = True,
                  scans: list[ScanInfo] | None = None):
         self.root = Path(root)
-        self.version = None  # KITTI has no versions; accepted for a uniform reader interface
+        if version is not None:  # a --version given for KITTI would be ignored: refused instead
+            raise InputError(None, f"SemanticKITTI has no versions (--version is for nuScenes), got {version!r}")
+        self.version = None
         self.cameras = cameras  # False: LiDAR only (no image_2 needed; every scan has views=())
         if split not in SPLITS:
             raise InputError(None, f"unknown split {split!r} for {self.name} (expected one of {', '.join(SPLITS)})")
