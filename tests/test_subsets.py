@@ -62,6 +62,8 @@ def test_bad_fraction_and_both_options(tmp_path):
         labeled_ids(_scans(), fraction=1.5)
     with pytest.raises(InputError, match="not both"):
         labeled_ids(_scans(), fraction=0.1, list_file=tmp_path / "x")
+    with pytest.raises(InputError, match="--split-seed must be >= 0, got -1"):
+        labeled_ids(_scans(), fraction=0.1, seed=-1)
 
 
 def test_list_that_is_not_utf8_is_refused_naming_the_byte(tmp_path):

@@ -23,6 +23,8 @@ def draw_labeled(train_ids: list[str], fraction: float, seed: int) -> set[str]:
     """floor(fraction * N) ids drawn uniformly without replacement from the N train scan ids."""
     if not 0.0 < fraction <= 1.0:
         raise InputError(None, f"--labeled-fraction must be in (0, 1], got {fraction}")
+    if seed < 0:  # numpy seeds non-negative integers only
+        raise InputError(None, f"--split-seed must be >= 0, got {seed}")
     k = math.floor(fraction * len(train_ids))
     picks = np.random.default_rng(seed).choice(len(train_ids), size=k, replace=False)
     return {train_ids[i] for i in sorted(picks)}
