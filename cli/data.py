@@ -89,10 +89,9 @@ def inspect(
     json_out: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
 ) -> None:
     """Print what a store holds: groups, counts, completeness, parameters."""
-    import json
-
+    from segprep import strict_json
     from segprep.store import open_store
     from segprep.store.summary import format_summary, store_summary
 
     summary = store_summary(open_store(store))
-    typer.echo(json.dumps(summary, indent=1, default=str) if json_out else format_summary(str(store), summary))
+    typer.echo(strict_json.dumps(summary, indent=1, default=str) if json_out else format_summary(str(store), summary))

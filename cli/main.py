@@ -74,7 +74,8 @@ def main() -> None:
         typer.echo(f"error: {line}" + (" (set SEGPREP_DEBUG=1 for a traceback)" if bug else ""), err=True)
         _exit(code)
     if code == INTERRUPTED:  # Typer's exit code for Ctrl-C, after which it prints nothing
-        typer.echo(interrupted_line(sys.argv[1:]), err=True)
+        if os.environ.get("RANK", "0") == "0":  # Ctrl-C reaches every torchrun process: rank 0 says it
+            typer.echo(interrupted_line(sys.argv[1:]), err=True)
         _exit(INTERRUPTED)
     sys.exit(code if isinstance(code, int) else 0)  # --help, --version: 0
 

@@ -127,6 +127,10 @@ def parallax(
 
     from segprep.parallax import format_parallax, parallax_json, parallax_report
 
+    if plot is not None:  # before the report, which reads every scan
+        from segprep.viz.source import refuse_inside_inputs
+
+        refuse_inside_inputs(plot, "--plot", root=root, store=store)
     report = parallax_report(store, root, dataset=dataset.value, near=near, far=far,
                              progress=progress("parallax", "view"))
     if json_out:

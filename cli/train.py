@@ -64,9 +64,10 @@ def train(
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out exactly where it stopped."),
 ) -> None:
     """Train Cylinder3D with NeRF self-supervision (or an ablation) on a store's labeled + unlabeled scans."""
-    from segprep.train.config import CONFIG_NAME, TrainConfig, resolve_config, resume_config
-    from segprep.train.engine import train as run_train
+    from segprep.train.config import CONFIG_NAME, TrainConfig, resolve_config, restart_config, resume_config
     from segprep.train.distributed import DistInfo
+    from segprep.train.engine import train as run_train
+    from segprep.train.model import CHECKPOINT_NAME
 
     overrides = {
         "dataset": None if dataset is None else dataset.value, "root": _str(root), "store": _str(store),
@@ -80,20 +81,27 @@ def train(
     }
     from segprep.errors import InputError
 
-    rank0 = DistInfo.from_env().main  # torchrun's process 0 shows progress and the summary
+    here = DistInfo.from_env()
+    rank0 = here.main  # torchrun's process 0 shows progress and the summary
     try:
         if resume:
             if not (out / CONFIG_NAME).is_file():
                 raise InputError(out, "nothing to resume: no config.json in this run directory")
-            cfg = resume_config(TrainConfig.load(out / CONFIG_NAME), overrides, config)
+            saved = TrainConfig.load(out / CONFIG_NAME)
+            if (out / CHECKPOINT_NAME).is_file():
+                cfg = resume_config(saved, overrides, config)
+            else:  # it stopped before its first checkpoint: nothing was kept, so it starts over with any settings
+                cfg = restart_config(saved, out / CONFIG_NAME, overrides, config)
         else:
             cfg = resolve_config(overrides, config)
         if split_seed is not None and cfg.labeled_fraction is None:  # it would be ignored, silently
             raise InputError(None, "--split-seed seeds the --labeled-fraction draw: give --labeled-fraction too")
     except InputError:
-        if rank0:
+        # the processes of one node have the same options and files: its first says it, once (a file another
+        # node lacks is told on that node)
+        if rank0 or here.local_rank == 0:
             raise
-        raise SystemExit(2) from None  # every process has the same options and files: rank 0 says it, once
+        raise SystemExit(2) from None
     bar = None
     if rank0:
         from tqdm import tqdm
@@ -159,13 +167,12 @@ def eval_(
     json_out: bool = typer.Option(False, "--json", help="Print the result as JSON."),
 ) -> None:
     """LiDAR-only inference of a run's model on a split: per-class IoU, mIoU, confusion matrix."""
-    import json
-
+    from segprep import strict_json
     from segprep.train.evaluate import evaluate, format_table
 
     r = evaluate(run, dataset.value, root, version=version, split=split.value, device=device, workers=workers,
                  progress=progress(f"eval {split.value}", "scan"))
-    typer.echo(json.dumps(r, indent=1) if json_out else format_table(r))
+    typer.echo(strict_json.dumps(r, indent=1) if json_out else format_table(r))
     if not json_out:
         typer.echo(f"wrote {', '.join(r['files'])}")
 

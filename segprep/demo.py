@@ -49,6 +49,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterable
 
+from segprep import strict_json
 from segprep.atomic_file import atomic_write
 from segprep.errors import InputError
 
@@ -375,7 +376,7 @@ STEPS: list[tuple[str, str, Callable[[Context], dict]]] = [
 
 
 def _write_record(out: Path, record: dict) -> None:
-    atomic_write(out / RECORD_NAME, (json.dumps(record, indent=1) + "\n").encode())
+    atomic_write(out / RECORD_NAME, (strict_json.dumps(record, indent=1) + "\n").encode())
 
 
 def _read_record(out: Path) -> dict | None:

@@ -24,6 +24,7 @@ from segprep.rays.bundle import DEFAULT_FAR, DEFAULT_NEAR, check_distance_range
 from segprep.rays.cover import Camera, project_points
 from segprep.store import open_store
 from segprep.store.calib import read_view_calibration
+from segprep.strict_json import finite
 
 
 def view_parallax(points: np.ndarray, K: np.ndarray, T_lidar_cam: np.ndarray, T_lidar_cam_lidar_time: np.ndarray,
@@ -95,16 +96,13 @@ def camera_summary(report: dict) -> list[dict]:
 def parallax_json(report: dict, per_view: bool = True) -> dict:
     """The report as a JSON document (`segprep parallax --json`): the camera summary, and the views; a shift no
     point gives is null, not NaN (which strict JSON parsers refuse)."""
-    def number(x: float) -> float | None:
-        return float(x) if np.isfinite(x) else None
-
-    cameras = [{k: number(v) if isinstance(v, float) else v for k, v in row.items()} for row in camera_summary(report)]
+    cameras = camera_summary(report)
     if not per_view:
-        return {"cameras": cameras}
+        return finite({"cameras": cameras})
     views = [{"camera": report["camera"][i], "scan": report["scan"][i], "dt_us": int(report["dt_us"][i]),
-              "displacement_m": number(report["displacement_m"][i]), "shift_px": number(report["shift_px"][i]),
+              "displacement_m": float(report["displacement_m"][i]), "shift_px": float(report["shift_px"][i]),
               "points": int(report["points"][i])} for i in range(len(report["camera"]))]
-    return {"views": views, "cameras": cameras}
+    return finite({"views": views, "cameras": cameras})
 
 
 def format_parallax(report: dict, per_view: bool = True) -> str:

@@ -1,5 +1,6 @@
 """The command-line contract: --help everywhere, --version, exit codes, one-line errors."""
 
+import os
 import shutil
 import subprocess
 import sys
@@ -222,3 +223,35 @@ def test_a_negative_seed_is_a_usage_error(command, option):
 def test_a_tiny_sam_seed_torch_cannot_take_is_a_usage_error():
     r = run("export-sam", "--tiny", "--variant", "sam", "--seed", 2**64)  # torch.manual_seed: below 2**64
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "export-sam: Invalid value for '--seed': " in r.stderr
+
+
+def test_under_torchrun_ctrl_c_is_said_by_rank_0_only(tmp_path):
+    """Ctrl-C reaches every torchrun process: the line is rank 0's (here: synth, long enough to be interrupted)."""
+    import signal
+    import time
+
+    lines = {}
+    for rank in ("0", "1"):
+        p = cli_process.start(["synth", "--format", "semantickitti", "--scans", 20, "--out", tmp_path / rank],
+                              env={**os.environ, "RANK": rank, "WORLD_SIZE": "2"})
+        time.sleep(2.0)
+        p.send_signal(signal.SIGINT)
+        out, err = p.communicate(timeout=60)
+        assert p.returncode == 130, err
+        lines[rank] = err.splitlines()
+    assert lines == {"0": ["error: interrupted"], "1": []}
+
+
+def test_under_torchrun_a_bad_option_is_said_by_each_nodes_first_process(tmp_path):
+    """The options and --config are read before the processes connect: the first process of each node says what
+    is wrong (a file one node lacks), the others exit 2 silently."""
+    args = ["train", "--dataset", "nuscenes", "--root", tmp_path, "--store", tmp_path, "--out", tmp_path / "run",
+            "--config", tmp_path / "missing.yaml"]
+    said = {}
+    for rank, local in (("0", "0"), ("2", "0"), ("3", "1")):
+        p = cli_process.start(args, env={**os.environ, "RANK": rank, "LOCAL_RANK": local, "WORLD_SIZE": "4"})
+        out, err = p.communicate(timeout=60)
+        assert p.returncode == 2, err
+        said[rank] = err.splitlines()
+    assert said["0"] == said["2"] and said["3"] == [], said
+    assert len(said["0"]) == 1 and said["0"][0].startswith(f"error: {tmp_path / 'missing.yaml'}: "), said

@@ -347,3 +347,64 @@ def test_rays_train_eval_predict_need_no_camera_image(data, tmp_path):
     assert evaluate(krun, "semantickitti", k_root, split="train", device="cpu")["miou"] is not None
     predict_run(krun, "semantickitti", k_root, tmp_path / "kpred", split="train", device="cpu")
     assert len(list((tmp_path / "kpred").rglob("*.label"))) == 2
+
+
+
+def _edited_model(run, dst, edit):
+    """A copy of RUN's directory whose model.pt document went through `edit`; returns its model.pt."""
+    import shutil
+
+    shutil.copytree(run, dst)
+    doc = torch.load(dst / "model.pt", weights_only=True)
+    edit(doc)
+    torch.save(doc, dst / "model.pt")
+    return dst / "model.pt"
+
+
+def test_a_model_file_whose_weights_do_not_fit_is_one_line_naming_it(data, run, tmp_path):
+    """A key missing or unexpected, a tensor of another shape, a class head of another dataset: InputError
+    naming model.pt, one line, exit 2 (not torch's RuntimeError over several lines, exit 1)."""
+    from segprep.train.evaluate import evaluate
+    from segprep.train.predict import predict_run
+
+    sd = torch.load(run / "model.pt", weights_only=True)["state_dict"]
+    first, n = next(iter(sd)), len(sd)
+    path = _edited_model(run, tmp_path / "missing", lambda d: d["state_dict"].pop(first))
+    r = segprep_cli("eval", "--run", path.parent, "--dataset", "nuscenes", "--root", data["n_root"])
+    assert r.returncode == 2, r.stdout + r.stderr
+    assert r.stderr == (f"error: {path}: the weights do not fit the Cylinder3D: 1 of its {n} keys missing "
+                        f"(first: {first})\n")
+    head, bias = "net.cylinder_3d_spconv_seg.logits.weight", "net.cylinder_3d_spconv_seg.logits.bias"
+
+    def fifteen_classes(doc):  # the weights' own head counts where the meta does not list the classes
+        del doc["meta"]["classes"]
+        doc["state_dict"].update({k: doc["state_dict"][k][:15].clone() for k in (head, bias)})
+
+    for name, edit, problem in (
+            ("extra", lambda d: d["state_dict"].update({"net.extra.weight": torch.zeros(1)}),
+             r"do not fit the Cylinder3D: 1 unexpected key \(first: net\.extra\.weight\)"),
+            ("shape", lambda d: d["state_dict"].update({first: torch.zeros(3)}),
+             rf"{re.escape(first)} has shape \(3,\) where the model has \(\d+,\) \(1 of its {n} tensors differ\)"),
+            ("no head", lambda d: d["state_dict"].pop(head), rf"no tensor {head}, which gives its number of classes"),
+            ("classes", fifteen_classes, "the model's class head has 15 classes, nuscenes has 16"),
+            ("no weights", lambda d: d.pop("state_dict"), "holds no state_dict")):
+        path = _edited_model(run, tmp_path / name, edit)
+        for call in (lambda: evaluate(path.parent, "nuscenes", data["n_root"], device="cpu", write=False),
+                     lambda: predict_run(path, "nuscenes", data["n_root"], tmp_path / "out", device="cpu")):
+            with pytest.raises(InputError, match=problem) as e:
+                call()
+            assert e.value.path == str(path) and "\n" not in e.value.message, (name, e.value.message)
+    assert not (tmp_path / "out").exists()
+    with pytest.raises(InputError, match="trained on nuscenes") as e:  # another dataset's model names the file too
+        evaluate(run, "semantickitti", data["k_root"], split="train")
+    assert e.value.path == str(run / "model.pt")
+
+
+def test_a_model_of_another_width_is_loaded_at_its_own_width(tmp_path):
+    """The width, like the classes, comes from the weights: a model.pt of width 8 gives a width-8 model."""
+    from segprep.train.model import SegmentationModel, load_inference_model, save_inference_model
+
+    save_inference_model(SegmentationModel(16, width=8, backend="torch", nerf=False), tmp_path / "model.pt",
+                         {"dataset": "nuscenes", "classes": CLASSES["nuscenes"]})
+    model, _ = load_inference_model(tmp_path, backend="torch")
+    assert (model.width, model.num_classes) == (8, 16)

@@ -534,8 +534,9 @@ def test_a_non_finite_run_stops_before_anything_of_it_is_saved(data, tmp_path):
     ck = torch.load(tmp_path / "a" / "checkpoint.pt", weights_only=False)
     assert ck["step"] == 2 and all(torch.isfinite(v).all() for v in ck["model"].values() if v.is_floating_point())
     assert torch.load(tmp_path / "a" / "model.pt", weights_only=True)["meta"]["step"] == 2
-    logged = [json.loads(x) for x in (tmp_path / "a" / "metrics.jsonl").read_text().splitlines()]
-    assert [m["step"] for m in logged] == [2, 3] and math.isnan(logged[-1]["loss"])  # (log_every 2)
+    strict = lambda c: pytest.fail(f"{c} in metrics.jsonl")  # noqa: E731 -- strict JSON: the NaN loss is null
+    logged = [json.loads(x, parse_constant=strict) for x in (tmp_path / "a" / "metrics.jsonl").read_text().splitlines()]
+    assert [m["step"] for m in logged] == [2, 3] and logged[-1]["loss"] is None  # (log_every 2)
 
     tr = Trainer(cfg, tmp_path / "b")
     save = tr.save_checkpoint
@@ -1015,8 +1016,8 @@ def test_ddp_input_errors_are_one_line_and_every_rank_stops(data, tmp_path):
         return r.returncode, [ln for ln in r.stderr.splitlines() if ln.startswith("error:")]
 
     code, errors = torchrun("--config", str(conf))  # every rank: "already holds a run"
-    assert code != 0 and errors == [f"error: {run}: already holds a run (use --resume to continue it, or "
-                                    "another --out)"], errors
+    assert code != 0 and errors == [f"error: {run}: already holds a run that stopped before its first checkpoint "
+                                    "(use --resume to start it over, with any settings, or another --out)"], errors
     lock = FileLock(run / LOCK_NAME)
     assert lock.acquire(blocking=False)
     try:
@@ -1027,8 +1028,8 @@ def test_ddp_input_errors_are_one_line_and_every_rank_stops(data, tmp_path):
     assert errors[0].startswith(f"error: {run}: another segprep train is using this run directory (pid {os.getpid()}")
     assert sorted(p.name for p in run.iterdir()) == sorted(["config.json", LOCK_NAME])  # nothing written:
     assert (run / "config.json").read_text() == conf.read_text()  # (a saved config would be indented)
-    code, errors = torchrun("--resume", "--width", "8")  # a setting every rank refuses alike: said by rank 0 only
-    assert code != 0 and len(errors) == 1 and "cannot change width when resuming" in errors[0], errors
+    code, errors = torchrun("--resume", "--epochs", "0")  # a setting every rank refuses alike: said by rank 0 only
+    assert code != 0 and errors == ["error: --epochs must be at least 1"], errors
 
     # one labeled scan with NaN coordinates (same size: the start's checks pass): the one rank that reads it in
     # step 1 fails while the other reaches the step's gradient all-reduce, which would have failed with
@@ -1572,3 +1573,65 @@ def test_a_bad_seed_through_the_cli_writes_no_run(data, tmp_path):
     with pytest.raises(InputError, match="seed must be a non-negative integer"):
         train(dataclasses.replace(tiny(data), seed=-1), run)
     assert not run.exists()
+
+
+def test_resume_and_restart_read_the_settings_as_a_fresh_run_does(data, tmp_path):
+    """A YAML config's 2e-3 (a string to YAML 1.1) is the same lr on --resume; a config.json edited by hand is refused
+    against checkpoint.pt; a one-cycle schedule torch cannot take is refused before anything is written; a run
+    killed before its first checkpoint starts over on --resume with any setting changed; a refused setting from a
+    config file names the file."""
+    import yaml  # noqa: F401 -- PyYAML, as the config files need
+
+    base = ("train", "--dataset", "nuscenes", "--root", data["n_root"], "--store", data["n_store"], "--width", 4,
+            "--mode", "sup-only", "--device", "cpu")
+    conf = tmp_path / "c.yaml"
+    conf.write_text("max_points: 1000\nlr: 2e-3\nthreads: 1\n")
+    run = tmp_path / "run"
+    assert _check(segprep_cli(*base, "--out", run, "--config", conf, "--max-steps", 1)).returncode == 0
+    r = _check(segprep_cli(*base, "--out", run, "--config", conf, "--max-steps", 2, "--resume"))
+    assert "step 2 (1 this run" in r.stdout, r.stdout
+    # a checkpoint whose weights do not fit: one line naming it
+    broken = tmp_path / "broken"
+    shutil.copytree(run, broken)
+    ck = torch.load(broken / "checkpoint.pt", weights_only=False)
+    gone = next(iter(ck["model"]))
+    del ck["model"][gone]
+    torch.save(ck, broken / "checkpoint.pt")
+    r = segprep_cli("train", "--out", broken, "--resume", "--max-steps", 3)
+    assert r.returncode == 2 and r.stderr.startswith(f"error: {broken / 'checkpoint.pt'}: the weights do not fit") \
+        and gone in r.stderr and r.stderr.count("\n") == 1, r.stderr
+    saved = json.loads((run / "config.json").read_text())
+    edited = {**saved, "beta": 5.0, "max_steps": 3}
+    (run / "config.json").write_text(json.dumps(edited))
+    r = segprep_cli("train", "--out", run, "--resume")
+    assert r.returncode == 2 and r.stderr == (f"error: {run / 'config.json'}: beta is 5.0, but checkpoint.pt was "
+                                              "trained with 0.5 (only max_steps, workers, device, root, store, "
+                                              "threads, prefetch_factor, val_every may change on resume)\n"), r.stderr
+
+    # a one-cycle warm-up of exactly one step (torch's OneCycleLR divides by zero): refused before anything is written
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("max_points: 1000\nthreads: 1\npct_start: 0.5\nepochs: 1\n")
+    r = segprep_cli(*base, "--out", tmp_path / "fresh", "--config", bad)
+    assert r.returncode == 2 and r.stderr.startswith("error: pct_start 0.5 of 2 steps is a warm-up of one step"), \
+        r.stderr
+    assert not (tmp_path / "fresh").exists()
+    # a run killed before its first checkpoint (config.json only): refused without --resume, and with it started
+    # over with any settings changed
+    killed = tmp_path / "killed"
+    killed.mkdir()
+    (killed / "config.json").write_text(json.dumps({**saved, "lr": 0.5, "max_steps": None}))
+    r = segprep_cli(*base, "--out", killed, "--config", conf, "--max-steps", 1)
+    assert r.returncode == 2 and "already holds a run that stopped before its first checkpoint (use --resume to " \
+                                 "start it over, with any settings" in r.stderr, r.stderr
+    r = _check(segprep_cli("train", "--out", killed, "--resume", "--lr", 1e-3, "--max-steps", 1))
+    assert "step 1 (1 this run" in r.stdout and json.loads((killed / "config.json").read_text())["lr"] == 1e-3
+
+    # settings refused from a config file name it
+    for text, problem in (("batch_labeled: 0\n", "--batch-labeled must be at least 1"),
+                          ("mode: foo\n", "unknown mode 'foo'"), ("backend: foo\n", "backend must be auto, torch or "
+                                                                                     "spconv, got 'foo'")):
+        conf.write_text(text)
+        r = segprep_cli("train", "--dataset", "nuscenes", "--root", data["n_root"], "--store", data["n_store"],
+                        "--out", tmp_path / "never", "--config", conf)
+        assert r.returncode == 2 and r.stderr.startswith(f"error: {conf}: {problem}"), r.stderr
+    assert not (tmp_path / "never").exists()

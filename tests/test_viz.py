@@ -280,3 +280,70 @@ def test_a_view_edited_after_calib_is_refused(vdata, tmp_path):
     assert r.returncode == 2, r.stdout + r.stderr
     assert r.stderr.startswith(f"error: {store / 'views'}: view 2 (") and len(r.stderr.splitlines()) == 1, r.stderr
     assert "non-positive focal length" in r.stderr and not (tmp_path / "x.png").exists()
+
+
+# ---- outputs never among the inputs, model files that do not fit ---------------------------------
+
+@pytest.mark.parametrize("case", ["masks", "rays", "render", "bev", "parallax", "all"])
+def test_a_figure_inside_the_root_or_the_store_is_refused(vdata, tmp_path, case):
+    """--out (--out-dir) inside --root, also through a link, or inside --store: one line naming it, exit 2,
+    nothing written there."""
+    root, store = vdata["root"], vdata["store"]
+    (tmp_path / "link").symlink_to(root)
+    extra = {"masks": ["--view", "0"], "rays": ["--view", "0"], "bev": ["--scan", "0"], "parallax": [], "all": [],
+             "render": ["--view", "0", "--run", str(vdata["runs"]["nerf"])]}[case]
+    before = sorted(p for d in (root, store) for p in d.rglob("*"))
+    cases = [(tmp_path / "link" / "samples" / "x.png", f"is inside the dataset root (--root {root})"),
+             (store / "views" / "x.png", f"is inside the store (--store {store})")]
+    option = "--out-dir" if case == "all" else "--out"
+    if case == "all":
+        cases = [(out.parent, what) for out, what in cases] + [(store, f"is the store (--store {store})")]
+    for out, what in cases:
+        r = segprep_cli("viz", case, "--dataset", "nuscenes", "--root", root, "--store", store, *extra, option, out,
+                        timeout=120)
+        assert r.returncode == 2, r.stdout + r.stderr
+        assert r.stderr == f"error: {out}: {what}, which a figure must not write into; pick another {option}\n"
+    assert sorted(p for d in (root, store) for p in d.rglob("*")) == before
+
+
+def test_a_parallax_plot_inside_the_root_is_refused(vdata):
+    root, store = vdata["root"], vdata["store"]
+    out = root / "samples" / "x.png"
+    r = segprep_cli("parallax", "--dataset", "nuscenes", "--root", root, "--store", store, "--summary-only",
+                    "--plot", out, timeout=120)
+    assert r.returncode == 2 and r.stderr.startswith(f"error: {out}: is inside the dataset root"), r.stderr
+    assert r.stdout == "" and not out.exists()
+
+
+def test_render_refuses_a_checkpoint_whose_weights_do_not_fit_and_a_model_file(vdata, tmp_path):
+    import re
+
+    import torch
+
+    run = tmp_path / "run"
+    shutil.copytree(vdata["runs"]["nerf"], run)
+    state = torch.load(run / "checkpoint.pt", weights_only=False)
+    first = next(iter(state["model"]))
+    del state["model"][first]
+    torch.save(state, run / "checkpoint.pt")
+    common = ["--dataset", "nuscenes", "--root", vdata["root"], "--store", vdata["store"], "--view", "1",
+              "--out", tmp_path / "x.png"]
+    r = segprep_cli("viz", "render", "--run", run, *common, timeout=120)
+    assert r.returncode == 2, r.stdout + r.stderr
+    assert re.fullmatch(rf"error: {re.escape(str(run / 'checkpoint.pt'))}: the weights do not fit the "
+                        rf"SegmentationModel: 1 of its \d+ keys missing \(first: {re.escape(first)}\)\n", r.stderr)
+    model = vdata["runs"]["nerf"] / "model.pt"
+    r = segprep_cli("viz", "render", "--run", model, *common, timeout=120)
+    assert r.returncode == 2, r.stdout + r.stderr
+    assert r.stderr == (f"error: {model}: is a file, not a run directory: rendering needs the NeRF head in the "
+                        "run's checkpoint.pt (the inference model has none); pass the run directory\n")
+    # a checkpoint whose configuration says another width than its weights
+    from segprep.viz.render import load_run_model
+
+    state = torch.load(vdata["runs"]["nerf"] / "checkpoint.pt", weights_only=False)
+    state["config"]["width"] = 8
+    torch.save(state, run / "checkpoint.pt")
+    with pytest.raises(InputError, match=r"conv1\.weight has shape \(4, .* where the model has \(8, ") as e:
+        load_run_model(run)
+    assert e.value.path == str(run / "checkpoint.pt") and "\n" not in e.value.message
+    assert not (tmp_path / "x.png").exists()

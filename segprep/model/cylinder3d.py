@@ -38,7 +38,7 @@ from torch import nn
 from segprep.model.sparse import SparseTensor, decode_key, linear_key, make_backend
 from segprep.voxel_grid import VoxelGrid, cartesian_to_cylindrical
 
-__all__ = ["Cylinder3D", "point_features"]
+__all__ = ["Cylinder3D", "WeightsMismatch", "load_weights", "point_features"]
 
 FEATURE_DIM = 9  # offset to voxel centre (3), (rho, phi, z) (3), x, y, intensity
 POINT_DIM = 256
@@ -259,14 +259,46 @@ class Cylinder3D(nn.Module):
                         backend: str = "auto") -> Cylinder3D:
         """Inference model (backbone + vox3D head) from a state dict that may hold more (e.g. a training
         checkpoint with a NeRF head): only keys under `prefix` are read; num_classes and width come
-        from the weights."""
+        from the weights. Weights that do not fit (another architecture, an edited file) raise WeightsMismatch."""
         own = {k[len(prefix):]: v for k, v in state_dict.items() if k.startswith(prefix)}
-        head = own["cylinder_3d_spconv_seg.logits.weight"]
-        width = own["cylinder_3d_spconv_seg.downCntx.conv1.weight"].shape[0]
-        model = cls(head.shape[0], width=width, grid=grid, backend=backend)
-        names = set(model.state_dict())
-        model.load_state_dict({k: v for k, v in own.items() if k in names}, strict=True)
+        sizes = []
+        for key, what in (("cylinder_3d_spconv_seg.logits.weight", "number of classes"),
+                          ("cylinder_3d_spconv_seg.downCntx.conv1.weight", "width")):
+            v = own.get(key)
+            if not isinstance(v, torch.Tensor) or v.dim() < 1:
+                raise WeightsMismatch(f"the weights are not Cylinder3D's: no tensor {prefix}{key}, which gives its "
+                                      f"{what} ({len(own)} keys under {prefix!r})")
+            sizes.append(int(v.shape[0]))
+        model = cls(sizes[0], width=sizes[1], grid=grid, backend=backend)
+        load_weights(model, own, prefix)
         return model
+
+
+class WeightsMismatch(ValueError):
+    """A state dict that does not fit the module it is loaded into; the message says what, in one line."""
+
+
+def load_weights(module: nn.Module, state_dict: dict, prefix: str = "") -> None:
+    """module.load_state_dict(state_dict, strict=True), but weights that do not fit raise WeightsMismatch telling
+    the first missing and unexpected key with their counts, or the first tensor of another shape (torch's
+    RuntimeError runs on for a line per key). Keys are told with `prefix`, as the file holds them."""
+    own = module.state_dict()
+    missing = [k for k in own if k not in state_dict]
+    unexpected = [k for k in state_dict if k not in own]
+    name = type(module).__name__
+    if missing or unexpected:
+        extra = "unexpected key" + "s" * (len(unexpected) > 1)
+        told = [f"{len(keys)} {what} (first: {prefix}{keys[0]})"
+                for keys, what in ((missing, f"of its {len(own)} keys missing"), (unexpected, extra)) if keys]
+        raise WeightsMismatch(f"the weights do not fit the {name}: " + ", ".join(told))
+    wrong = [k for k, v in own.items()
+             if not isinstance(state_dict[k], torch.Tensor) or state_dict[k].shape != v.shape]
+    if wrong:
+        k, w = wrong[0], state_dict[wrong[0]]
+        has = f"has shape {tuple(w.shape)}" if isinstance(w, torch.Tensor) else f"is not a tensor ({type(w).__name__})"
+        raise WeightsMismatch(f"the weights do not fit the {name}: {prefix}{k} {has} where the model has "
+                              f"{tuple(own[k].shape)} ({len(wrong)} of its {len(own)} tensors differ)")
+    module.load_state_dict(state_dict, strict=True)
 
 
 def _flatten(points) -> tuple[torch.Tensor, torch.Tensor, int | None]:

@@ -26,6 +26,7 @@ from segprep.train.pseudo_labels import ENTROPY_THRESHOLDS
 __all__ = ["MODES", "TrainConfig", "load_config_file", "resolve_config"]
 
 MODES = ("nerf", "sup-only", "no-sam", "perspective")
+BACKENDS = ("auto", "torch", "spconv")  # sparse convolutions (segprep.train.engine.resolve_backend)
 NEEDS_RAYS = ("nerf", "no-sam")
 NEEDS_MASKS = ("nerf", "perspective")
 HAS_NERF_HEAD = ("nerf", "no-sam")
@@ -173,45 +174,48 @@ class TrainConfig:
 
         self._check_types()
         if not self.dataset:
-            bad("--dataset is required")
+            bad("--dataset is required", "dataset")
         if self.dataset not in DATASETS:
-            bad(f"unknown dataset {self.dataset!r} (expected one of {', '.join(DATASETS)})")
+            bad(f"unknown dataset {self.dataset!r} (expected one of {', '.join(DATASETS)})", "dataset")
         if not self.root:
-            bad("--root is required")
+            bad("--root is required", "root")
         if not self.store:
-            bad("--store is required")
+            bad("--store is required", "store")
         if self.mode not in MODES:
-            bad(f"unknown mode {self.mode!r} (expected one of {', '.join(MODES)})")
+            bad(f"unknown mode {self.mode!r} (expected one of {', '.join(MODES)})", "mode")
         if self.labeled_fraction is not None and self.labeled_list is not None:
-            bad("give --labeled-fraction or --labeled-list, not both")
+            bad("give --labeled-fraction or --labeled-list, not both", ("labeled_fraction", "labeled_list"))
         if self.batch_labeled < 1:
-            bad("--batch-labeled must be at least 1")
+            bad("--batch-labeled must be at least 1", "batch_labeled")
         if self.mode != "sup-only" and self.batch_unlabeled < 1:
-            bad(f"mode {self.mode} needs --batch-unlabeled of at least 1")
+            bad(f"mode {self.mode} needs --batch-unlabeled of at least 1", ("batch_unlabeled", "mode"))
         if self.epochs < 1:
-            bad("--epochs must be at least 1")
+            bad("--epochs must be at least 1", "epochs")
         if self.max_steps is not None and self.max_steps < 1:
-            bad("--max-steps must be at least 1")
+            bad("--max-steps must be at least 1", "max_steps")
         if self.width < 1 or self.nerf_hidden < 1:
-            bad("--width and nerf_hidden must be positive")
+            bad("--width and nerf_hidden must be positive", ("width", "nerf_hidden"))
         if self.workers < 0:
-            bad("--workers must be >= 0")
+            bad("--workers must be >= 0", "workers")
         if self.vox_loss not in (None, "voxels", "points"):
-            bad(f"vox_loss must be 'voxels' or 'points', got {self.vox_loss!r}")
+            bad(f"vox_loss must be 'voxels' or 'points', got {self.vox_loss!r}", "vox_loss")
         if self.schedule not in ("onecycle", "constant"):
-            bad(f"schedule must be 'onecycle' or 'constant', got {self.schedule!r}")
+            bad(f"schedule must be 'onecycle' or 'constant', got {self.schedule!r}", "schedule")
+        if self.backend not in BACKENDS:
+            bad(f"backend must be {', '.join(BACKENDS[:-1])} or {BACKENDS[-1]}, got {self.backend!r}", "backend")
         if self.amp not in ("auto", "bf16", "fp16", "off"):
-            bad(f"amp must be auto, bf16, fp16 or off, got {self.amp!r}")
+            bad(f"amp must be auto, bf16, fp16 or off, got {self.amp!r}", "amp")
         if self.perspective_transform not in ("capture_time", "lidar_time"):
-            bad(f"perspective_transform must be 'capture_time' or 'lidar_time', got {self.perspective_transform!r}")
+            bad(f"perspective_transform must be 'capture_time' or 'lidar_time', got {self.perspective_transform!r}",
+                "perspective_transform")
         if not 0 < self.scale_min <= self.scale_max:
-            bad("need 0 < scale_min <= scale_max")
+            bad("need 0 < scale_min <= scale_max", ("scale_min", "scale_max"))
         if self.lidar_rays < 0 or self.lidar_ray_weight < 0:
-            bad("lidar_rays and lidar_ray_weight must be >= 0")
+            bad("lidar_rays and lidar_ray_weight must be >= 0", ("lidar_rays", "lidar_ray_weight"))
         if self.lidar_rays and not self.has_nerf_head:
-            bad(f"lidar_rays needs a NeRF head (modes nerf, no-sam), not mode {self.mode}")
+            bad(f"lidar_rays needs a NeRF head (modes nerf, no-sam), not mode {self.mode}", ("lidar_rays", "mode"))
         if self.val_every < 0:
-            bad("--val-every must be >= 0 (0: no validation)")
+            bad("--val-every must be >= 0 (0: no validation)", "val_every")
         for name in ("max_points", "rays_per_view", "log_every", "checkpoint_every", "samples", "threads",
                      "prefetch_factor"):
             v = getattr(self, name)
@@ -235,7 +239,7 @@ class TrainConfig:
             if not 0 <= getattr(self, name) < 2**64:
                 bad(f"{name} must be a non-negative integer below 2**64, got {getattr(self, name)}", name)
         if self.labeled_fraction is not None and not 0 < self.labeled_fraction <= 1:
-            bad(f"--labeled-fraction must be in (0, 1], got {self.labeled_fraction}")
+            bad(f"--labeled-fraction must be in (0, 1], got {self.labeled_fraction}", "labeled_fraction")
         if self.split_seed != 0 and self.labeled_fraction is None:  # it would be ignored (0: the default, recorded)
             bad(f"split_seed {self.split_seed} seeds the labeled_fraction draw, and no labeled_fraction is set",
                 "split_seed")
@@ -305,46 +309,70 @@ def _absolute_paths(doc: dict) -> dict:
     return {k: (str(Path(v).expanduser().resolve()) if k in PATH_SETTINGS and v else v) for k, v in doc.items()}
 
 
-def _setting_error(problem: str, setting: str | None) -> InputError:
+def _setting_error(problem: str, setting: str | tuple[str, ...] | None) -> InputError:
     e = InputError(None, problem)
-    e.setting = setting  # so that a value from a config file is told with the file's name
+    e.settings = (setting,) if isinstance(setting, str) else tuple(setting or ())  # told with their file's name
     return e
+
+
+def _validated(doc: dict, files: dict[str, str | Path | None]) -> TrainConfig:
+    """TrainConfig of `doc`, validated; a refused setting whose value came from a file (`files`: setting -> file)
+    is told with that file's name."""
+    try:
+        return TrainConfig.from_dict(doc, files.get("")).validate()
+    except InputError as e:
+        where = [files[k] for k in getattr(e, "settings", ()) if files.get(k) is not None]
+        if e.path is None and where:
+            raise InputError(where[0], e.problem) from None
+        raise
 
 
 def resolve_config(overrides: dict, config_file: str | Path | None = None) -> TrainConfig:
     """Defaults <- config file <- `overrides` (None values are ignored), validated."""
-    doc = {}
-    if config_file is not None:
-        doc.update(load_config_file(config_file))
+    doc = load_config_file(config_file) if config_file is not None else {}
     given = {k: v for k, v in overrides.items() if v is not None}
-    from_file = set(doc) - set(given)
-    doc.update(given)
-    try:
-        return TrainConfig.from_dict(_absolute_paths(doc), config_file).validate()
-    except InputError as e:
-        if getattr(e, "setting", None) in from_file:
-            raise InputError(config_file, e.problem) from None
-        raise
+    files = {k: config_file for k in doc if k not in given}
+    files[""] = config_file  # unknown settings: the file's, or the options'
+    return _validated(_absolute_paths({**doc, **given}), files)
+
+
+def restart_config(saved: TrainConfig, saved_file: str | Path, overrides: dict,
+                   config_file: str | Path | None = None) -> TrainConfig:
+    """The config of a run that stopped before its first checkpoint, started over (`--resume`): nothing of it was
+    kept, so any setting may change; the saved ones (`saved_file`, its config.json) <- config file <- `overrides`."""
+    doc = load_config_file(config_file) if config_file is not None else {}
+    given = {k: v for k, v in overrides.items() if v is not None}
+    base = saved.to_dict()
+    files = {**{k: saved_file for k in base}, **{k: config_file for k in doc}, **{k: None for k in given}}
+    files[""] = config_file
+    return _validated(_absolute_paths({**base, **doc, **given}), files)
 
 
 def resume_config(saved: TrainConfig, overrides: dict, config_file: str | Path | None = None) -> TrainConfig:
     """The saved config of a run being resumed, with only RESUME_MUTABLE settings changed."""
-    doc = {}
-    if config_file is not None:
-        doc.update(load_config_file(config_file))
+    doc = load_config_file(config_file) if config_file is not None else {}
     doc.update({k: v for k, v in overrides.items() if v is not None})
     doc = _absolute_paths(doc)
-    cfg = dataclasses.replace(saved)
     base = saved.to_dict()
-    for k, v in doc.items():
-        if k not in base:
-            raise InputError(config_file, f"unknown training setting {k!r}")
+    unknown = sorted(set(doc) - set(base))
+    if unknown:
+        raise InputError(config_file, f"unknown training setting {unknown[0]!r}")
+    # the given values as a fresh run reads them (YAML's 2e-3 is a string, a float 3.0 an int), to compare
+    given = _validated({**base, **doc}, {**{k: config_file for k in doc}, "": config_file})
+    cfg = dataclasses.replace(saved)
+    for k in doc:
+        v = getattr(given, k)
         if k in RESUME_MUTABLE:
             setattr(cfg, k, v)
         elif _normal(v) != _normal(base[k]):
-            raise InputError(None, f"cannot change {k} when resuming (run has {base[k]!r}, given {v!r}); "
+            raise InputError(None, f"cannot change {k} when resuming (run has {base[k]!r}, given {doc[k]!r}); "
                                    f"only {', '.join(RESUME_MUTABLE)} may change")
     return cfg.validate()
+
+
+def fixed_setting_changes(before: dict, after: dict) -> list[str]:
+    """The settings outside RESUME_MUTABLE whose values differ between two configs' dicts (as a resume compares)."""
+    return [k for k in after if k in before and k not in RESUME_MUTABLE and _normal(after[k]) != _normal(before[k])]
 
 
 def _normal(v):

@@ -85,14 +85,16 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
+from segprep import strict_json
 from segprep.atomic_file import atomic_write
 from segprep.errors import (CarriedInputError, InputError, PeerFailure, ProcessLost, SegprepWarning,
                             TrainingDiverged, write_error)
 from segprep.file_lock import FileLock, LockingUnsupported
 from segprep.interrupts import STOP_SIGNALS, StopRequest, deferred_interrupts, stop_requests
 from segprep.labels import CLASSES, IGNORE, num_classes
+from segprep.model.cylinder3d import load_weights
 from segprep.store.sharded import hold_for_reading
-from segprep.train.config import CONFIG_NAME, TrainConfig
+from segprep.train.config import CONFIG_NAME, RESUME_MUTABLE, TrainConfig, fixed_setting_changes
 from segprep.train.data import MixedBatchSampler, ScanDataset, build_index, dead_worker_error, make_loader
 from segprep.train.distributed import DistInfo, any_process, collective_device, failing_together
 from segprep.train.evaluate import holds_split
@@ -104,6 +106,7 @@ from segprep.train.model import (
     atomic_torch_save,
     remove_stale_temporaries,
     save_inference_model,
+    weights_of,
 )
 from segprep.train.pseudo_labels import confidence_sampler, no_sam_pseudo_labels, perspective_pseudo_labels
 from segprep.train.validation import BEST_MODEL_NAME, VAL_NAME, ValidationSet, append_line, validation_due
@@ -318,6 +321,15 @@ class Trainer:
                 raise
             self.backend = resolve_backend(cfg.backend, self.device, cfg.deterministic)
             self.amp_dtype = _autocast_dtype(cfg, self.device, self.backend)
+            self.sampler = MixedBatchSampler(self.index.labeled, self.index.unlabeled, cfg.batch_labeled,
+                                             cfg.unlabeled_per_batch, cfg.seed, self.dist.rank, self.dist.world_size)
+            self.steps_per_epoch = self.sampler.steps_per_epoch
+            self.total_steps = cfg.epochs * self.steps_per_epoch
+            # torch's OneCycleLR divides by its warm-up's length in steps less one
+            if cfg.schedule == "onecycle" and float(cfg.pct_start * self.total_steps) == 1.0:
+                raise InputError(None, f"pct_start {cfg.pct_start} of {self.total_steps} steps is a warm-up of one "
+                                       "step, which torch's one-cycle schedule cannot take: change pct_start or "
+                                       "--epochs")
             for note in self.index.notes if self.dist.main else ():
                 warnings.warn(SegprepWarning(note), stacklevel=2)
             self.val_set = None
@@ -356,10 +368,6 @@ class Trainer:
             ids = [self.device.index] if self.device.type == "cuda" else None
             self.ddp = DDP(self.model, device_ids=ids, find_unused_parameters=False)
 
-        self.sampler = MixedBatchSampler(self.index.labeled, self.index.unlabeled, cfg.batch_labeled,
-                                         cfg.unlabeled_per_batch, cfg.seed, self.dist.rank, self.dist.world_size)
-        self.steps_per_epoch = self.sampler.steps_per_epoch
-        self.total_steps = cfg.epochs * self.steps_per_epoch
         if cfg.max_steps is not None and cfg.max_steps > self.total_steps and self.dist.main:
             warnings.warn(SegprepWarning(
                 f"--max-steps {cfg.max_steps} lies past the schedule's end: {cfg.epochs} epoch(s) x "
@@ -406,6 +414,10 @@ class Trainer:
             raise InputError(self.run_dir, "nothing to resume: no checkpoint.pt in this run directory")
         if self.run_dir.exists() and any((self.run_dir / n).exists() for n in (CHECKPOINT_NAME, CONFIG_NAME,
                                                                                  MODEL_NAME, METRICS_NAME)):
+            if (self.run_dir / CONFIG_NAME).is_file() and not any((self.run_dir / n).exists()
+                                                                  for n in (CHECKPOINT_NAME, MODEL_NAME)):
+                raise InputError(self.run_dir, "already holds a run that stopped before its first checkpoint (use "
+                                               "--resume to start it over, with any settings, or another --out)")
             raise InputError(self.run_dir, "already holds a run (use --resume to continue it, or another --out)")
         return False
 
@@ -561,8 +573,16 @@ class Trainer:
             self._validated, self._best_val = shared
 
     def _restore(self, state: dict) -> None:
+        trained, now = state.get("config") or {}, self.cfg.to_dict()
+        changed = fixed_setting_changes(trained, now)  # config.json edited by hand would change the run silently
+        if changed:
+            k = changed[0]
+            raise InputError(self.run_dir / CONFIG_NAME, f"{k} is {now[k]!r}, but {CHECKPOINT_NAME} was trained with "
+                                                         f"{trained[k]!r} (only {', '.join(RESUME_MUTABLE)} may change "
+                                                         "on resume)")
         self.sampler.check_state(state["sampler"])
-        self.model.load_state_dict(state["model"])
+        with weights_of(self.run_dir / CHECKPOINT_NAME):
+            load_weights(self.model, state["model"])
         self.optimizer.load_state_dict(state["optimizer"])
         if self.scheduler is not None and state["scheduler"] is not None:
             self.scheduler.load_state_dict(state["scheduler"])
@@ -820,7 +840,7 @@ class Trainer:
                         finite = math.isfinite(values["loss"])
                         if metrics_file is not None and (self.step % cfg.log_every == 0 or self.done() or not finite):
                             try:
-                                metrics_file.write(json.dumps(m, sort_keys=True) + "\n")
+                                metrics_file.write(strict_json.dumps(m, sort_keys=True) + "\n")
                                 metrics_file.flush()
                             except OSError as e:  # raised where the processes agree: the next batch or save
                                 self._pending = write_error(self.run_dir / METRICS_NAME, e)

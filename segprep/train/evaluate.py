@@ -17,7 +17,6 @@ for another model file of the run directory (model_best.pt) eval_<split>_<its na
 from __future__ import annotations
 
 import io
-import json
 import math
 import time
 from pathlib import Path
@@ -25,6 +24,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from segprep import strict_json
 from segprep.atomic_file import atomic_write
 from segprep.errors import InputError
 from segprep.labels import CLASSES, IGNORE
@@ -105,17 +105,20 @@ def predict_scan(model, points: np.ndarray, device: torch.device) -> np.ndarray:
 
 
 def inference_setup(run_dir, dataset: str, device: str = "auto", backend: str = "auto"):
-    """(model, meta, device) for `dataset`, refusing a model trained on other classes."""
+    """(model, meta, device) for `dataset`, refusing a model trained on other classes (InputError naming the file)."""
     from segprep.train.engine import resolve_backend, resolve_device
-    from segprep.train.model import load_inference_model
+    from segprep.train.model import inference_model_path, load_inference_model
 
+    path = inference_model_path(run_dir)
     dev = resolve_device(device)
-    model, meta = load_inference_model(run_dir, dev, resolve_backend(backend, dev))
+    model, meta = load_inference_model(path, dev, resolve_backend(backend, dev))
     want = list(CLASSES[dataset])
     have = meta.get("classes")
     if have is not None and list(have) != want:
-        raise InputError(run_dir, f"the model was trained on {meta.get('dataset')} ({len(have)} classes), "
-                                  f"not on the classes of {dataset} ({len(want)})")
+        raise InputError(path, f"the model was trained on {meta.get('dataset')} ({len(have)} classes), "
+                               f"not on the classes of {dataset} ({len(want)})")
+    if model.num_classes != len(want):  # the weights' own head: a file without meta, or meta not of its weights
+        raise InputError(path, f"the model's class head has {model.num_classes} classes, {dataset} has {len(want)}")
     return model, meta, dev
 
 
@@ -168,7 +171,7 @@ def evaluate(run_dir, dataset: str, root, version: str | None = None, split: str
         npy = io.BytesIO()  # through Python's file write: np.save's ndarray.tofile can lose a short write silently
         np.save(npy, cm)
         atomic_write(base / f"{name}.npy", npy.getbuffer())
-        atomic_write(base / f"{name}.json", (json.dumps(result, indent=1) + "\n").encode())
+        atomic_write(base / f"{name}.json", (strict_json.dumps(result, indent=1) + "\n").encode())
         result["files"] = [str(base / f"{name}.json"), str(base / f"{name}.npy")]
     return result
 

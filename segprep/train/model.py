@@ -15,6 +15,7 @@ The inference model file (RUN_DIR/model.pt, `save_inference_model`) holds {"form
 from __future__ import annotations
 
 import os
+from contextlib import contextmanager
 from pathlib import Path
 
 import torch
@@ -23,12 +24,12 @@ from torch import nn
 from segprep.atomic_file import TMP_MARK
 from segprep.errors import InputError, os_error_in, write_error
 from segprep.interrupts import deferred_interrupts
-from segprep.model.cylinder3d import Cylinder3D
+from segprep.model.cylinder3d import Cylinder3D, WeightsMismatch
 from segprep.nerf import NeRFField, VoxelHash, predict_points, render_rays
 from segprep.voxel_grid import VoxelGrid
 
 __all__ = ["MODEL_FORMAT", "MODEL_NAME", "SegmentationModel", "atomic_torch_save", "load_inference_model",
-           "remove_stale_temporaries", "save_inference_model"]
+           "remove_stale_temporaries", "save_inference_model", "weights_of"]
 
 MODEL_NAME = "model.pt"
 CHECKPOINT_NAME = "checkpoint.pt"  # the training state beside it (segprep.train.engine)
@@ -133,6 +134,16 @@ def inference_model_path(run_dir: str | Path) -> Path:
     return path
 
 
+@contextmanager
+def weights_of(path: str | Path):
+    """Weights read from the file `path` that do not fit the model built for them (segprep.model.cylinder3d's
+    WeightsMismatch: a key missing or unexpected, a tensor of another shape) are bad input naming the file."""
+    try:
+        yield
+    except WeightsMismatch as e:
+        raise InputError(path, str(e)) from None
+
+
 def load_inference_model(run_dir: str | Path, device: str | torch.device = "cpu",
                          backend: str = "auto") -> tuple[Cylinder3D, dict]:
     """(Cylinder3D in eval mode on `device`, meta) from RUN_DIR/model.pt (or a model file path)."""
@@ -147,8 +158,11 @@ def load_inference_model(run_dir: str | Path, device: str | torch.device = "cpu"
     if not isinstance(doc, dict) or doc.get("format") != MODEL_FORMAT:
         fmt = doc.get("format") if isinstance(doc, dict) else None
         raise InputError(path, f"not a segprep inference model (format {fmt!r})")
+    if not isinstance(doc.get("state_dict"), dict):
+        raise InputError(path, "holds no state_dict (the model's weights)")
     meta = dict(doc.get("meta", {}))
     g = meta.get("grid")
     grid = VoxelGrid(tuple(g["size"]), tuple(g["lo"]), tuple(g["hi"])) if g else None
-    model = Cylinder3D.from_state_dict(doc["state_dict"], prefix="net.", grid=grid, backend=backend)
+    with weights_of(path):
+        model = Cylinder3D.from_state_dict(doc["state_dict"], prefix="net.", grid=grid, backend=backend)
     return model.to(device).eval(), meta

@@ -18,7 +18,6 @@ two). It draws no random number: training goes on as it would have without it.
 
 from __future__ import annotations
 
-import json
 from collections.abc import Callable
 from pathlib import Path
 
@@ -26,6 +25,7 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
+from segprep import strict_json
 from segprep.errors import write_error
 from segprep.labels import CLASSES
 from segprep.train.distributed import DistInfo, collective_device, failing_together
@@ -84,6 +84,6 @@ def append_line(path: Path, record: dict) -> None:
     """One JSON line appended to `path` (a torn last line is dropped on resume)."""
     try:
         with open(path, "a") as f:
-            f.write(json.dumps(record, sort_keys=True) + "\n")
+            f.write(strict_json.dumps(record, sort_keys=True) + "\n")
     except OSError as e:
         raise write_error(path, e) from None

@@ -57,12 +57,13 @@ def write_figures(out_dir, *, dataset: str, root, store, runs: list, version: st
     from segprep.viz.parallax import parallax_figure
     from segprep.viz.rays import rays_figure
     from segprep.viz.render import render_figure, run_mode
-    from segprep.viz.source import open_viz_store, resolve_scan, resolve_view
+    from segprep.viz.source import open_viz_store, refuse_inside_inputs, resolve_scan, resolve_view
 
     from segprep.train.model import inference_model_path
 
     out_dir = Path(out_dir)
     runs = [Path(r) for r in runs]
+    refuse_inside_inputs(out_dir, "--out-dir", root=root, store=store)
     top = open_viz_store(store, dataset, reads=None)  # every input checked before the first figure is written
     groups = {n for n, _ in top.groups()}
     v = default_view(top) if view is None else resolve_view(top, store, view)

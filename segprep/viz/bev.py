@@ -17,7 +17,7 @@ from segprep.errors import InputError
 from segprep.labels import CLASSES, IGNORE
 from segprep.viz.colors import BEV_IGNORE_COLOR, CORRECT_COLOR, INCORRECT_COLOR, class_palette, colorize_labels
 from segprep.viz.image import write_figure
-from segprep.viz.source import load_scan, open_viz_store, resolve_scan, resolve_view, view_info
+from segprep.viz.source import load_scan, open_viz_store, refuse_inside_inputs, resolve_scan, resolve_view, view_info
 
 __all__ = ["bev_axes", "bev_figure", "bev_raster", "default_bev_scan", "error_colors", "run_predictions",
            "visible_on_white"]
@@ -103,6 +103,7 @@ def bev_figure(out: str | Path, runs: list, *, store: str | Path, root: str | Pa
     runs = list(runs)
     if len(runs) > 2:
         raise InputError(None, f"the BEV figure compares at most two runs, got {len(runs)}")
+    refuse_inside_inputs(out, root=root, store=store)
     top = open_viz_store(store, dataset)
     ds = top.attrs["segprep"]["dataset"]
     if scan is not None:

@@ -12,7 +12,7 @@ import numpy as np
 from segprep.errors import InputError
 from segprep.viz.colors import segment_colors
 from segprep.viz.image import blend, boundaries, caption, read_image, save_png
-from segprep.viz.source import open_viz_store, require_group, resolve_view, view_info
+from segprep.viz.source import open_viz_store, refuse_inside_inputs, require_group, resolve_view, view_info
 
 __all__ = ["masks_figure", "masks_overlay", "view_segments"]
 
@@ -45,6 +45,7 @@ def masks_figure(out: str | Path, *, store: str | Path, root: str | Path, datase
                  view: int | None = None, camera: str | None = None, scan: int | str | None = None,
                  alpha: float = 0.5) -> Path:
     """PNG of view's masks over its image, at the image's own size, with a caption (view, camera, segment count)."""
+    refuse_inside_inputs(out, root=root, store=store)
     top = open_viz_store(store, dataset, reads=("masks",))
     i = resolve_view(top, store, view, camera, scan)
     v = view_info(top, store, i)

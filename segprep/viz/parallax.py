@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from segprep.viz.image import write_figure
+from segprep.viz.source import refuse_inside_inputs
 
 __all__ = ["parallax_figure", "parallax_plot"]
 
@@ -68,6 +69,7 @@ def parallax_figure(out: str | Path, *, store: str | Path, root: str | Path, dat
     from segprep.parallax import parallax_report
     from segprep.rays.bundle import DEFAULT_FAR, DEFAULT_NEAR
 
+    refuse_inside_inputs(out, root=root, store=store)  # before the report, which reads every scan
     report = parallax_report(store, root, dataset=dataset, near=DEFAULT_NEAR if near is None else near,
                              far=DEFAULT_FAR if far is None else far, progress=progress)
     return parallax_plot(report, out)

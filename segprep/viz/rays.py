@@ -8,7 +8,7 @@ import numpy as np
 
 from segprep.errors import InputError
 from segprep.viz.image import caption, draw_dots, read_image, save_png
-from segprep.viz.source import open_viz_store, require_group, resolve_view, view_info
+from segprep.viz.source import open_viz_store, refuse_inside_inputs, require_group, resolve_view, view_info
 
 __all__ = ["rays_figure", "rays_overlay", "view_rays"]
 
@@ -40,6 +40,7 @@ def view_rays(top, store: str | Path, i: int):
 def rays_figure(out: str | Path, *, store: str | Path, root: str | Path, dataset: str | None = None,
                 view: int | None = None, camera: str | None = None, scan: int | str | None = None) -> Path:
     """PNG at the image's size: the view's stored rays as dots, caption with ray count and voxel coverage."""
+    refuse_inside_inputs(out, root=root, store=store)
     top = open_viz_store(store, dataset, reads=("rays",))
     i = resolve_view(top, store, view, camera, scan)
     v = view_info(top, store, i)

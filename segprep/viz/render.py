@@ -21,20 +21,21 @@ from segprep.errors import InputError
 from segprep.labels import CLASSES, IGNORE
 from segprep.viz.colors import class_palette, colorize_labels, entropy_colors
 from segprep.viz.image import blend, boundaries, caption, legend_strip, read_image, save_png, tile, upsample_grid
-from segprep.viz.source import load_scan, open_viz_store, resolve_view, view_info
+from segprep.viz.source import load_scan, open_viz_store, refuse_inside_inputs, resolve_view, view_info
 
 __all__ = ["grid_rays", "load_run_model", "render_figure", "render_panels", "render_view", "run_mode"]
 
 
-def _checkpoint(run_dir: str | Path) -> dict:
-    path = Path(run_dir) / "checkpoint.pt"  # segprep.train.engine.CHECKPOINT_NAME (checked before importing torch)
+def _checkpoint_path(run_dir: str | Path) -> Path:
+    """RUN_DIR/checkpoint.pt, which holds the NeRF head (model.pt has none); checked before importing torch."""
+    if Path(run_dir).is_file():  # the run's model.pt, say
+        raise InputError(run_dir, "is a file, not a run directory: rendering needs the NeRF head in the run's "
+                                  "checkpoint.pt (the inference model has none); pass the run directory")
+    path = Path(run_dir) / "checkpoint.pt"  # segprep.train.engine.CHECKPOINT_NAME
     if not path.is_file():
         raise InputError(run_dir, "no checkpoint.pt in this run directory (train a run first: `segprep train "
                                   "--out RUN_DIR`)")
-    from segprep.train.engine import CHECKPOINT_NAME, read_checkpoint
-
-    assert path.name == CHECKPOINT_NAME
-    return read_checkpoint(path)
+    return path
 
 
 def run_mode(run_dir: str | Path) -> str | None:
@@ -51,24 +52,31 @@ def run_mode(run_dir: str | Path) -> str | None:
 def load_run_model(run_dir: str | Path, device="cpu"):
     """(SegmentationModel with its NeRF head, in eval mode on `device`, TrainConfig) from RUN_DIR/checkpoint.pt.
 
-    InputError when there is no checkpoint or the run has no NeRF head (modes sup-only, perspective)."""
+    InputError when there is no checkpoint, the run has no NeRF head (modes sup-only, perspective) or the
+    checkpoint's weights do not fit the model its configuration describes."""
     import torch
 
+    from segprep.model.cylinder3d import load_weights
     from segprep.train.config import TrainConfig
-    from segprep.train.engine import resolve_backend
-    from segprep.train.model import SegmentationModel
+    from segprep.train.engine import CHECKPOINT_NAME, read_checkpoint, resolve_backend
+    from segprep.train.model import SegmentationModel, weights_of
     from segprep.voxel_grid import VoxelGrid
 
     device = torch.device(device)  # (a str too)
-    state = _checkpoint(run_dir)
-    cfg = TrainConfig.from_dict(dict(state["config"]), Path(run_dir) / "checkpoint.pt")
+    path = _checkpoint_path(run_dir)
+    assert path.name == CHECKPOINT_NAME
+    state = read_checkpoint(path)
+    cfg = TrainConfig.from_dict(dict(state["config"]), path)
     if not cfg.has_nerf_head:
         raise InputError(run_dir, f"this run (mode {cfg.mode}) has no NeRF head to render with (modes nerf, no-sam "
                                   "have one)")
     model = SegmentationModel(len(CLASSES[cfg.dataset]), width=cfg.width, grid=VoxelGrid.preset(cfg.dataset),
                               backend=resolve_backend("auto", device), nerf=True, hidden=cfg.nerf_hidden,
                               density_bias=cfg.density_bias)
-    model.load_state_dict(state["model"])
+    if not isinstance(state.get("model"), dict):
+        raise InputError(path, "holds no model state (the weights)")
+    with weights_of(path):
+        load_weights(model, state["model"])
     return model.to(device).eval(), cfg
 
 
@@ -180,6 +188,7 @@ def render_figure(out: str | Path, run_dir: str | Path, *, store: str | Path, ro
     """PNG of 2 x 2 panels at the image's size each -- camera image with mask boundaries, rendered pixel
     semantics, their entropy (bright = high, scale 0 .. log C), refined pseudo-labels (black = rejected) --
     and a legend of the classes shown."""
+    refuse_inside_inputs(out, root=root, store=store)
     r = render_view(run_dir, store=store, root=root, dataset=dataset, version=version, view=view, camera=camera,
                     scan=scan, stride=stride, device=device)
     img = read_image(Path(root) / r["image"], r["hw"])

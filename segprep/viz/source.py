@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -9,7 +10,22 @@ import numpy as np
 
 from segprep.errors import InputError
 
-__all__ = ["ViewInfo", "load_scan", "open_viz_store", "require_group", "resolve_scan", "resolve_view", "view_info"]
+__all__ = ["ViewInfo", "load_scan", "open_viz_store", "refuse_inside_inputs", "require_group", "resolve_scan",
+           "resolve_view", "view_info"]
+
+
+def refuse_inside_inputs(out: str | Path, option: str = "--out", *, root: str | Path | None = None,
+                         store: str | Path | None = None) -> None:
+    """InputError naming `out` (the value of `option`) where it is the dataset root or the store or lies inside
+    one, links resolved: a figure there would replace a camera image or a store file, or sit among them."""
+    # realpath, not Path.resolve: it resolves the existing parents of a path not there yet, and leaves a link
+    # loop to the write to report (Path.resolve raises RuntimeError)
+    p = Path(os.path.realpath(out))
+    for what, flag, d in (("the dataset root", "--root", root), ("the store", "--store", store)):
+        real = Path(os.path.realpath(d)) if d is not None else None
+        if real in (p, *p.parents):
+            raise InputError(out, f"is {'' if p == real else 'inside '}{what} ({flag} {d}), which a figure must not "
+                                  f"write into; pick another {option}")
 
 
 def open_viz_store(store: str | Path, dataset: str | None = None, reads: tuple[str, ...] | None = ()):
