@@ -74,7 +74,8 @@ def main() -> None:
         typer.echo(f"error: {line}" + (" (set SEGPREP_DEBUG=1 for a traceback)" if bug else ""), err=True)
         _exit(code)
     if code == INTERRUPTED:  # Typer's exit code for Ctrl-C, after which it prints nothing
-        if os.environ.get("RANK", "0") == "0":  # Ctrl-C reaches every torchrun process: rank 0 says it
+        # Ctrl-C reaches every torchrun process of the node: the node's first says it
+        if command_of(sys.argv[1:]) != "train" or os.environ.get("LOCAL_RANK", "0") == "0":
             typer.echo(interrupted_line(sys.argv[1:]), err=True)
         _exit(INTERRUPTED)
     sys.exit(code if isinstance(code, int) else 0)  # --help, --version: 0

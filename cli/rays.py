@@ -88,8 +88,9 @@ def format_rays_summary(s: dict) -> str:
                                                                   "got rays aimed inside them" if s["aimed_total"]
                                                                   else ""))
         if s["unreachable_total"]:
-            lines.append(f"  {s['unreachable_total']} visible voxels no ray through the image can traverse (their "
-                         "points are seen, their cells lie outside the view), left uncovered")
+            n_un = s["unreachable_total"]
+            lines.append(f"  {n_un} visible voxel{'s' * (n_un != 1)} no ray through the image can traverse (points "
+                         "seen, cell outside the view), left uncovered")
         if s["have_masks"]:
             lines.append(f"  segments: {s['with_segments']} views with mask segment ids, {n - s['with_segments']} "
                          "waiting for their masks (fill them later with --segments-only)")
@@ -123,8 +124,7 @@ def parallax(
     The shift is the median distance between projecting the scan's points with views/T_lidar_cam
     and with views/T_lidar_cam_lidar_time; a per-camera summary table follows.
     """
-    import json
-
+    from segprep import strict_json
     from segprep.parallax import format_parallax, parallax_json, parallax_report
 
     if plot is not None:  # before the report, which reads every scan
@@ -134,7 +134,7 @@ def parallax(
     report = parallax_report(store, root, dataset=dataset.value, near=near, far=far,
                              progress=progress("parallax", "view"))
     if json_out:
-        typer.echo(json.dumps(parallax_json(report, per_view), indent=1, allow_nan=False))
+        typer.echo(strict_json.dumps(parallax_json(report, per_view), indent=1))
     else:
         typer.echo(format_parallax(report, per_view=per_view))
     if plot is not None:

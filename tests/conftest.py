@@ -5,16 +5,24 @@ oversubscribed OpenMP threads spin), torch's thread count and deterministic-algo
 it; a module opts in with `pytestmark = pytest.mark.usefixtures("one_torch_thread")`. A test that needs
 more threads sets them and restores them itself.
 
+SIGINT: Python's handler, even where the runner was started with SIGINT ignored (below).
+
 tiny_sam: `tiny_sam(variant, external_data=False)` is the directory of a tiny random SAM / HQ-SAM (seed 0),
 exported once per test run for all xdist workers together (an export takes ~15-20 s on 2 cores). Tests read
 it; a test that changes a model directory copies it first."""
 
 from __future__ import annotations
 
+import signal
 from pathlib import Path
 
 import pytest
 from shared import built_once
+
+# A runner started in the background of a non-interactive shell (`cmd &`, nohup) inherits SIGINT ignored, and so
+# would every process the tests start: the Ctrl-C tests need Python's own handler, as in a terminal.
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 @pytest.fixture(scope="module")

@@ -225,21 +225,30 @@ def test_a_tiny_sam_seed_torch_cannot_take_is_a_usage_error():
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "export-sam: Invalid value for '--seed': " in r.stderr
 
 
-def test_under_torchrun_ctrl_c_is_said_by_rank_0_only(tmp_path):
-    """Ctrl-C reaches every torchrun process: the line is rank 0's (here: synth, long enough to be interrupted)."""
+def test_under_torchrun_ctrl_c_is_said_by_each_nodes_first_process(tmp_path):
+    """Ctrl-C reaches every torchrun process of a node: the line is said by the node's first (LOCAL_RANK 0). Each
+    process here trains alone (no process group: WORLD_SIZE is not set), as long as it takes to be interrupted."""
     import signal
     import time
 
-    lines = {}
-    for rank in ("0", "1"):
-        p = cli_process.start(["synth", "--format", "semantickitti", "--scans", 20, "--out", tmp_path / rank],
-                              env={**os.environ, "RANK": rank, "WORLD_SIZE": "2"})
-        time.sleep(2.0)
+    root, store = tmp_path / "nu", tmp_path / "s.zarr"
+    assert run("synth", "--format", "nuscenes", "--scans", 2, "--image-scale", 0.1, "--out", root).returncode == 0
+    assert run("calib", "--dataset", "nuscenes", "--root", root, "--store", store, "--labeled-fraction", 1,
+               "--no-check-points").returncode == 0
+    said = {}
+    for local in ("0", "1"):
+        out = tmp_path / f"run{local}"
+        p = cli_process.start(["train", "--dataset", "nuscenes", "--root", root, "--store", store, "--out", out,
+                               "--mode", "sup-only", "--width", 4, "--epochs", 10000, "--device", "cpu"],
+                              env={**os.environ, "LOCAL_RANK": local})
+        deadline = time.monotonic() + 120
+        while not (out / "metrics.jsonl").exists() and p.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.1)  # training: its first step is logged
         p.send_signal(signal.SIGINT)
-        out, err = p.communicate(timeout=60)
-        assert p.returncode == 130, err
-        lines[rank] = err.splitlines()
-    assert lines == {"0": ["error: interrupted"], "1": []}
+        _, err = p.communicate(timeout=120)
+        said[local] = (p.returncode, err.splitlines())
+    assert said == {"0": (130, ["error: interrupted; what is finished is kept: rerun with --resume to continue"]),
+                    "1": (130, [])}, said
 
 
 def test_under_torchrun_a_bad_option_is_said_by_each_nodes_first_process(tmp_path):

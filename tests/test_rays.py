@@ -304,8 +304,8 @@ def test_a_seen_voxel_whose_cell_lies_outside_the_image_is_left_uncovered_not_an
     view = _pack(data, 0, vr, n, None, None, 0, 0, cam.hw)
     s = _summary("s.zarr", (0, 1), "min-cover", [view], 0, 1, 1, 1, 0.1, 0.1, 0.2, False, 0)
     assert s["unreachable_total"] == 1 and s["covered_total"] == s["visible_total"] - 1
-    assert ("1 visible voxels no ray through the image can traverse (their points are seen, their cells lie outside "
-            "the view), left uncovered") in format_rays_summary(s)
+    assert ("1 visible voxel no ray through the image can traverse (points seen, cell outside the view), left "
+            "uncovered") in format_rays_summary(s)
     # the user's own sampling: an unreachable cell is still no error, a cell no sample distance reaches is one
     assert min_cover(pts, cam, Sampling(VoxelGrid.preset("nuscenes"), samples=600)).stats["unreachable"] == 1
     with pytest.raises(CoarseSampling, match="m apart\\) miss it"):

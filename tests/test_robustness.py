@@ -986,7 +986,7 @@ def _(ctx):
     def nothing_saved():
         assert not (run / "checkpoint.pt").exists() and not (run / "model.pt").exists()
         logged = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
-        assert [m["step"] for m in logged] == [1, 2] and np.isnan(logged[-1]["loss"])
+        assert [m["step"] for m in logged] == [1, 2] and logged[-1]["loss"] is None  # NaN: null in strict JSON
 
     return Expect(args, 1, run, r"the loss is not finite at step 2 \(nan\): stopped without saving it \(no checkpoint "
                                 r"was written yet; metrics.jsonl shows the terms\)", [run], "nothing saved",

@@ -1600,6 +1600,18 @@ def test_resume_and_restart_read_the_settings_as_a_fresh_run_does(data, tmp_path
     r = segprep_cli("train", "--out", broken, "--resume", "--max-steps", 3)
     assert r.returncode == 2 and r.stderr.startswith(f"error: {broken / 'checkpoint.pt'}: the weights do not fit") \
         and gone in r.stderr and r.stderr.count("\n") == 1, r.stderr
+    # a library caller's changed setting is refused before config.json is rewritten; a bad option given with a
+    # config file is not told as the file's
+    from segprep.train.config import TrainConfig, resume_config
+    from segprep.train.engine import train
+
+    before = (run / "config.json").read_bytes()
+    with pytest.raises(InputError, match="cannot change beta when resuming"):
+        train(dataclasses.replace(TrainConfig.load(run / "config.json"), beta=5.0), run, resume=True)
+    assert (run / "config.json").read_bytes() == before
+    with pytest.raises(InputError, match="--workers must be >= 0") as e:
+        resume_config(TrainConfig.load(run / "config.json"), {"workers": -1}, conf)
+    assert e.value.path is None
     saved = json.loads((run / "config.json").read_text())
     edited = {**saved, "beta": 5.0, "max_steps": 3}
     (run / "config.json").write_text(json.dumps(edited))

@@ -35,8 +35,9 @@ How the cover is found (`min_cover`):
    near the image's side edge while the top layer's cell [2, 2.316) m below it lies outside the
    image (the vertical through a point leans in a pitched camera's image). Such voxels stay
    visible and uncovered (`stats["unreachable"]`).
-   Only a sampling the user chose (--near / --far / --samples) whose sample distances miss a
-   visible voxel's cell entirely is an error (CoarseSampling, exit 2): a denser sampling fixes it.
+   Only a sampling or grid the user chose (--near / --far / --samples / --grid / --range) whose
+   sample distances miss a visible voxel's cell entirely is an error (CoarseSampling, exit 2): a
+   denser sampling or a coarser grid fixes it.
 4. Set cover: candidates that alone reach some voxel are taken first, then lazy greedy (largest
    number of still uncovered voxels first, ties to the lower candidate index), then picks whose
    voxels are all covered by other picks are dropped, last pick first.
@@ -652,7 +653,7 @@ def min_cover(points: np.ndarray, cam: Camera, sampling: Sampling, return_incide
     picks.sort()
     t4 = clock()
     out_uv, out_d = uv32[picks], d32[picks]
-    covered = _covered(origin, out_d, np.setdiff1d(vis, unreachable), vis, sampling)
+    covered, unreachable = _covered(origin, out_d, np.setdiff1d(vis, unreachable), vis, sampling)
     t5 = clock()
     stats = {"candidates": len(first) + n_aimed_rays, "aimed": n_aimed, "aimed_rays": n_aimed_rays,
              "unreachable": int(len(unreachable)),
@@ -664,15 +665,17 @@ def min_cover(points: np.ndarray, cam: Camera, sampling: Sampling, return_incide
                     (r, v, len(uv32)) if return_incidence else None)
 
 
-def _covered(origin, d32, reachable, vis, sampling: Sampling) -> int:
-    """Visible voxels (`vis`) the rays traverse, by marching every sample; every `reachable` one must be traversed
-    with the margin (RuntimeError otherwise: the cover is checked, not trusted)."""
+def _covered(origin, d32, reachable, vis, sampling: Sampling) -> tuple[int, np.ndarray]:
+    """(how many visible voxels (`vis`) the rays traverse, the visible voxels they do not traverse with the margin),
+    by marching every sample; every `reachable` one must be traversed with the margin (RuntimeError otherwise: the
+    cover is checked, not trusted). The others' aims may have reached a voxel its own did not: only those left are
+    unreachable."""
     exact, strong = marched_cover(origin, d32, vis, sampling)
     lost = np.setdiff1d(reachable, strong)
     if len(lost):
         raise RuntimeError(f"ray cover misses {len(lost)} of {len(reachable)} reachable visible voxels "
                            f"(e.g. id {int(lost[0])}): a bug")
-    return int(len(exact))
+    return int(len(exact)), np.setdiff1d(vis, strong)
 
 
 def stride_rays(points: np.ndarray, cam: Camera, sampling: Sampling, stride: int) -> ViewRays:

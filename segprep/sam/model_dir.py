@@ -123,7 +123,7 @@ def _file_name(v) -> bool:  # of a file in the model directory: verify_files rea
     return isinstance(v, str) and v not in ("", ".", "..") and Path(v).name == v and "\\" not in v
 
 
-# Every field of model.json segprep reads, with what it must be (the others are for people: resize, prompt ...):
+# Every field of model.json `segprep masks` reads, with what it must be (the others are for people: resize, prompt ...):
 # an edited or foreign file is refused when the directory is opened, not mid-job with a KeyError, or masks computed
 # from inf (a zero pixel_std). The objects these lie in are checked first.
 FIELDS = (
@@ -150,7 +150,8 @@ def _shown(v) -> str:
 
 
 def read_model_json(path: str | Path) -> dict:
-    """model.json of a model directory, checked for every field segprep reads (FIELDS): presence, type, range."""
+    """model.json of a model directory, checked for every field `segprep masks` reads (FIELDS): presence, type,
+    range (the benchmarks' `build_official_model` also reads architecture and source.path)."""
     path = Path(path)
     mj = path / MODEL_JSON
     if not path.is_dir():

@@ -658,7 +658,7 @@ def rows_to_compute(store: Path, top, name: str, rows: int, mode: str, shard: tu
     resume also recomputes the shards that lost files), known before the group is opened or replaced, so that the
     inputs they need are checked first."""
     done = np.zeros(rows, dtype=bool)
-    if mode != "overwrite" and name in top:
+    if name in top and (mode != "overwrite" or shard[1] > 1):  # N > 1: the siblings' group, as `ShardedGroup.open`
         try:
             existing = top[name]
             per_shard = per_shard or int(existing.attrs["views_per_shard"])

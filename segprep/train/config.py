@@ -18,12 +18,14 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from segprep import strict_json
 from segprep.atomic_file import atomic_write
 from segprep.errors import InputError, read_text
 from segprep.train.losses import LossConfig
 from segprep.train.pseudo_labels import ENTROPY_THRESHOLDS
 
-__all__ = ["MODES", "TrainConfig", "load_config_file", "resolve_config"]
+__all__ = ["BACKENDS", "MODES", "RESUME_MUTABLE", "TrainConfig", "fixed_setting_changes", "load_config_file",
+           "refuse_fixed_changes", "resolve_config", "restart_config", "resume_config"]
 
 MODES = ("nerf", "sup-only", "no-sam", "perspective")
 BACKENDS = ("auto", "torch", "spconv")  # sparse convolutions (segprep.train.engine.resolve_backend)
@@ -159,7 +161,7 @@ class TrainConfig:
         return cfg
 
     def save(self, path: str | Path) -> None:
-        atomic_write(Path(path), (json.dumps(self.to_dict(), indent=1, sort_keys=True) + "\n").encode())
+        atomic_write(Path(path), (strict_json.dumps(self.to_dict(), indent=1, sort_keys=True) + "\n").encode())
 
     @classmethod
     def load(cls, path: str | Path) -> TrainConfig:
@@ -315,16 +317,18 @@ def _setting_error(problem: str, setting: str | tuple[str, ...] | None) -> Input
     return e
 
 
+def _told_with_file(e: InputError, files: dict[str, str | Path | None]) -> InputError:
+    """`e`, or, where the refused setting's value came from a file (`files`: setting -> file), `e` naming it."""
+    where = [files[k] for k in getattr(e, "settings", ()) if files.get(k) is not None]
+    return InputError(where[0], e.problem) if e.path is None and where else e
+
+
 def _validated(doc: dict, files: dict[str, str | Path | None]) -> TrainConfig:
-    """TrainConfig of `doc`, validated; a refused setting whose value came from a file (`files`: setting -> file)
-    is told with that file's name."""
+    """TrainConfig of `doc`, validated; a refused setting from a file is told with its name (`_told_with_file`)."""
     try:
         return TrainConfig.from_dict(doc, files.get("")).validate()
     except InputError as e:
-        where = [files[k] for k in getattr(e, "settings", ()) if files.get(k) is not None]
-        if e.path is None and where:
-            raise InputError(where[0], e.problem) from None
-        raise
+        raise _told_with_file(e, files) from None
 
 
 def resolve_config(overrides: dict, config_file: str | Path | None = None) -> TrainConfig:
@@ -351,28 +355,40 @@ def restart_config(saved: TrainConfig, saved_file: str | Path, overrides: dict,
 def resume_config(saved: TrainConfig, overrides: dict, config_file: str | Path | None = None) -> TrainConfig:
     """The saved config of a run being resumed, with only RESUME_MUTABLE settings changed."""
     doc = load_config_file(config_file) if config_file is not None else {}
-    doc.update({k: v for k, v in overrides.items() if v is not None})
-    doc = _absolute_paths(doc)
+    given = {k: v for k, v in overrides.items() if v is not None}
+    files = {**{k: config_file for k in doc if k not in given}, "": config_file}
+    doc = _absolute_paths({**doc, **given})
     base = saved.to_dict()
     unknown = sorted(set(doc) - set(base))
     if unknown:
-        raise InputError(config_file, f"unknown training setting {unknown[0]!r}")
+        raise InputError(files.get(unknown[0]), f"unknown training setting {unknown[0]!r}")
     # the given values as a fresh run reads them (YAML's 2e-3 is a string, a float 3.0 an int), to compare
-    given = _validated({**base, **doc}, {**{k: config_file for k in doc}, "": config_file})
-    cfg = dataclasses.replace(saved)
-    for k in doc:
-        v = getattr(given, k)
-        if k in RESUME_MUTABLE:
-            setattr(cfg, k, v)
-        elif _normal(v) != _normal(base[k]):
-            raise InputError(None, f"cannot change {k} when resuming (run has {base[k]!r}, given {doc[k]!r}); "
-                                   f"only {', '.join(RESUME_MUTABLE)} may change")
-    return cfg.validate()
+    try:
+        read = TrainConfig.from_dict({**base, **doc})
+        read._check_types()
+    except InputError as e:
+        raise _told_with_file(e, files) from None
+    refuse_fixed_changes(base, {k: getattr(read, k) for k in doc}, shown=doc)
+    cfg = dataclasses.replace(saved, **{k: getattr(read, k) for k in doc if k in RESUME_MUTABLE})
+    return _validated(cfg.to_dict(), files)
+
+
+def refuse_fixed_changes(before: dict, after: dict, shown: dict | None = None) -> None:
+    """InputError for the first setting outside RESUME_MUTABLE that `after` changes from `before` (configs' dicts;
+    `shown`: the values as the user gave them)."""
+    changed = fixed_setting_changes(before, after)
+    if changed:
+        k = changed[0]
+        raise InputError(None, f"cannot change {k} when resuming (run has {before.get(k)!r}, given "
+                               f"{(shown or after)[k]!r}); only {', '.join(RESUME_MUTABLE)} may change")
 
 
 def fixed_setting_changes(before: dict, after: dict) -> list[str]:
-    """The settings outside RESUME_MUTABLE whose values differ between two configs' dicts (as a resume compares)."""
-    return [k for k in after if k in before and k not in RESUME_MUTABLE and _normal(after[k]) != _normal(before[k])]
+    """The settings outside RESUME_MUTABLE whose values differ between two configs' dicts (as a resume compares);
+    a setting `before` lacks (a config of an earlier segprep) had its default."""
+    defaults = {f.name: f.default for f in dataclasses.fields(TrainConfig) if f.default is not dataclasses.MISSING}
+    return [k for k in after if k not in RESUME_MUTABLE and (k in before or k in defaults)
+            and _normal(after[k]) != _normal(before.get(k, defaults.get(k)))]
 
 
 def _normal(v):

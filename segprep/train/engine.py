@@ -94,7 +94,8 @@ from segprep.interrupts import STOP_SIGNALS, StopRequest, deferred_interrupts, s
 from segprep.labels import CLASSES, IGNORE, num_classes
 from segprep.model.cylinder3d import load_weights
 from segprep.store.sharded import hold_for_reading
-from segprep.train.config import CONFIG_NAME, RESUME_MUTABLE, TrainConfig, fixed_setting_changes
+from segprep.train.config import (CONFIG_NAME, RESUME_MUTABLE, TrainConfig, fixed_setting_changes,
+                                   refuse_fixed_changes)
 from segprep.train.data import MixedBatchSampler, ScanDataset, build_index, dead_worker_error, make_loader
 from segprep.train.distributed import DistInfo, any_process, collective_device, failing_together
 from segprep.train.evaluate import holds_split
@@ -407,6 +408,8 @@ class Trainer:
         self._restart = False
         if resume:
             if ckpt.is_file():
+                if (self.run_dir / CONFIG_NAME).is_file():  # a library caller's config: before config.json is rewritten
+                    refuse_fixed_changes(TrainConfig.load(self.run_dir / CONFIG_NAME).to_dict(), self.cfg.to_dict())
                 return True
             if (self.run_dir / CONFIG_NAME).is_file() and not (self.run_dir / MODEL_NAME).exists():
                 self._restart = True  # stopped (killed, disk full) before its first checkpoint: nothing was kept
