@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import os
 import re
 import shutil
@@ -1580,8 +1579,6 @@ def test_resume_and_restart_read_the_settings_as_a_fresh_run_does(data, tmp_path
     against checkpoint.pt; a one-cycle schedule torch cannot take is refused before anything is written; a run
     killed before its first checkpoint starts over on --resume with any setting changed; a refused setting from a
     config file names the file."""
-    import yaml  # noqa: F401 -- PyYAML, as the config files need
-
     base = ("train", "--dataset", "nuscenes", "--root", data["n_root"], "--store", data["n_store"], "--width", 4,
             "--mode", "sup-only", "--device", "cpu")
     conf = tmp_path / "c.yaml"
@@ -1647,3 +1644,21 @@ def test_resume_and_restart_read_the_settings_as_a_fresh_run_does(data, tmp_path
                         "--out", tmp_path / "never", "--config", conf)
         assert r.returncode == 2 and r.stderr.startswith(f"error: {conf}: {problem}"), r.stderr
     assert not (tmp_path / "never").exists()
+
+
+def test_a_val_split_is_checked_unused_and_amp_on_the_cpu_is_told(data, tmp_path):
+    """A val_split no dataset version has is refused even with val_every 0 (a --val-every given on resume would
+    meet it, and val_split cannot change then); --amp bf16 on the CPU trains in float32, with a warning line."""
+    from segprep.errors import SegprepWarning
+    from segprep.train.config import resolve_config
+    from segprep.train.engine import Trainer
+
+    with pytest.raises(InputError, match=r"val_split 'bogus' is no split of nuscenes \(expected one of all, "
+                                         r"mini_train, mini_val, test, train, val\)"):
+        resolve_config({**tiny(data).to_dict(), "val_split": "bogus"})
+    with pytest.warns(SegprepWarning, match="--amp bf16 is for CUDA: on the cpu training runs in float32"):
+        tr = Trainer(tiny(data, amp="bf16", max_steps=1, device="cpu"), tmp_path / "run")
+    try:
+        assert tr.amp_dtype is None
+    finally:
+        tr.close()

@@ -14,6 +14,17 @@ from segprep.errors import InputError
 DATASETS = ("nuscenes", "semantickitti", "scribblekitti")
 
 
+def split_names(name: str) -> tuple[str, ...]:
+    """Every split dataset `name` knows, in any version (which ones a version has, its reader checks)."""
+    if name == "nuscenes":
+        from segprep.datasets.nuscenes import SPLITS_OF_VERSION
+
+        return tuple(sorted({s for splits in SPLITS_OF_VERSION.values() for s in splits}))
+    from segprep.datasets.semantickitti import SPLITS
+
+    return SPLITS
+
+
 def open_dataset(name: str, root: str | Path, version: str | None = None, split: str = "all", cameras: bool = True,
                  scans: list | None = None):
     """The reader of dataset `name` at `root`, restricted to `split`; `cameras=False` for LiDAR-only work

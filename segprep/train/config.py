@@ -169,7 +169,7 @@ class TrainConfig:
 
     def validate(self) -> TrainConfig:
         """Refuse impossible settings (InputError); returns self."""
-        from segprep.datasets import DATASETS
+        from segprep.datasets import DATASETS, split_names
 
         def bad(problem, setting=None):
             raise _setting_error(problem, setting)
@@ -218,6 +218,9 @@ class TrainConfig:
             bad(f"lidar_rays needs a NeRF head (modes nerf, no-sam), not mode {self.mode}", ("lidar_rays", "mode"))
         if self.val_every < 0:
             bad("--val-every must be >= 0 (0: no validation)", "val_every")
+        if self.val_split not in split_names(self.dataset):  # checked unused too: --val-every may come on resume
+            bad(f"val_split {self.val_split!r} is no split of {self.dataset} (expected one of "
+                f"{', '.join(split_names(self.dataset))})", "val_split")
         for name in ("max_points", "rays_per_view", "log_every", "checkpoint_every", "samples", "threads",
                      "prefetch_factor"):
             v = getattr(self, name)

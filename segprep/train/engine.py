@@ -322,6 +322,9 @@ class Trainer:
                 raise
             self.backend = resolve_backend(cfg.backend, self.device, cfg.deterministic)
             self.amp_dtype = _autocast_dtype(cfg, self.device, self.backend)
+            if cfg.amp in ("bf16", "fp16") and self.device.type != "cuda" and self.dist.main:  # not silently
+                warnings.warn(SegprepWarning(f"--amp {cfg.amp} is for CUDA: on the {self.device.type} training runs "
+                                             "in float32"), stacklevel=2)
             self.sampler = MixedBatchSampler(self.index.labeled, self.index.unlabeled, cfg.batch_labeled,
                                              cfg.unlabeled_per_batch, cfg.seed, self.dist.rank, self.dist.world_size)
             self.steps_per_epoch = self.sampler.steps_per_epoch
