@@ -336,22 +336,24 @@ def _validated(doc: dict, files: dict[str, str | Path | None]) -> TrainConfig:
 
 def resolve_config(overrides: dict, config_file: str | Path | None = None) -> TrainConfig:
     """Defaults <- config file <- `overrides` (None values are ignored), validated."""
-    doc = load_config_file(config_file) if config_file is not None else {}
-    given = {k: v for k, v in overrides.items() if v is not None}
-    files = {k: config_file for k in doc if k not in given}
-    files[""] = config_file  # unknown settings: the file's, or the options'
-    return _validated(_absolute_paths({**doc, **given}), files)
+    return _layered({}, None, overrides, config_file)
 
 
 def restart_config(saved: TrainConfig, saved_file: str | Path, overrides: dict,
                    config_file: str | Path | None = None) -> TrainConfig:
     """The config of a run that stopped before its first checkpoint, started over (`--resume`): nothing of it was
     kept, so any setting may change; the saved ones (`saved_file`, its config.json) <- config file <- `overrides`."""
+    return _layered(saved.to_dict(), saved_file, overrides, config_file)
+
+
+def _layered(base: dict, base_file: str | Path | None, overrides: dict,
+             config_file: str | Path | None) -> TrainConfig:
+    """`base` (from `base_file`) <- config file <- `overrides` (None values ignored), validated; a refused value is
+    told with the file it came from (an unknown setting: with the config file)."""
     doc = load_config_file(config_file) if config_file is not None else {}
     given = {k: v for k, v in overrides.items() if v is not None}
-    base = saved.to_dict()
-    files = {**{k: saved_file for k in base}, **{k: config_file for k in doc}, **{k: None for k in given}}
-    files[""] = config_file
+    files = {**{k: base_file for k in base}, **{k: config_file for k in doc}, **{k: None for k in given},
+             "": config_file}
     return _validated(_absolute_paths({**base, **doc, **given}), files)
 
 
