@@ -533,8 +533,8 @@ def test_bad_masks_of_another_dataset(nus, kitti, store, tmp_path):
     add_masks(tmp_path / "k.zarr", kitti[0], per_shard=1)
     shutil.copytree(tmp_path / "k.zarr" / "masks", store / "masks")
     line = one_error_line(rays_cli(store, nus[0]))
-    assert line == (f"error: {store / 'masks'}: masks have 2 views, the store's views table has 12 (masks of another "
-                    "dataset or split?)")
+    assert line == (f"error: {store / 'masks'}: was computed for other views than the store's (another dataset, split "
+                    "or calibration); recompute it with `segprep masks --overwrite`")
     assert not (store / "rays").exists()
 
 
@@ -560,11 +560,10 @@ def test_bad_views_whose_size_disagrees_with_the_masks(nus, store):
     hw[0] = hw[0] - 1  # one image "changed size" since the masks were made
     views["hw"][...] = hw
     line = one_error_line(rays_cli(store, root))
-    assert "masks were computed for other views: the image paths or sizes" in line
+    assert line.startswith(f"error: {store / 'masks'}: was computed for other views than the store's"), line
     hw[:] = hw[1] // 2  # every image is smaller: the mask maps have the wrong size
     views["hw"][...] = hw
-    line = one_error_line(rays_cli(store, root))
-    assert "mask maps are 225x400 (HxW) but views/hw needs 112x200" in line
+    assert one_error_line(rays_cli(store, root)) == line
     assert not (store / "rays").exists()
 
 

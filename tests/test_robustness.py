@@ -620,6 +620,25 @@ def _(ctx):
     return Expect(rays_args(store, ctx.data.n), 2, lost, r"missing \(1 data file of group masks is absent", [store])
 
 
+@case("rays", "corrupt masks chunk in the store")
+def _(ctx):
+    store = ctx.copy(ctx.data.masks_store)
+    garbage(store / "masks" / "segments" / "c" / "0" / "0" / "0")  # shard 0: the segment maps of views 0 and 1
+    return Expect(rays_args(store, ctx.data.n), 2, store / "masks" / "segments",
+                  r"cannot read the masks of view 0 \(corrupt chunk", [store / "masks"])
+
+
+@case("train", "rays group of other views (copied from another store)")
+def _(ctx):
+    import zarr
+
+    store = ctx.copy(ctx.data.rays_store)
+    zarr.open_group(str(store / "rays"), mode="r+").attrs["views_fingerprint"] = "0" * 64
+    args = (*train_args(store, ctx.data.n, ctx.tmp / "out" / "run"), "--mode", "no-sam", "--labeled-fraction", 0.5)
+    return Expect(args, 2, store / "rays", r"was computed for other views than the store's \(another dataset, split "
+                  r"or calibration\); recompute it with `segprep rays --overwrite`", [store])
+
+
 @case("masks", "group without its zarr.json (--resume)")
 def _(ctx):
     store = ctx.copy(ctx.data.masks_store)

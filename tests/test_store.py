@@ -194,6 +194,19 @@ def test_layout_violations_are_refused(tmp_path):
         open_store(store)
 
 
+@pytest.mark.parametrize("bad, held", [(-1, "-1..2"), (3, "0..3")])
+def test_a_view_of_no_scan_is_refused(tmp_path, bad, held):
+    """views/scan_index outside the scans table (an edited store) would read another scan's points."""
+    store = tmp_path / "s.zarr"
+    write_calibration(FakeReader(tmp_path), store, set(), PARAMS)
+    views = zarr.open_group(str(store / "views"), mode="r+")
+    index = views["scan_index"][...]
+    index[-1] = bad
+    views["scan_index"][...] = index
+    with pytest.raises(InputError, match=rf"views/scan_index holds {held}, outside the 3 rows of scans"):
+        open_store(store, reads=())
+
+
 def test_wrong_dtype_is_refused(tmp_path):
     store = tmp_path / "s.zarr"
     write_calibration(FakeReader(tmp_path), store, set(), PARAMS)

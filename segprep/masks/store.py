@@ -120,15 +120,24 @@ def pack(seg, hw: tuple[int, int], rows: dict[str, np.ndarray], r: int, kmax: in
     return k
 
 
-def load_view_masks(masks, i: int, hw: tuple[int, int] | None = None) -> dict[str, np.ndarray]:
-    """View i of a masks group as the SegmentMap fields (segments cropped to the view's size)."""
+def read_segments(masks, i: int, hw: tuple[int, int]) -> np.ndarray:
+    """(H, W) uint16 segment map of view i, cropped to its image size `hw`; a chunk that fails its checksum or
+    codec is bad input naming it."""
+    segments = masks["segments"]
+    try:
+        return np.asarray(segments[i, : hw[0], : hw[1]])
+    except (ValueError, RuntimeError) as e:
+        where = Path(getattr(segments.store, "root", "")) / segments.path
+        raise InputError(where, f"cannot read the masks of view {i} (corrupt chunk: {e}); recompute them with "
+                                "`segprep masks --overwrite`") from None
+
+
+def load_view_masks(masks, i: int, hw: tuple[int, int]) -> dict[str, np.ndarray]:
+    """View i of a masks group as the SegmentMap fields (segments cropped to the view's size `hw`)."""
     if not bool(masks["done"][i]):
         raise InputError(None, f"masks of view {i} have not been computed")
     k = int(masks["count"][i])
-    segments = masks["segments"][i]
-    if hw is not None:
-        segments = segments[: hw[0], : hw[1]]
-    out = {"segments": segments}
+    out = {"segments": read_segments(masks, i, hw)}
     for name in ("iou", "stability", "area", "box", "point"):
         out[name] = masks[name][i, :k]
     return out

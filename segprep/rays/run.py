@@ -21,12 +21,13 @@ import numpy as np
 
 from segprep.datasets import open_dataset
 from segprep.errors import InputError
+from segprep.masks.store import read_segments
 from segprep.rays.bundle import DEFAULT_FAR, DEFAULT_NEAR, DEFAULT_SAMPLES, check_distance_range, segment_ids
 from segprep.rays.cover import DEFAULT_MARGIN, Camera, CoarseSampling, Sampling, min_cover, stride_rays
 from segprep.rays.store import (
     GROUP,
     capacity_for,
-    check_masks,
+    store_masks,
     grid_of,
     open_rays,
     ray_columns,
@@ -140,7 +141,7 @@ def run_rays(
     scan_index = np.asarray(views["scan_index"][...], dtype=np.int64)
     scans = StoreScans(top, root, dataset)
     with _masks_held(store, top):  # segment ids are read from group masks as the job runs
-        masks, masks_id = check_masks(store, top)
+        masks, masks_id = store_masks(top)
         _check_resume_masks(top, store / GROUP, masks_id, mode, shard)
         masks_done = np.asarray(masks["done"][...], dtype=bool) if masks is not None else None
         params = ray_parameters(method, stride if method == "stride" else None, near, far, samples, grid, margin)
@@ -237,7 +238,7 @@ def _pack(data: dict, r: int, vr, capacity: int, masks, masks_done, masks_id: in
     data["covered_voxels"][r] = vr.covered
     filled = masks is not None and bool(masks_done[i])
     if filled:
-        seg = masks["segments"][i][: hw[0], : hw[1]]
+        seg = read_segments(masks, i, hw)
         data["segment"][r, :n] = segment_ids(seg, vr.uv)
         data["masks_source"][r] = masks_id
     return {"rays": n, "visible": vr.visible, "covered": vr.covered, "seen": vr.stats.get("seen_points", 0),
@@ -297,7 +298,7 @@ def run_segments_only(
     if GROUP not in top:
         raise InputError(store, "has no rays group (run `segprep rays` first)")
     with _masks_held(store, top):
-        masks, masks_id = check_masks(store, top)
+        masks, masks_id = store_masks(top)
         if masks is None:
             raise InputError(store, "has no masks group (run `segprep masks` first)")
         try:
@@ -341,7 +342,7 @@ def run_segments_only(
                             unchanged += 1
                             continue
                         n = int(data["count"][r])
-                        seg = masks["segments"][i][: hw[i, 0], : hw[i, 1]]
+                        seg = read_segments(masks, i, hw[i])
                         data["segment"][r] = 0
                         data["segment"][r, :n] = segment_ids(seg, data["uv"][r, :n])
                         data["masks_source"][r] = masks_id

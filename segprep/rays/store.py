@@ -32,7 +32,7 @@ import numpy as np
 
 from segprep.errors import InputError
 from segprep.rays.bundle import RayBundle, stride_count
-from segprep.store.sharded import Column, ShardedGroup, views_fingerprint
+from segprep.store.sharded import Column, ShardedGroup
 from segprep.voxel_grid import VoxelGrid
 
 GROUP = "rays"
@@ -111,34 +111,12 @@ def masks_source_id(masks) -> int:
     return (int.from_bytes(digest[:8], "big") & ((1 << 63) - 1)) | 1
 
 
-def check_masks(store: Path, top) -> tuple[object | None, int]:
-    """The store's masks group and its source id, or (None, 0) when there is none; InputError when
-    the masks do not belong to this store's views."""
+def store_masks(top) -> tuple[object | None, int]:
+    """The store's masks group and its source id, or (None, 0) when there is none. `top` is opened with masks in
+    `reads`: open_store has checked that they are the masks of this store's views."""
     if "masks" not in top:
         return None, 0
-    where = Path(store) / "masks"
-    try:
-        masks = top["masks"]
-        attrs = dict(masks.attrs)
-        segments = masks["segments"]
-        done = masks["done"]
-    except Exception as e:
-        raise InputError(where, f"cannot read the masks group ({type(e).__name__}: {e})") from None
-    views = top["views"]
-    count = int(views.attrs["count"])
-    if int(attrs.get("count", -1)) != count or segments.shape[0] != count or done.shape[0] != count:
-        raise InputError(where, f"masks have {attrs.get('count')} views, the store's views table has {count} "
-                                "(masks of another dataset or split?)")
-    hw = np.asarray(views["hw"][...], dtype=np.int64)
-    need = tuple(int(x) for x in hw.max(axis=0))
-    if tuple(segments.shape[1:]) != need:
-        raise InputError(where, f"mask maps are {segments.shape[1]}x{segments.shape[2]} (HxW) but views/hw needs "
-                                f"{need[0]}x{need[1]}: the masks were made for images of other sizes")
-    if attrs.get("views_fingerprint") != views_fingerprint(views):
-        raise InputError(where, "masks were computed for other views: the image paths or sizes (views/image, "
-                                "views/hw) differ from the ones the masks were made for (recompute them with "
-                                "`segprep masks --overwrite`)")
-    return masks, masks_source_id(masks)
+    return top["masks"], masks_source_id(top["masks"])
 
 
 # ---- reading ------------------------------------------------------------------------------

@@ -6,10 +6,11 @@ into place, so an interrupted or failed run leaves the previous store, or none, 
 
 from __future__ import annotations
 
+import functools
 import os
 import shutil
 import warnings
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -23,7 +24,8 @@ from segprep.store.integrity import (
     EVERY_CHUNK_STORED, STORE_EVERY_CHUNK, arrays_without_metadata, missing_files_error, missing_shard_files,
     missing_table_files)
 from segprep.store.schema import SCHEMA_VERSION, describe_group, has_schema, schema_errors
-from segprep.store.sharded import WORK_DIR, hold_every_group, incomplete_error, resume_hint
+from segprep.store.sharded import (
+    WORK_DIR, hold_every_group, incomplete_error, recompute_hint, resume_hint, views_fingerprint)
 
 ROW_CHUNK = 4096  # rows per chunk of the per-view / per-scan tables
 TABLES = ("views", "scans")  # the groups calib writes, which store.schema.json requires
@@ -84,9 +86,15 @@ def _check(path: Path, group: zarr.Group, reads: Iterable[str] | None = None) ->
         lost = missing_table_files(path / name, table, arrays)
         if lost:
             raise missing_files_error(path / name, name, lost, f"copy the store again, or {RECALIB}")
+    views, scans = children["views"], children["scans"]
+    scan_index = np.asarray(views["scan_index"][...], dtype=np.int64)
+    if scan_index.size and not (0 <= scan_index.min() and scan_index.max() < scans.attrs["count"]):
+        raise InputError(path / "views", f"views/scan_index holds {scan_index.min()}..{scan_index.max()}, outside the "
+                                         f"{scans.attrs['count']} rows of scans; {RECALIB}")
+    fingerprint = functools.cache(lambda: views_fingerprint(views))
     for name, child in children.items():
         if name not in TABLES and (reads is None or name in reads):
-            problem = _group_problem(path, name, child)
+            problem = _group_problem(path, name, child, views.attrs["count"], fingerprint)
             if problem:
                 unusable[name] = problem
     return dict(sorted(unusable.items()))
@@ -124,13 +132,21 @@ def _raise_first(path: Path, problems: list[str]) -> None:
                                + (f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""))
 
 
-def _group_problem(path: Path, name: str, group: zarr.Group) -> InputError | None:
-    """What makes a per-view group unusable: its schema, or lost data files; None when it is fine."""
+def _group_problem(path: Path, name: str, group: zarr.Group, views: int,
+                   fingerprint: Callable[[], str]) -> InputError | None:
+    """What makes a per-view group unusable: its schema, rows that are not the `views` rows of the views table
+    whose `fingerprint()` it records, or lost data files; None when it is fine."""
     for array in arrays_without_metadata(path / name):
         return incomplete_error(path / name / array, name)
     try:
         arrays = dict(group.arrays())
         _raise_first(path, _schema_problems(name, group, arrays))
+        attrs = dict(group.attrs)
+        if "views_fingerprint" in attrs:  # a view-sharded group (masks, rays)
+            rows = {attrs.get("count"), *(a.shape[0] for a in arrays.values())}
+            if rows != {views} or attrs["views_fingerprint"] != fingerprint():
+                return InputError(path / name, f"was computed for other views than the store's (another dataset, "
+                                               f"split or calibration); {recompute_hint(name)}")
         lost = missing_shard_files(path / name, group, arrays)
     except InputError as e:
         return e

@@ -182,12 +182,12 @@ def build_index(cfg: TrainConfig) -> DataIndex:
     groups = {name for name, _ in top.groups()}
 
     if cfg.uses_masks:
-        from segprep.rays.store import check_masks
+        from segprep.rays.store import store_masks
 
         if "masks" not in groups:
             raise InputError(store_path, f"no masks group: mode {cfg.mode} needs the images' segment maps "
                                          "(run `segprep masks` first)")
-        masks, source = check_masks(store_path, top)
+        masks, source = store_masks(top)
         done = np.asarray(masks["done"][...], dtype=bool)
         todo = [v for v in uviews if not done[v]]
         if todo:
@@ -363,28 +363,20 @@ class ScanDataset(torch.utils.data.Dataset):
         item.ray_uv = np.concatenate(uv) if uv else np.zeros((0, 2), np.float32)
 
     def _project(self, item: Item) -> None:
-        segments = self.store["masks"]["segments"]
+        from segprep.masks.store import read_segments
+
+        masks = self.store["masks"]
         xyz = item.points[:, :3].astype(np.float64)
         pp, pv, ps = [], [], []
         for view in self.index.views_of[item.row]:
             pt, seg = point_segments(xyz, self.index.K[view], self.index.T[view], tuple(self.index.hw[view]),
-                                     lambda h, w, view=view: _read_segments(segments, view, h, w))
+                                     lambda h, w, view=view: read_segments(masks, view, (h, w)))
             pp.append(pt)
             pv.append(np.full(len(pt), view, dtype=np.int64))
             ps.append(seg)
         item.proj_point = np.concatenate(pp) if pp else np.zeros(0, np.int64)
         item.proj_view = np.concatenate(pv) if pv else np.zeros(0, np.int64)
         item.proj_segment = np.concatenate(ps) if ps else np.zeros(0, np.int64)
-
-
-def _read_segments(segments, view: int, h: int, w: int) -> np.ndarray:
-    """(h, w) segment map of a view from masks/segments; a chunk failing its checksum is bad input naming it."""
-    try:
-        return np.asarray(segments[view, :h, :w])
-    except (ValueError, RuntimeError) as e:
-        where = Path(getattr(segments.store, "root", "")) / segments.path
-        raise InputError(where, f"cannot read the masks of view {view} (corrupt chunk: {e}); recompute them with "
-                                "`segprep masks --overwrite`") from None
 
 
 def point_segments(xyz: np.ndarray, K: np.ndarray, T_lidar_cam: np.ndarray, hw: tuple[int, int], read_segments):

@@ -30,15 +30,15 @@ def masks_overlay(image: np.ndarray, segments: np.ndarray, alpha: float = 0.5, b
 
 def view_segments(top, store: str | Path, i: int, hw: tuple[int, int]) -> np.ndarray:
     """(H, W) uint16 segment map of view i; InputError when the store has no masks or view i's are not done."""
-    from segprep.masks.store import load_view_masks
-    from segprep.rays.store import check_masks
+    from segprep.masks.store import read_segments
+    from segprep.rays.store import store_masks
 
     require_group(top, store, "masks", "run `segprep masks` first")
-    masks, _ = check_masks(Path(store), top)
+    masks, _ = store_masks(top)
     if not bool(masks["done"][i]):
         raise InputError(Path(store) / "masks", f"masks of view {i} have not been computed (run `segprep masks "
                                                 "--resume`)")
-    return np.asarray(load_view_masks(masks, i, hw)["segments"])
+    return read_segments(masks, i, hw)
 
 
 def masks_figure(out: str | Path, *, store: str | Path, root: str | Path, dataset: str | None = None,
