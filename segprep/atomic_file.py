@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 import uuid
+from contextlib import contextmanager, suppress
 from pathlib import Path
 
 from segprep.errors import write_error
@@ -13,43 +14,49 @@ TMP_MARK = ".segprep-tmp-"  # infix of the temporary files of atomic writes
 
 
 def atomic_write(path: Path, data, durable: bool = True, exclusive: bool = False) -> None:
-    """Write `data` (bytes-like) to `path` via a temporary file in the same directory and a rename.
-
-    With `durable`, the file is fsynced before the rename and its directory after, so the
-    rename order survives a power loss too. With `exclusive`, an existing file is kept
-    (FileExistsError). A failed write raises `write_error(path, ...)` and leaves no temporary file.
-    """
+    """Write `data` (bytes-like) to `path` atomically (atomic_path). With `exclusive`, an existing file is kept
+    (FileExistsError). A failed write raises `write_error(path, ...)` and leaves no temporary file."""
     try:
-        _atomic_write(path, data, durable, exclusive)
+        with atomic_path(path, durable, exclusive) as tmp:
+            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+            try:
+                view = memoryview(data).cast("B")
+                while view:
+                    view = view[os.write(fd, view):]
+            finally:
+                os.close(fd)
     except FileExistsError:
         raise
     except OSError as e:
         raise write_error(path, e) from None
 
 
-def _atomic_write(path: Path, data, durable: bool, exclusive: bool) -> None:
+@contextmanager
+def atomic_path(path: Path, durable: bool = True, exclusive: bool = False, suffix: str = ""):
+    """Yield a temporary path beside `path` for the block to write, then rename it to `path`; a block that
+    raises leaves no temporary file and `path` as it was. `suffix` ends the temporary name (a writer that takes
+    the format from it, e.g. ".png").
+
+    With `durable`, the file is fsynced before the rename and its directory after, so the rename order survives
+    a power loss too. With `exclusive`, an existing `path` is kept (FileExistsError)."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}{TMP_MARK}{os.getpid()}-{uuid.uuid4().hex[:8]}")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+    tmp = path.with_name(f".{path.name}{TMP_MARK}{os.getpid()}-{uuid.uuid4().hex[:8]}{suffix}")
     try:
-        try:
-            view = memoryview(data).cast("B")
-            while view:
-                view = view[os.write(fd, view):]
-            if durable:
+        yield tmp
+        if durable:
+            fd = os.open(tmp, os.O_RDONLY)
+            try:
                 os.fsync(fd)
-        finally:
-            os.close(fd)
+            finally:
+                os.close(fd)
         if exclusive:
             os.link(tmp, path)  # fails if path exists
             os.unlink(tmp)
         else:
             os.replace(tmp, path)
     except BaseException:
-        try:
+        with suppress(FileNotFoundError):
             os.unlink(tmp)
-        except FileNotFoundError:
-            pass
         raise
     if durable:
         fsync_dir(path.parent)

@@ -258,3 +258,29 @@ def test_table_chunks_of_fill_values_are_stored_and_a_lost_one_is_refused(tmp_pa
     assert e.value.message == (f"{lost}: missing (1 data file of group scans is absent: copied incompletely? copy the "
                                "store again, or rerun `segprep calib` with --overwrite, which also deletes the masks "
                                "and rays)")
+
+
+def test_atomic_path_renames_whole_files_durably_and_leaves_nothing_on_failure(tmp_path, monkeypatch):
+    import os
+
+    import segprep.atomic_file as af
+
+    synced = []
+    real_fsync = os.fsync
+    monkeypatch.setattr(af.os, "fsync", lambda fd: (synced.append(os.readlink(f"/proc/self/fd/{fd}")),
+                                                    real_fsync(fd)))
+    path = tmp_path / "a.bin"
+    with af.atomic_path(path, suffix=".png") as tmp:
+        assert tmp.parent == tmp_path and tmp.name.endswith(".png") and af.TMP_MARK in tmp.name
+        tmp.write_bytes(b"new")
+    assert path.read_bytes() == b"new" and synced == [str(tmp), str(tmp_path)]  # the file, then its directory
+    with pytest.raises(KeyError):
+        with af.atomic_path(path) as tmp:
+            tmp.write_bytes(b"half")
+            raise KeyError("interrupted")
+    with pytest.raises(FileExistsError):
+        af.atomic_write(path, b"other", exclusive=True)
+    assert path.read_bytes() == b"new" and sorted(tmp_path.iterdir()) == [path]
+    synced.clear()
+    af.atomic_write(tmp_path / "b.bin", b"fast", durable=False)
+    assert (tmp_path / "b.bin").read_bytes() == b"fast" and synced == []

@@ -685,9 +685,9 @@ def test_sigterm_to_the_process_group_stops_after_the_step_with_a_checkpoint(dat
         f"{socket.gethostname()})"], r.stderr
     assert {f.name: f.read_bytes() for f in run.iterdir() if not f.name.startswith(".")} == before
     # what a SIGKILL during a save leaves: the resumed run (holding the lock) deletes it
-    (run / ".checkpoint.pt.tmp-123").write_bytes(b"partial")
-    (run / ".model.pt.tmp-456").write_bytes(b"partial")
-    (run / ".metrics.jsonl.segprep-tmp-789-0a1b2c3d").write_bytes(b"partial")  # segprep.atomic_file's
+    (run / ".checkpoint.pt.segprep-tmp-123-0a1b2c3d").write_bytes(b"partial")  # segprep.atomic_file's
+    (run / ".model.pt.segprep-tmp-456-0a1b2c3d").write_bytes(b"partial")
+    (run / ".metrics.jsonl.segprep-tmp-789-0a1b2c3d").write_bytes(b"partial")
     r = _check(segprep_cli("train", "--out", run, "--resume", "--max-steps", step + 1))
     assert f"step {step + 1} (1 this run" in r.stdout
     assert not [f for f in run.iterdir() if "tmp-" in f.name]
@@ -745,11 +745,11 @@ def test_a_run_directory_without_flock_trains_with_a_warning(data, tmp_path, mon
     monkeypatch.setattr(segprep.file_lock.fcntl, "flock", no_flock)
     run = tmp_path / "run"
     run.mkdir()
-    (run / ".checkpoint.pt.tmp-99").write_bytes(b"?")
+    (run / ".checkpoint.pt.segprep-tmp-99-0a1b2c3d").write_bytes(b"?")
     with pytest.warns(SegprepWarning, match="training without the run-directory lock") as got:
         assert train(tiny(data, max_steps=1, max_points=1000, rays_per_view=30), run)["steps"] == 1
     [ours] = [w for w in got if issubclass(w.category, SegprepWarning)]  # pytest.warns records torch's too
-    assert (run / ".checkpoint.pt.tmp-99").exists()
+    assert (run / ".checkpoint.pt.segprep-tmp-99-0a1b2c3d").exists()
     from segprep.cli.main import one_line_warnings
 
     fmt = one_line_warnings(warnings.formatwarning)

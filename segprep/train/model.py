@@ -14,14 +14,13 @@ The inference model file (RUN_DIR/model.pt, `save_inference_model`) holds {"form
 
 from __future__ import annotations
 
-import os
 from contextlib import contextmanager
 from pathlib import Path
 
 import torch
 from torch import nn
 
-from segprep.atomic_file import TMP_MARK
+from segprep.atomic_file import TMP_MARK, atomic_path
 from segprep.errors import InputError, os_error_in, write_error
 from segprep.interrupts import deferred_interrupts
 from segprep.model.cylinder3d import Cylinder3D, WeightsMismatch
@@ -83,9 +82,6 @@ class SegmentationModel(nn.Module):
         return {f"net.{k}": v.detach().cpu().clone() for k, v in self.net.state_dict().items()}
 
 
-TMP_INFIX = ".tmp-"  # .checkpoint.pt.tmp-PID: the temporary file of an atomic write by process PID
-
-
 def save_inference_model(model: SegmentationModel, path: str | Path, meta: dict) -> None:
     """RUN_DIR/model.pt, atomically; refuses (AssertionError) to write any NeRF parameter."""
     sd = model.inference_state_dict()
@@ -95,18 +91,13 @@ def save_inference_model(model: SegmentationModel, path: str | Path, meta: dict)
 
 
 def atomic_torch_save(obj, path: Path) -> None:
-    """torch.save to a temporary file beside `path`, fsync, then rename: `path` is the old file or the new one,
-    never a partial one. A failed write (disk full) is `write_error(path)`; Ctrl-C waits for the write to end."""
-    tmp = path.with_name(f".{path.name}{TMP_INFIX}{os.getpid()}")
+    """torch.save to `path` atomically and durably (segprep.atomic_file.atomic_path): `path` is the old file or
+    the new one, never a partial one. A failed write (disk full) is `write_error(path)`; Ctrl-C waits for the
+    write to end."""
     try:
-        with deferred_interrupts():
-            with open(tmp, "wb") as f:  # a file object: a failed write surfaces as its OSError
-                torch.save(obj, f)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
+        with deferred_interrupts(), atomic_path(path) as tmp, open(tmp, "wb") as f:
+            torch.save(obj, f)  # a file object: a failed write surfaces as its OSError
     except BaseException as e:
-        tmp.unlink(missing_ok=True)
         ose = os_error_in(e)  # torch.save reports a failed write as a RuntimeError raised from the OSError
         if ose is not None and isinstance(e, Exception):
             raise write_error(path, ose) from None
@@ -114,11 +105,10 @@ def atomic_torch_save(obj, path: Path) -> None:
 
 
 def remove_stale_temporaries(directory: Path, names: tuple[str, ...]) -> list[Path]:
-    """Delete the temporary files atomic_torch_save (each as large as a checkpoint) or segprep.atomic_file leaves
-    beside `directory / name` when killed mid-write. Only for a directory this process holds the lock of: then
-    no other process can be writing one. Returns what was deleted."""
-    gone = sorted(t for name in names for infix in (TMP_INFIX, TMP_MARK) for t in directory.glob(f".{name}{infix}*")
-                  if t.is_file())
+    """Delete the temporary files segprep.atomic_file leaves beside `directory / name` when killed mid-write
+    (atomic_torch_save's are each as large as a checkpoint). Only for a directory this process holds the lock
+    of: then no other process can be writing one. Returns what was deleted."""
+    gone = sorted(t for name in names for t in directory.glob(f".{name}{TMP_MARK}*") if t.is_file())
     for tmp in gone:
         tmp.unlink(missing_ok=True)
     return gone

@@ -7,13 +7,12 @@ or matplotlib.
 
 from __future__ import annotations
 
-import contextlib
-import os
 from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 
+from segprep.atomic_file import atomic_path
 from segprep.errors import write_error
 
 __all__ = ["blend", "boundaries", "caption", "draw_dots", "legend_strip", "read_image", "save_png", "tile",
@@ -38,17 +37,14 @@ def read_image(path: str | Path, hw: tuple[int, int] | None = None) -> np.ndarra
 
 
 def write_figure(path: str | Path, write: Callable[[Path], None]) -> Path:
-    """`write(tmp)` a PNG beside `path`, then rename it to `path` (a failed write leaves no partial figure and
-    no temporary file; the error names `path`, segprep.errors.write_error). Returns the path."""
+    """`write(tmp)` a PNG beside `path`, then rename it to `path` (segprep.atomic_file.atomic_path: a failed
+    write leaves no partial figure and no temporary file; the error names `path`, segprep.errors.write_error).
+    Returns the path."""
     path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}.png")
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        write(tmp)
-        os.replace(tmp, path)
+        with atomic_path(path, durable=False, suffix=".png") as tmp:
+            write(tmp)
     except OSError as e:
-        with contextlib.suppress(OSError):  # absent, or its directory is what failed
-            tmp.unlink()
         raise write_error(path, e, "cannot write the figure") from None
     return path
 
