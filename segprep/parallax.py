@@ -23,7 +23,7 @@ import numpy as np
 from segprep.rays.bundle import DEFAULT_FAR, DEFAULT_NEAR, check_distance_range
 from segprep.rays.cover import Camera, project_points
 from segprep.store import open_store
-from segprep.store.calib import read_view_calibration
+from segprep.store.calib import StoreScans, read_view_calibration
 from segprep.strict_json import finite
 
 
@@ -43,8 +43,6 @@ def view_parallax(points: np.ndarray, K: np.ndarray, T_lidar_cam: np.ndarray, T_
 def parallax_report(store: str | Path, root: str | Path, *, dataset: str | None = None, near: float = DEFAULT_NEAR,
                     far: float = DEFAULT_FAR, progress: Callable[[Iterable], Iterable] = lambda it: it) -> dict:
     """Per-view arrays (see the module doc) for every view of the store; scans read from `root`."""
-    from segprep.rays.run import StoreScans
-
     check_distance_range(near, far)
 
     top = open_store(store, mode="r", dataset=dataset, reads=())  # the views table only

@@ -24,7 +24,8 @@ from shared import tree_digest
 import zarr
 
 from segprep.errors import InputError, SegprepWarning
-from segprep.masks.run import read_image, run_masks
+from segprep.datasets.image_files import read_image
+from segprep.masks.run import run_masks
 from segprep.masks.store import load_view_masks, mask_bound, open_masks
 from segprep.store import open_store
 from segprep.store.sharded import AtomicLocalStore, Column, ShardedGroup, atomic_write
@@ -423,7 +424,7 @@ def test_sigkill_between_shards_then_resume_is_byte_identical_slic(store, root, 
 def test_two_writers_of_one_shard_share_its_shards(store, root, reference):
     """A second process with the same --shard (or a --resume beside a running job) leaves each shard the other
     is writing to it, with a warning, and goes on: neither ends the other's job, and no shard is written twice."""
-    a = fake(store, root, mode="resume", shard="0/2", delay=0.4, wait=False)
+    a = fake(store, root, mode="resume", shard="0/2", delay=1.0, wait=False)  # b starts within its 6 s (under load)
     wait_for(store / "masks" / "zarr.json", a)
     b = fake(store, root, mode="resume", shard="0/2", delay=0.05, wait=False)
     ra, rb = _finish(a), _finish(b)

@@ -1,14 +1,17 @@
-"""Camera image files checked without decoding them: size from the header, truncation from the end marker.
+"""Camera image files: checked without decoding them (size from the header, truncation from the end marker),
+and decoded as stored.
 
 Decoders "succeed" on a truncated file (libjpeg pads it with grey), so a download cut short would pass
 unnoticed until its pixels are used. calib checks every image this way (a few small reads per file, no
-decoding); `segprep masks` checks the bytes it decodes with the same `truncation`.
+decoding); `read_image` (masks, figures) checks the bytes it decodes with the same `truncation`.
 """
 
 from __future__ import annotations
 
 import struct
 from pathlib import Path
+
+import numpy as np
 
 from segprep.errors import InputError
 
@@ -97,3 +100,26 @@ def _check_tail(path: Path, f, head: bytes) -> None:
     problem = truncation(head, tail)
     if problem:
         raise InputError(path, problem)
+
+
+def read_image(path: Path, hw: tuple[int, int]) -> np.ndarray:
+    """The image at `path` as (H, W, 3) uint8 RGB, refusing missing, truncated, corrupt or mis-sized files."""
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise InputError(path, "image not found") from None
+    except OSError as e:
+        raise InputError(path, f"cannot read the image ({e.strerror})") from None
+    import cv2
+
+    problem = truncation(data[:8], data)  # decoders "succeed" on truncated files
+    if problem:
+        raise InputError(path, problem)
+    # Pixels as stored: EXIF orientation must not rotate an image away from its calibration.
+    bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
+    if bgr is None:
+        raise InputError(path, "cannot decode the image (corrupt, or not an image)")
+    if bgr.shape[:2] != tuple(hw):
+        raise InputError(path, f"image is {bgr.shape[1]}x{bgr.shape[0]} (WxH), the store's views table says "
+                               f"{hw[1]}x{hw[0]} (images changed since calib?)")
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)

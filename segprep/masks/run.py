@@ -15,11 +15,10 @@ from collections.abc import Callable, Iterable
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 
-import cv2
 import numpy as np
 
-from segprep.datasets.image_files import truncation
-from segprep.errors import InputError, file_stat
+from segprep.datasets.image_files import read_image
+from segprep.errors import file_stat
 from segprep.masks.store import open_masks, pack
 from segprep.prefetch import Prefetcher
 from segprep.store import open_store
@@ -27,27 +26,6 @@ from segprep.store.sharded import rows_to_compute, warn_if_left_undone
 
 # Test hook: seconds to sleep after each shard is written (lets tests interrupt a run between shards).
 SHARD_DELAY_ENV = "SEGPREP_MASKS_SHARD_DELAY"
-
-
-def read_image(path: Path, hw: tuple[int, int]) -> np.ndarray:
-    """The image at `path` as (H, W, 3) uint8 RGB, refusing missing, truncated, corrupt or mis-sized files."""
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise InputError(path, "image not found") from None
-    except OSError as e:
-        raise InputError(path, f"cannot read the image ({e.strerror})") from None
-    problem = truncation(data[:8], data)  # decoders "succeed" on truncated files
-    if problem:
-        raise InputError(path, problem)
-    # Pixels as stored: EXIF orientation must not rotate an image away from its calibration.
-    bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
-    if bgr is None:
-        raise InputError(path, "cannot decode the image (corrupt, or not an image)")
-    if bgr.shape[:2] != tuple(hw):
-        raise InputError(path, f"image is {bgr.shape[1]}x{bgr.shape[0]} (WxH), the store's views table says "
-                               f"{hw[1]}x{hw[0]} (images changed since calib?)")
-    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 
 def _check_images_exist(store: Path, top, root: Path, images: list[str], mode: str, shard: tuple[int, int],

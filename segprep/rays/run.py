@@ -10,7 +10,6 @@ replaces it under the segment ids being copied.
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import time
 from collections.abc import Callable, Iterable
@@ -19,7 +18,6 @@ from pathlib import Path
 
 import numpy as np
 
-from segprep.datasets import open_dataset
 from segprep.errors import InputError
 from segprep.masks.store import read_segments
 from segprep.rays.bundle import DEFAULT_FAR, DEFAULT_NEAR, DEFAULT_SAMPLES, check_distance_range, segment_ids
@@ -34,7 +32,7 @@ from segprep.rays.store import (
     ray_parameters,
 )
 from segprep.store import open_store
-from segprep.store.calib import check_root_holds, check_scan, read_scans, read_view_calibration
+from segprep.store.calib import StoreScans, read_view_calibration
 from segprep.store.sharded import ShardedGroup, hold_for_reading, rows_to_compute, warn_if_left_undone
 from segprep.voxel_grid import VoxelGrid
 
@@ -53,36 +51,6 @@ def check_parameters(method: str, stride: int | None, near: float, far: float, s
         raise InputError(None, f"need at least 2 samples per ray, got {samples}")
     if not 0 <= margin < 0.25:
         raise InputError(None, f"the traversal margin is a fraction of a bin in [0, 0.25), got {margin}")
-
-
-class StoreScans:
-    """Points of the store's scans, read through the dataset reader; the last scan is kept. LiDAR only:
-    the cameras are the store's views, so no image has to be on disk, and the scans are the store's, so
-    no dataset table is parsed."""
-
-    def __init__(self, top, root: Path, dataset: str):
-        meta = top.attrs["segprep"]
-        self.infos = [dataclasses.replace(s, label=None) for s in read_scans(top)]  # points only
-        self.reader = open_dataset(dataset, root, version=meta.get("version"), split=meta.get("split", "all"),
-                                   cameras=False, scans=self.infos)
-        self.num_points = np.asarray(top["scans"]["num_points"][...], dtype=np.int64)
-        self._cached: tuple[int, np.ndarray] | None = None
-        self.read_time = 0.0
-        check_root_holds(root, self.infos[0])  # before anything is written
-        check_scan(self.reader, self.infos[0], self.num_points[0])
-
-    def check(self, k: int) -> None:
-        """Refuse scan k if its file is missing or not the size calib found (a stat, nothing read)."""
-        check_scan(self.reader, self.infos[k], self.num_points[k])
-
-    def points(self, k: int) -> np.ndarray:
-        if self._cached is None or self._cached[0] != k:
-            t0 = time.perf_counter()
-            self.check(k)
-            pts = self.reader.load(self.infos[k]).points
-            self._cached = (k, np.asarray(pts[:, :3], dtype=np.float64))
-            self.read_time += time.perf_counter() - t0
-        return self._cached[1]
 
 
 def _check_resume_masks(top, where: Path, masks_id: int, mode: str, shard: tuple[int, int]) -> None:

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import time
 from collections.abc import Callable, Iterable
 from pathlib import Path
 
@@ -95,6 +97,38 @@ def check_scan(reader, info: ScanInfo, stored_points: int) -> None:
     if n != stored_points:
         raise InputError(Path(reader.root) / info.lidar, f"scan has {n} points, the store's scans table says "
                                                          f"{stored_points} (files changed since calib?)")
+
+
+class StoreScans:
+    """Points of the store's scans, read through the dataset reader; the last scan is kept. LiDAR only:
+    the cameras are the store's views, so no image has to be on disk, and the scans are the store's, so
+    no dataset table is parsed."""
+
+    def __init__(self, top, root: Path, dataset: str):
+        from segprep.datasets import open_dataset
+
+        meta = top.attrs["segprep"]
+        self.infos = [dataclasses.replace(s, label=None) for s in read_scans(top)]  # points only
+        self.reader = open_dataset(dataset, root, version=meta.get("version"), split=meta.get("split", "all"),
+                                   cameras=False, scans=self.infos)
+        self.num_points = np.asarray(top["scans"]["num_points"][...], dtype=np.int64)
+        self._cached: tuple[int, np.ndarray] | None = None
+        self.read_time = 0.0
+        check_root_holds(root, self.infos[0])  # before anything is written
+        check_scan(self.reader, self.infos[0], self.num_points[0])
+
+    def check(self, k: int) -> None:
+        """Refuse scan k if its file is missing or not the size calib found (a stat, nothing read)."""
+        check_scan(self.reader, self.infos[k], self.num_points[k])
+
+    def points(self, k: int) -> np.ndarray:
+        if self._cached is None or self._cached[0] != k:
+            t0 = time.perf_counter()
+            self.check(k)
+            pts = self.reader.load(self.infos[k]).points
+            self._cached = (k, np.asarray(pts[:, :3], dtype=np.float64))
+            self.read_time += time.perf_counter() - t0
+        return self._cached[1]
 
 
 def views_table(scans: list[ScanInfo]) -> dict[str, np.ndarray]:

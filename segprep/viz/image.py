@@ -15,25 +15,8 @@ import numpy as np
 from segprep.atomic_file import atomic_path
 from segprep.errors import write_error
 
-__all__ = ["blend", "boundaries", "caption", "draw_dots", "legend_strip", "read_image", "save_png", "tile",
+__all__ = ["blend", "boundaries", "caption", "draw_dots", "legend_strip", "save_png", "tile",
            "upsample_grid", "write_figure"]
-
-
-def read_image(path: str | Path, hw: tuple[int, int] | None = None) -> np.ndarray:
-    """(H, W, 3) uint8 RGB of an image file; with `hw`, refuse (InputError) an image of another size."""
-    from PIL import Image
-
-    from segprep.errors import InputError
-
-    try:
-        with Image.open(path) as im:
-            arr = np.asarray(im.convert("RGB"))
-    except (OSError, ValueError) as e:
-        raise InputError(path, f"cannot read the image ({type(e).__name__}: {e})") from None
-    if hw is not None and arr.shape[:2] != tuple(hw):
-        raise InputError(path, f"image is {arr.shape[0]}x{arr.shape[1]} (HxW), the store's views/hw says "
-                               f"{hw[0]}x{hw[1]}")
-    return arr
 
 
 def write_figure(path: str | Path, write: Callable[[Path], None]) -> Path:

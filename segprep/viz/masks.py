@@ -9,9 +9,10 @@ from pathlib import Path
 
 import numpy as np
 
+from segprep.datasets.image_files import read_image
 from segprep.errors import InputError
 from segprep.viz.colors import segment_colors
-from segprep.viz.image import blend, boundaries, caption, read_image, save_png
+from segprep.viz.image import blend, boundaries, caption, save_png
 from segprep.viz.source import open_viz_store, refuse_inside_inputs, require_group, resolve_view, view_info
 
 __all__ = ["masks_figure", "masks_overlay", "view_segments"]

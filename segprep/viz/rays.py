@@ -6,8 +6,9 @@ from pathlib import Path
 
 import numpy as np
 
+from segprep.datasets.image_files import read_image
 from segprep.errors import InputError
-from segprep.viz.image import caption, draw_dots, read_image, save_png
+from segprep.viz.image import caption, draw_dots, save_png
 from segprep.viz.source import open_viz_store, refuse_inside_inputs, require_group, resolve_view, view_info
 
 __all__ = ["rays_figure", "rays_overlay", "view_rays"]

@@ -17,10 +17,11 @@ from pathlib import Path
 
 import numpy as np
 
+from segprep.datasets.image_files import read_image
 from segprep.errors import InputError
 from segprep.labels import CLASSES, IGNORE
 from segprep.viz.colors import class_palette, colorize_labels, entropy_colors
-from segprep.viz.image import blend, boundaries, caption, legend_strip, read_image, save_png, tile, upsample_grid
+from segprep.viz.image import blend, boundaries, caption, legend_strip, save_png, tile, upsample_grid
 from segprep.viz.source import load_scan, open_viz_store, refuse_inside_inputs, resolve_view, view_info
 
 __all__ = ["grid_rays", "load_run_model", "render_figure", "render_panels", "render_view", "run_mode"]
