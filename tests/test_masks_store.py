@@ -204,10 +204,13 @@ def test_layout_schema_done_and_inspect(store, root):
               "stability": ((VIEWS, kmax), "float32"), "area": ((VIEWS, kmax), "int64"),
               "box": ((VIEWS, kmax, 4), "int32"), "point": ((VIEWS, kmax, 2), "float32"),
               "count": ((VIEWS,), "int32"), "done": ((VIEWS,), "bool")}
+    assert {n for n, (shape, dtype) in shapes.items() if m[n].chunks[0] == 4} == {"iou", "stability", "area", "point",
+                                                                                "count", "done"}
     for name, (shape, dtype) in shapes.items():
         a = m[name]
         assert (a.shape, str(a.dtype)) == (shape, dtype), name
-        assert a.chunks == (1, *shape[1:]) and a.shards == (4, *shape[1:]), name
+        small = np.dtype(dtype).itemsize * int(np.prod(shape[1:])) <= 64  # a view's row: one chunk per shard
+        assert a.chunks == (4 if small else 1, *shape[1:]) and a.shards == (4, *shape[1:]), name
     attrs = dict(m.attrs)
     assert attrs["count"] == VIEWS and attrs["views_per_shard"] == 4 and attrs["kmax"] == kmax
     assert attrs["generator"] == "fake" and attrs["parameters"] == {"n": 4}

@@ -13,7 +13,7 @@ views table), at most Kmax segments per view (a hard bound of the generator, att
     count      (V,) int32               K_i, the number of segments of view i
     done       (V,) bool                view i is complete
 
-Sharded per `segprep.store.sharded`: one chunk per view, `views_per_shard` views per shard file.
+Sharded per `segprep.store.sharded`: `views_per_shard` views per shard file.
 Attributes: count (V), views_per_shard, views_fingerprint, generator, parameters, checksums, kmax.
 """
 

@@ -17,7 +17,7 @@ Rmax is a proven bound: --min-cover picks at most one ray per visible voxel, and
 most as many visible voxels as its scan has points, so Rmax = max(scans/num_points) (capped at the
 grid's voxel count); --stride N: the largest number of grid pixels of any view.
 
-Sharded per `segprep.store.sharded` (one chunk per view, `views_per_shard` views per shard file).
+Sharded per `segprep.store.sharded` (`views_per_shard` views per shard file).
 Attributes: count, views_per_shard, views_fingerprint, parameters (mode, stride, near, far,
 samples, grid, range, margin), capacity, pixels, segments.
 """
@@ -121,16 +121,39 @@ def store_masks(top) -> tuple[object | None, int]:
 
 # ---- reading ------------------------------------------------------------------------------
 
+RAY_COLUMNS = ("done", "count", "origin", "uv", "direction", "segment", "visible_voxels", "covered_voxels")
+
+
 def load_view_rays(rays, i: int) -> RayBundle:
     """View i of a rays group as a RayBundle (rows beyond its count dropped)."""
+    return load_views_rays(rays, [i])[0]
+
+
+def load_views_rays(rays, views: list[int]) -> list[RayBundle]:
+    """The RayBundles of `views` (store rows; a scan's views are consecutive rows) from a rays group, or from a
+    mapping of its RAY_COLUMNS arrays opened once (each `rays[name]` of a group reads the array's metadata).
+    One read per column covers the rows min(views) .. max(views): a view per read costs a Zarr round trip
+    each, most of a training item's time."""
+    if not views:
+        return []
+    lo, hi = min(views), max(views) + 1
     try:
-        if not bool(rays["done"][i]):
-            raise InputError(None, f"rays of view {i} have not been computed")
-        n = int(rays["count"][i])
-        return RayBundle(uv=rays["uv"][i, :n], origin=rays["origin"][i], directions=rays["direction"][i, :n],
-                         segment=rays["segment"][i, :n], visible=int(rays["visible_voxels"][i]),
-                         covered=int(rays["covered_voxels"][i]))
+        head = {name: np.asarray(rays[name][lo:hi]) for name in ("done", "count", "origin", "visible_voxels",
+                                                                  "covered_voxels")}
+        for i in views:
+            if not bool(head["done"][i - lo]):
+                raise InputError(None, f"rays of view {i} have not been computed")
+        width = int(head["count"][[i - lo for i in views]].max())
+        rows = {name: np.asarray(rays[name][lo:hi, :width]) for name in ("uv", "direction", "segment")}
     except (ValueError, RuntimeError) as e:  # a chunk that fails its checksum or codec
-        where = Path(getattr(rays.store, "root", "")) / rays.path
-        raise InputError(where, f"cannot read the rays of view {i} (corrupt chunk: {e}); recompute them with "
+        where = Path(getattr(rays["done"].store, "root", "")) / "rays"
+        which = f"view {lo}" if hi - lo == 1 else f"views {lo}..{hi - 1}"
+        raise InputError(where, f"cannot read the rays of {which} (corrupt chunk: {e}); recompute them with "
                                 "`segprep rays --overwrite`") from None
+    out = []
+    for i in views:
+        r, n = i - lo, int(head["count"][i - lo])
+        out.append(RayBundle(uv=rows["uv"][r, :n], origin=head["origin"][r], directions=rows["direction"][r, :n],
+                             segment=rows["segment"][r, :n], visible=int(head["visible_voxels"][r]),
+                             covered=int(head["covered_voxels"][r])))
+    return out

@@ -4,9 +4,10 @@ Groups such as `masks` and `rays` hold one row per row of group `views`. Computi
 days on several machines, so they are written differently from the calib tables:
 
 Layout
-    Every array has shape (V, *row_shape), one chunk per view, and Zarr v3 sharding with S views
-    per shard (`views_per_shard`): shard j holds views j*S .. min((j+1)*S, V) - 1 of every array,
-    one file per array and shard (`<array>/c/<j>/0/...`). A boolean array `done` (same sharding)
+    Every array has shape (V, *row_shape) and Zarr v3 sharding with S views per shard
+    (`views_per_shard`): shard j holds views j*S .. min((j+1)*S, V) - 1 of every array, one file per
+    array and shard (`<array>/c/<j>/0/...`); inside it one chunk per view, or one for the shard's
+    rows of an array of small rows (`chunk_rows`). A boolean array `done` (same sharding)
     says which views are complete. Attributes: `count` (V), `views_per_shard` (S),
     `views_fingerprint` (sha256 of the views' image paths and sizes), `every_chunk_stored` (each
     written shard has a file in every array, even one of fill values only, so an absent file is lost
@@ -215,6 +216,17 @@ class Column:
     dtype: str
     shape: tuple[int, ...] = ()
     fill_value: Any = 0
+
+
+SMALL_ROW_BYTES = 64  # done, count, origin, ...: one chunk per shard file
+
+
+def chunk_rows(column: Column, per_shard: int) -> int:
+    """Views per chunk inside a shard file: one for a view's maps and ray arrays (a view is read alone), the
+    whole shard for small rows, which are read as columns (done, count: every job start, every training item),
+    where each chunk costs a round trip through zarr's sharding codec whatever its size. Shards are written
+    whole, so a chunk is never rewritten in part."""
+    return per_shard if np.dtype(column.dtype).itemsize * math.prod(column.shape) <= SMALL_ROW_BYTES else 1
 
 
 def views_fingerprint(views: zarr.Group) -> str:
@@ -430,7 +442,7 @@ class ShardedGroup:
             group = zarr.open_group(store=AtomicLocalStore(staging, durable=durable), mode="w-", zarr_format=3,
                                     attributes={**attrs, EVERY_CHUNK_STORED: True})
             for c in columns:
-                group.create_array(c.name, shape=(rows, *c.shape), dtype=c.dtype, chunks=(1, *c.shape),
+                group.create_array(c.name, shape=(rows, *c.shape), dtype=c.dtype, chunks=(chunk_rows(c, per_shard), *c.shape),
                                    shards=(per_shard, *c.shape), fill_value=c.fill_value,
                                    compressors=ZstdCodec(level=3))
             os.rename(staging, store / name)

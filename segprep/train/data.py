@@ -285,6 +285,7 @@ class ScanDataset(torch.utils.data.Dataset):
         self.cfg = cfg
         self.index = index
         self._store = None
+        self._ray_arrays = None  # rays/{RAY_COLUMNS} of self.store
 
     def __len__(self) -> int:  # keys are not integers; the sampler defines the order
         return len(self.index.labeled) + len(self.index.unlabeled)
@@ -303,7 +304,7 @@ class ScanDataset(torch.utils.data.Dataset):
 
     def __getstate__(self):
         state = dict(self.__dict__)
-        state["_store"] = None
+        state["_store"] = state["_ray_arrays"] = None
         return state
 
     def __getitem__(self, key: ItemKey) -> Item:
@@ -340,12 +341,14 @@ class ScanDataset(torch.utils.data.Dataset):
         return item
 
     def _rays(self, item: Item, rng: np.random.Generator) -> None:
-        from segprep.rays.store import load_view_rays
+        from segprep.rays.store import RAY_COLUMNS, load_views_rays
 
-        rays = self.store["rays"]
+        if self._ray_arrays is None:  # opened once per process (each open reads the array's metadata)
+            rays = self.store["rays"]
+            self._ray_arrays = {name: rays[name] for name in RAY_COLUMNS}
         o, d, v, s, uv = [], [], [], [], []
-        for view in self.index.views_of[item.row]:
-            b = load_view_rays(rays, view)
+        views = self.index.views_of[item.row]
+        for view, b in zip(views, load_views_rays(self._ray_arrays, views)):
             n = len(b.directions)
             sel = slice(None)
             if self.cfg.rays_per_view is not None and n > self.cfg.rays_per_view:
