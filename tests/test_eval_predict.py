@@ -56,6 +56,10 @@ def test_iou_by_hand():
     gt = np.array([0, 0, 1, 1, 255, 2])
     pred = np.array([0, 1, 1, 1, 2, 1])
     cm = confusion_matrix(gt, pred, 4)
+    want = np.zeros((4, 4), np.int64)  # rows ground truth, columns prediction (eval_<split>.npy); ignore skipped
+    want[0, 0] = want[0, 1] = want[2, 1] = 1
+    want[1, 1] = 2
+    np.testing.assert_array_equal(cm, want)
     iou, miou = iou_from_confusion(cm)
     # class 0: TP 1, FN 1 -> 1/2; class 1: TP 2, FP 2 -> 1/2; class 2: FN 1 -> 0; class 3: absent -> NaN
     np.testing.assert_allclose(iou[:3], [0.5, 0.5, 0.0])

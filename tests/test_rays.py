@@ -322,6 +322,21 @@ def test_greedy_cover_small_instance():
     r, v = (np.array(x) for x in zip(*pairs))
     picks = greedy_cover(r, v, 3, 4)
     assert 2 in picks and len(picks) == 2
+    # the greedy's first pick (ray 0, 3 voxels) becomes redundant once rays 1 and 2 are in: pruned
+    pairs = [(0, 0), (0, 1), (0, 2), (0, 3), (1, 0), (1, 1), (1, 4), (2, 2), (2, 3), (2, 5), (3, 4), (4, 5)]
+    r, v = (np.array(x) for x in zip(*pairs))
+    assert sorted(greedy_cover(r, v, 5, 6)) == [1, 2]
+
+
+def test_a_point_is_seen_by_its_distance_from_the_camera_not_its_depth():
+    """near / far bound the distance along the ray (the samples' t; schemas/rays.schema.json): a point 2.2 m
+    deep but 2.42 m away is seen with near 2.3; one 2.2 m straight ahead is not."""
+    cam = Camera(np.array([[100.0, 0, 50], [0, 100.0, 50], [0, 0, 1]]), np.eye(4), (100, 100))
+    points = np.array([[0, 0, 2.2], [0, 0, 2.4], [1.0, 0, 2.2], [0, 0, 50.1], [0, 0, -3.0], [0, 0, 49.9]])
+    uv, dist, seen = project_points(points, cam, near=2.3, far=50.0)
+    assert seen.tolist() == [False, True, True, False, False, True]
+    np.testing.assert_allclose(dist[2], np.sqrt(1 + 2.2 ** 2))
+    np.testing.assert_allclose(uv[2], [50 + 100 / 2.2, 50])
 
 
 # ---- ray geometry ---------------------------------------------------------------------------

@@ -165,6 +165,24 @@ def test_parity_min_region_area(setup):
     same_records(anns, ours)
 
 
+def test_the_painted_map_and_its_records_are_the_masks_in_paint_order(setup):
+    """What the store gets (SegmentMap, from __call__): segment id k is the k-th mask in paint order (area
+    descending), and its records (iou, stability, area, box, point) are that mask's."""
+    from segprep.masks.amg import paint_order, paint_segments
+
+    gen = SamMaskGenerator(setup["sam"][0], provider="cpu", **BASE)
+    ms = setup["ours"].get(("sam", repr(sorted(BASE.items())))) or gen.masks(setup["image"])  # test_parity's
+    seg = gen(setup["image"])
+    assert len(ms) >= 2 and len(np.unique(ms.area)) >= 2
+    order = paint_order(ms.area)
+    for name in ("iou", "stability", "area", "box", "point"):
+        np.testing.assert_array_equal(getattr(seg, name), getattr(ms, name)[order].astype(getattr(seg, name).dtype),
+                                      err_msg=name)
+    tight = [ms.masks[k, y0:y1 + 1, x0:x1 + 1] for k, (x0, y0, x1, y1) in enumerate(ms.box)]
+    np.testing.assert_array_equal(seg.segments, paint_segments(ms.masks.shape[1:], [tight[k] for k in order],
+                                                               ms.box[order]))
+
+
 def test_torch_backend_equals_numpy(setup):
     """The device backend (IO binding into torch tensors, torch post-processing) run on the CPU."""
     a = setup["ours"].get(("sam", repr(sorted(BASE.items()))))

@@ -108,6 +108,37 @@ def test_every_loss_term_decreases_on_a_fixed_batch(data, tmp_path):
         assert hist[-1][term] < hist[0][term], (term, [h[term] for h in hist])
 
 
+def test_the_step_gives_the_pseudo_labelers_each_image_and_labels_only_unlabeled_points(data, tmp_path, monkeypatch):
+    """nerf: the confidence sampler pools a segment id within one image (batch.ray_image), not across a scan's
+    cameras; perspective: its 3D pseudo-labels never replace a labeled scan's points."""
+    import dataclasses
+
+    import segprep.train.engine as engine
+
+    calls = []
+    real_sampler = engine.confidence_sampler
+    monkeypatch.setattr(engine, "confidence_sampler", lambda probs, view, segment, *a, **k: (
+        calls.append((view, segment)), real_sampler(probs, view, segment, *a, **k))[1])
+    tr = engine.Trainer(tiny(data, entropy_threshold=10.0, max_points=2000, rays_per_view=100), tmp_path / "nerf")
+    batch = _fixed_batch(tr)
+    assert len(torch.unique(batch.ray_image)) > len(torch.unique(batch.ray_batch))  # several images per scan
+    tr.train_step(batch, gamma=1.0)
+    [(view, segment)] = calls
+    assert torch.equal(view, batch.ray_image) and torch.equal(segment, batch.ray_segment)
+
+    real_perspective = engine.perspective_pseudo_labels
+
+    def every_point_class_0(*args, **kwargs):
+        pp = real_perspective(*args, **kwargs)
+        return dataclasses.replace(pp, point_labels=torch.zeros_like(pp.point_labels))
+
+    monkeypatch.setattr(engine, "perspective_pseudo_labels", every_point_class_0)
+    tr = engine.Trainer(tiny(data, mode="perspective", max_points=2000), tmp_path / "persp")
+    batch = _fixed_batch(tr)
+    assert batch.num_labeled == 1 and batch.batch_size == 2
+    assert tr.train_step(batch)["points_pseudo_labeled"] == 1.0  # every unlabeled point, no labeled one
+
+
 def test_vox_loss_on_points_is_its_own_term_and_goes_down(data, tmp_path):
     """vox_loss "points" (ScribbleKITTI's default) trains the vox head on the points' logits: same init and
     batch, another value than on voxel labels, and it decreases."""
