@@ -86,6 +86,51 @@ def test_boxes_inclusive_and_empty():
     assert amg.masks_to_boxes(np.zeros((0, 6, 8), bool)).shape == (0, 4)
 
 
+def test_threshold_in_box_is_stability_boxes_and_crops_of_the_whole_mask():
+    """The numpy backend's one-pass threshold: the same stability, boxes and crops as stability_score,
+    masks_to_boxes and cropping the image-size mask, on blobs, an image-wide mask, an empty one and one
+    that is empty at t but not at t - offset."""
+    rng = np.random.default_rng(3)
+    yy, xx = np.mgrid[0:60, 0:90]
+    centres, radii = rng.uniform(0, 90, (12, 2)), rng.uniform(2, 30, 12)
+    logits = (radii[:, None, None] - np.hypot(xx - centres[:, 0, None, None], yy - centres[:, 1, None, None]) * 0.8
+              + rng.normal(0, 0.5, (12, 60, 90))).astype(np.float32)
+    logits[9] = 5.0  # the whole image
+    logits[10] = -9.0  # empty
+    logits[11] = -9.0
+    logits[11, 20:23, 30:40] = -0.5  # > t - offset only: stability 0, empty mask
+    stability, boxes, tight = amg.threshold_in_box(logits, 0.0, 1.0)
+    np.testing.assert_array_equal(stability, amg.stability_score(logits, 0.0, 1.0))
+    masks = logits > 0.0
+    np.testing.assert_array_equal(boxes, amg.masks_to_boxes(masks))
+    for k, (x0, y0, x1, y1) in enumerate(boxes):
+        np.testing.assert_array_equal(tight[k], masks[k, y0:y1 + 1, x0:x1 + 1], err_msg=str(k))
+    assert np.isnan(stability[10]) and stability[11] == 0.0 and tight[11].shape == (1, 1)
+
+
+@pytest.mark.parametrize("area", [1, 5, 30, 400])
+def test_small_regions_in_box_equal_the_image_size_clean_up(area):
+    """Holes then islands on the box padded with background give what they give on the whole image: blobs
+    with holes and islands, inside the image and on its edges, one filling almost all of a small image."""
+    rng = np.random.default_rng(area)
+    for trial in range(40):
+        h, w = (12, 14) if trial == 39 else (40, 50)
+        full = np.zeros((h, w), bool)
+        x0, y0 = (1, 1) if trial == 39 else rng.integers(0, [w - 5, h - 5])
+        x1, y1 = (w - 2, h - 2) if trial == 39 else np.minimum(rng.integers([x0 + 4, y0 + 4], [x0 + 30, y0 + 30]),
+                                                               [w - 1, h - 1])
+        full[y0:y1 + 1, x0:x1 + 1] = rng.random((y1 - y0 + 1, x1 - x0 + 1)) < 0.6
+        full[y0, x0] = full[y1, x1] = True  # the box is the mask's box
+        want, holes = amg.remove_small_regions(full, area, "holes")
+        want, islands = amg.remove_small_regions(want, area, "islands")
+        tight, box, changed = amg.remove_small_regions_in_box(full[y0:y1 + 1, x0:x1 + 1], (x0, y0, x1, y1),
+                                                              (h, w), area)
+        np.testing.assert_array_equal(box, amg.masks_to_boxes(want[None])[0], err_msg=str(trial))
+        bx0, by0, bx1, by1 = box
+        np.testing.assert_array_equal(tight, want[by0:by1 + 1, bx0:bx1 + 1], err_msg=str(trial))
+        assert changed == (holes or islands)
+
+
 def test_near_crop_edge():
     crop, orig = [100, 50, 300, 200], [0, 0, 300, 200]  # right and bottom crop edges are image edges
     boxes = np.array([[0, 0, 10, 10],  # at the crop's left/top: inner edges -> near

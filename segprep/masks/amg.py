@@ -143,6 +143,33 @@ def stability_score(logits, mask_threshold: float, offset: float):
         return inter.astype(np.float32) / union.astype(np.float32)
 
 
+def threshold_in_box(logits: np.ndarray, mask_threshold: float, offset: float):
+    """numpy (n, h, w) logits -> (stability (n,) float32, boxes (n, 4) int64, n tight bool masks): what
+    stability_score, masks_to_boxes(logits > t) and the crop of each mask to its box give, bit for bit, with
+    one image-size pass per mask. With offset >= 0 the t and t + offset masks lie in the bounding box of the
+    t - offset mask, where they are counted; an empty mask gets NaN, box 0 and a (1, 1) False crop."""
+    n = logits.shape[0]
+    stability, boxes, tight = np.full(n, np.nan, np.float32), np.zeros((n, 4), np.int64), []
+    for k in range(n):
+        outer = logits[k] > mask_threshold - offset
+        rows = np.flatnonzero(outer.any(1))
+        if len(rows) == 0:
+            tight.append(np.zeros((1, 1), bool))
+            continue
+        y0, y1 = rows[0], rows[-1] + 1
+        cols = np.flatnonzero(outer[y0:y1].any(0))
+        x0, x1 = cols[0], cols[-1] + 1
+        inside = logits[k, y0:y1, x0:x1]
+        stability[k] = (np.float32(np.count_nonzero(inside > mask_threshold + offset))
+                        / np.float32(np.count_nonzero(outer[y0:y1, x0:x1])))
+        mask = inside > mask_threshold
+        bx0, by0, bx1, by1 = masks_to_boxes(mask[None])[0]
+        tight.append(mask[by0:by1 + 1, bx0:bx1 + 1].copy())
+        if mask.any():
+            boxes[k] = bx0 + x0, by0 + y0, bx1 + x0, by1 + y0
+    return stability, boxes, tight
+
+
 def masks_to_boxes(masks):
     """(n, h, w) bool -> (n, 4) int64 boxes (x0, y0, x1, y1), inclusive max; empty masks -> 0, 0, 0, 0."""
     n, h, w = masks.shape
@@ -269,6 +296,27 @@ def remove_small_regions(mask: np.ndarray, area_thresh: float, mode: str) -> tup
         if not keep.any():
             keep[int(np.argmax(sizes)) + 1] = True
     return keep[regions], True
+
+
+def remove_small_regions_in_box(tight: np.ndarray, box, image_size: tuple[int, int], area_thresh: float):
+    """remove_small_regions 'holes' then 'islands' of the image-size mask that is `tight` inside `box` (x0, y0,
+    x1, y1 inclusive) and background elsewhere -> (tight result, its box, changed), computed on the box padded
+    with background. The same result: a mask's regions all lie in its box, and around a box clear of the image
+    edges the background is one region that no threshold calls small when the image and the pad are large
+    enough. Other boxes are cleaned at image size."""
+    h, w = image_size
+    x0, y0, x1, y1 = (int(v) for v in box)
+    pad = max(1, math.ceil(math.sqrt(area_thresh) / 2))  # the pad's ring alone holds >= 4 pad^2 pixels
+    if x0 > 0 and y0 > 0 and x1 < w - 1 and y1 < h - 1 and h * w - tight.size >= area_thresh:
+        mask, ox, oy = np.pad(tight, pad), x0 - pad, y0 - pad
+    else:
+        mask, ox, oy = np.zeros((h, w), bool), 0, 0
+        mask[y0:y1 + 1, x0:x1 + 1] = tight
+    mask, holes = remove_small_regions(mask, area_thresh, "holes")
+    mask, islands = remove_small_regions(mask, area_thresh, "islands")
+    bx0, by0, bx1, by1 = masks_to_boxes(mask[None])[0]
+    return (mask[by0:by1 + 1, bx0:bx1 + 1].copy(), np.array([bx0 + ox, by0 + oy, bx1 + ox, by1 + oy], np.int64),
+            holes or islands)
 
 
 # ------------------------------------------------------------------------------------------- painting

@@ -37,9 +37,10 @@ from segprep.masks.amg import (
     paint_order,
     paint_segments,
     point_prompts,
-    remove_small_regions,
+    remove_small_regions_in_box,
     scale_points,
     stability_score,
+    threshold_in_box,
     to_numpy,
     uncrop_boxes,
     uncrop_points,
@@ -242,15 +243,18 @@ class SamMaskGenerator:
         for sl in batch_slices(len(iou), self.upsample_chunk):
             full = upsample_logits(logits[sl], input_size, crop_size, self.model.target_length,
                                    **({"out": self._buffer} if self.backend == "numpy" else {}))
-            s = stability_score(full, t, off)
+            if self.backend == "numpy":  # one image-size pass per mask, the rest inside its box
+                s, b, crops = threshold_in_box(full, t, off)
+            else:
+                s = stability_score(full, t, off)
+                masks = full > t
+                b = masks_to_boxes(masks)
             keep = _positions(s >= self.stability_score_thresh) if self.stability_score_thresh > 0.0 \
                 else np.arange(len(s))
-            masks = full > t if len(keep) == len(s) else _index(full, keep) > t
-            b = masks_to_boxes(masks)
+            b = _index(b, keep)
             edge = _positions(~is_box_near_crop_edge(b, crop_box, orig_box))
-            for i, (bx0, by0, bx1, by1) in zip(edge, to_numpy(b)[edge].tolist()):
-                tight.append(masks[i, by0:by1 + 1, bx0:bx1 + 1].clone() if self.backend == "torch"
-                             else masks[i, by0:by1 + 1, bx0:bx1 + 1].copy())
+            for i, (bx0, by0, bx1, by1) in zip(keep[edge], to_numpy(b)[edge].tolist()):
+                tight.append(crops[i] if self.backend == "numpy" else masks[i, by0:by1 + 1, bx0:bx1 + 1].clone())
             boxes.append(_index(b, edge))
             stab.append(_index(_index(s, keep), edge))
             kept.append(sl.start + keep[edge])
@@ -267,15 +271,11 @@ class SamMaskGenerator:
         h, w = orig_size
         boxes = to_numpy(found.boxes)
         new_masks, new_boxes, scores = [], [], []
-        for m, (x0, y0, x1, y1) in zip(found.tight, boxes):
-            full = np.zeros((h, w), bool)
-            full[y0:y1 + 1, x0:x1 + 1] = to_numpy(m)
-            full, changed_holes = remove_small_regions(full, self.min_mask_region_area, "holes")
-            full, changed_islands = remove_small_regions(full, self.min_mask_region_area, "islands")
-            b = masks_to_boxes(full[None])[0]
-            new_masks.append(full[b[1]:b[3] + 1, b[0]:b[2] + 1].copy())  # not a view: free the full mask
+        for m, box in zip(found.tight, boxes):
+            m, b, changed = remove_small_regions_in_box(to_numpy(m), box, (h, w), self.min_mask_region_area)
+            new_masks.append(m)
             new_boxes.append(b)
-            scores.append(0.0 if changed_holes or changed_islands else 1.0)
+            scores.append(0.0 if changed else 1.0)
         new_boxes = np.stack(new_boxes)
         keep = nms(new_boxes, np.asarray(scores, np.float32), max(self.box_nms_thresh, self.crop_nms_thresh))
         out = found.take(keep)
