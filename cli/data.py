@@ -60,17 +60,6 @@ def calib(
     split_seed = 0 if split_seed is None else split_seed
     reader = open_dataset(dataset.value, root, version=version, split=split.value)
     labeled = labeled_ids(reader.scans, labeled_fraction, split_seed, labeled_list)
-    train = [s for s in reader.scans if s.split == "train"]
-    unlabeled = [s for s in train if s.label is None]
-    if unlabeled:  # every train scan of these datasets has labels: a partial download or copy
-        typer.echo(f"warning: {root}: {len(unlabeled)} of {len(train)} train scans have no label file (first: scan "
-                   f"{unlabeled[0].id}, {unlabeled[0].lidar}); they can only be unlabeled", err=True)
-    cameras = list(dict.fromkeys(v.camera for s in reader.scans for v in s.views))
-    short = [s for s in reader.scans if len(s.views) < len(cameras)]
-    if short:  # every sample of these datasets has every camera: an edited table, or a partial copy
-        lacking = [c for c in cameras if c not in {v.camera for v in short[0].views}]
-        typer.echo(f"warning: {root}: {len(short)} of {len(reader.scans)} scans lack a camera view the others have "
-                   f"(first: scan {short[0].id}, no {', '.join(lacking)}); their other views are kept", err=True)
     params = {"labeled_fraction": labeled_fraction, "split_seed": split_seed,
               "labeled_list": None if labeled_list is None else labeled_list.name}
     summary = write_calibration(reader, store, labeled, params, overwrite=overwrite, check_points=check_points,
@@ -78,9 +67,6 @@ def calib(
     state = "unchanged" if summary["unchanged"] else "wrote"
     typer.echo(f"{state} {store}: {summary['scans']} scans, {summary['views']} views, "
                f"{summary['labeled']} in the labeled subset")
-    if (labeled_fraction or labeled_list is not None) and not summary["labeled"]:  # train would refuse it
-        typer.echo(f"warning: {store}: the labeled subset is empty (floor(p * N) of the labeled train scans, or "
-                   "no listed scan in the store): segprep train needs one", err=True)
 
 
 @app.command()

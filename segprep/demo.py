@@ -273,7 +273,7 @@ def _step_rays(c: Context) -> dict:
 
 def _train(c: Context, mode: str, steps: int) -> dict:
     from segprep.train.config import TrainConfig, resolve_config
-    from segprep.train.data import build_index
+    from segprep.train.data import MixedBatchSampler, build_index
     from segprep.train.engine import CHECKPOINT_NAME, read_checkpoint, train
 
     s = c.s
@@ -282,10 +282,10 @@ def _train(c: Context, mode: str, steps: int) -> dict:
            "max_points": s.max_points, "rays_per_view": s.rays_per_view, "threads": s.threads, "device": s.device,
            "seed": s.seed, "checkpoint_every": 10, "extra": {"made_by": "segprep demo"}}
     cfg = resolve_config(doc)
-    # epochs so that the one-cycle schedule (and gamma) ends at `steps`: steps per epoch from the pools
+    # epochs so that the one-cycle schedule (and gamma) ends at `steps`: steps per epoch as the run's sampler has
     index = build_index(cfg)
-    per_epoch = max(math.ceil(len(index.labeled) / cfg.batch_labeled),
-                    math.ceil(len(index.unlabeled) / cfg.batch_unlabeled) if cfg.unlabeled_per_batch else 0)
+    per_epoch = MixedBatchSampler(index.labeled, index.unlabeled, cfg.batch_labeled, cfg.unlabeled_per_batch,
+                                  cfg.seed).steps_per_epoch
     cfg = dataclasses.replace(cfg, epochs=max(1, math.ceil(steps / per_epoch)), max_steps=steps)
     resume = (run / CHECKPOINT_NAME).is_file()
     if resume:

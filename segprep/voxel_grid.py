@@ -179,13 +179,6 @@ class VoxelGrid:
         return np.stack([self.axis_index(cyl[..., 0], 0), self.axis_index(self.wrap_phi(cyl[..., 1]), 1),
                          self.axis_index(cyl[..., 2], 2)], axis=-1)
 
-    def cartesian_ids(self, xyz: np.ndarray) -> np.ndarray:
-        """(..., 3) Cartesian positions -> (...,) linear voxel ids; the same as
-        linear_id(voxel_index(cartesian_to_cylindrical(xyz))), without the intermediate arrays."""
-        xyz = np.asarray(xyz, dtype=np.float64)
-        x, y = xyz[..., 0], xyz[..., 1]
-        return self.cylindrical_ids(np.sqrt(x * x + y * y), np.arctan2(y, x), xyz[..., 2])
-
     def cylindrical_ids(self, rho: np.ndarray, phi: np.ndarray, z: np.ndarray) -> np.ndarray:
         """Linear voxel ids of cylindrical coordinates given as three arrays (phi is wrapped here)."""
         ir = self.axis_index(rho, 0)

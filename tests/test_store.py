@@ -9,13 +9,15 @@ import pytest
 import zarr
 
 from segprep.datasets.records import Scan, ScanInfo, View
-from segprep.errors import InputError
+from segprep.errors import InputError, SegprepWarning
 from segprep.geometry import make_T, rot_z
 from segprep.store import open_store
 from segprep.store.calib import write_calibration
 from segprep.store.summary import format_summary, store_summary
 
 PARAMS = {"labeled_fraction": None, "split_seed": 0, "labeled_list": None}
+# FakeReader's scan lidar0 is a train scan without labels on purpose (has_labels False): told, as it should be
+pytestmark = pytest.mark.filterwarnings("ignore:.*1 of 2 train scans have no label file")
 
 
 class FakeReader:
@@ -59,7 +61,9 @@ def _digest(path: Path) -> str:
 
 def test_calib_tables_roundtrip(tmp_path):
     reader = FakeReader(tmp_path)
-    summary = write_calibration(reader, tmp_path / "s.zarr", {"lidar1"}, PARAMS)
+    with pytest.warns(SegprepWarning, match=rf"^{tmp_path}: 1 of 2 train scans have no label file \(first: scan lidar0, "
+                      r"samples/LIDAR_TOP/0.pcd.bin\); they can only be unlabeled$"):
+        summary = write_calibration(reader, tmp_path / "s.zarr", {"lidar1"}, PARAMS)
     assert summary == {"scans": 3, "views": 6, "labeled": 1, "unchanged": False}
     g = open_store(tmp_path / "s.zarr", dataset="nuscenes")
     v, s = g["views"], g["scans"]

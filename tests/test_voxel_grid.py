@@ -42,9 +42,7 @@ def test_matches_cylinder3d_on_random_points():
     ours = G.point_voxels(xyz)
     ref = cylinder3d_index(xyz)
     np.testing.assert_array_equal(ours, ref)
-    ids = G.cartesian_ids(xyz)
-    np.testing.assert_array_equal(ids, G.linear_id(ref))
-    np.testing.assert_array_equal(G.unravel(ids), ref)
+    np.testing.assert_array_equal(G.unravel(G.linear_id(ref)), ref)
     assert (G.linear_id(ref) == (ref[:, 0] * 180 + ref[:, 1]) * 20 + ref[:, 2]).all()
 
 
@@ -62,7 +60,7 @@ def test_points_are_clipped_samples_are_not():
     pts = np.stack([np.full(5, 7.0), np.linspace(-3, 3, 5), np.linspace(-3.9, 1.9, 5)], 1)
     np.testing.assert_array_equal(G.sample_ids(*pts.T), G.linear_id(G.voxel_index(pts)))
     xyz = np.array([[0.0, 12.0, 2.1], [0.0, 12.0, 3.0]])
-    assert G.cartesian_sample_ids(xyz)[1] == -1 and G.cartesian_ids(xyz)[0] == G.cartesian_ids(xyz)[1]
+    assert G.cartesian_sample_ids(xyz)[1] == -1 and (G.point_voxels(xyz)[0] == G.point_voxels(xyz)[1]).all()
 
 
 def test_phi_wraps():

@@ -6,7 +6,6 @@ from segprep.model.sparse import (
     SparseInverseConv3d,
     SparseTensor,
     SubMConv3d,
-    available_backends,
     make_backend,
 )
 
@@ -16,7 +15,6 @@ __all__ = [
     "SparseInverseConv3d",
     "SparseTensor",
     "SubMConv3d",
-    "available_backends",
     "make_backend",
     "point_features",
 ]

@@ -51,7 +51,6 @@ __all__ = [
     "SparseInverseConv3d",
     "SparseTensor",
     "SubMConv3d",
-    "available_backends",
     "conv_output_shape",
     "decode_key",
     "linear_key",
@@ -494,11 +493,6 @@ def spconv_cuda_available() -> bool:
     except (ImportError, AttributeError):  # a spconv without the flag: not trusted with CUDA tensors
         return False
     return not CPU_ONLY_BUILD
-
-
-def available_backends() -> list[str]:
-    """Backends that can be built here ("torch" always)."""
-    return ["torch"] + (["spconv"] if _spconv_importable() else [])
 
 
 def make_backend(name: str = "auto") -> SimpleNamespace:

@@ -5,13 +5,14 @@ from __future__ import annotations
 import dataclasses
 import json
 import time
+import warnings
 from collections.abc import Callable, Iterable
 from pathlib import Path
 
 import numpy as np
 
 from segprep.datasets.records import ScanInfo
-from segprep.errors import InputError, file_stat
+from segprep.errors import InputError, SegprepWarning, file_stat
 from segprep.geometry import rigid_mask
 from segprep.store.store import atomic_store, open_store, root_attributes, write_table
 
@@ -165,6 +166,28 @@ def scans_table(scans: list[ScanInfo], num_points: list[int], labeled: set[str])
     }
 
 
+def warn_incomplete(reader, store: Path, labeled: set[str], subset_asked: bool) -> None:
+    """SegprepWarnings for what is written but looks like a partial download or an edited table: train scans
+    without labels, scans lacking a camera the others have; and an empty labeled subset that was asked for."""
+    train = [s for s in reader.scans if s.split == "train"]
+    unlabeled = [s for s in train if s.label is None]
+    if unlabeled:  # every train scan of these datasets has labels
+        warnings.warn(SegprepWarning(
+            f"{reader.root}: {len(unlabeled)} of {len(train)} train scans have no label file (first: scan "
+            f"{unlabeled[0].id}, {unlabeled[0].lidar}); they can only be unlabeled"), stacklevel=3)
+    cameras = list(dict.fromkeys(v.camera for s in reader.scans for v in s.views))
+    short = [s for s in reader.scans if len(s.views) < len(cameras)]
+    if short:  # every sample of these datasets has every camera
+        lacking = [c for c in cameras if c not in {v.camera for v in short[0].views}]
+        warnings.warn(SegprepWarning(
+            f"{reader.root}: {len(short)} of {len(reader.scans)} scans lack a camera view the others have (first: "
+            f"scan {short[0].id}, no {', '.join(lacking)}); their other views are kept"), stacklevel=3)
+    if subset_asked and not labeled:  # train would refuse it
+        warnings.warn(SegprepWarning(
+            f"{store}: the labeled subset is empty (floor(p * N) of the labeled train scans, or no listed scan in "
+            "the store): segprep train needs one"), stacklevel=3)
+
+
 def write_calibration(
     reader,
     store: Path,
@@ -178,11 +201,14 @@ def write_calibration(
 
     An existing store is left alone when it already holds exactly this calibration, refused when
     it holds another one (or another dataset or schema version), and replaced with `overwrite`.
+    What looks incomplete is warned about (warn_incomplete).
     """
     check_store_target(store, reader.root)
     scans = reader.scans
     if not scans:
         raise InputError(reader.root, f"no scans in split {reader.split!r}")
+    warn_incomplete(reader, store, labeled, any(parameters.get(k) is not None
+                                                 for k in ("labeled_fraction", "labeled_list")))
     # Validate everything before creating anything, so bad input writes nothing: file sizes, image
     # headers and end markers always; `check_points` also reads every scan (catching non-finite points).
     def count(scan: ScanInfo) -> int:

@@ -49,13 +49,6 @@ def root_attributes(dataset: str, version: str | None, split: str, parameters: d
     }
 
 
-def check_store(path: Path, group: zarr.Group) -> None:
-    """Refuse a store whose layout does not match the schemas in `segprep.schemas`, or that lost data files
-    (segprep.store.integrity), naming the first problem."""
-    for error in _check(path, group).values():
-        raise error
-
-
 def _check(path: Path, group: zarr.Group, reads: Iterable[str] | None = None) -> dict[str, InputError]:
     """Raise the store's problems that concern it as a whole or its calib tables; return those of the per-view
     groups in `reads` (None: all), by group name."""

@@ -1,7 +1,6 @@
 """Training pieces: losses (`losses`) and pseudo-labels (`pseudo_labels`)."""
 
 from segprep.train.losses import (
-    IGNORE_INDEX,
     LossConfig,
     LossOutput,
     combined_loss,
@@ -22,7 +21,6 @@ from segprep.train.pseudo_labels import (
 
 __all__ = [
     "ENTROPY_THRESHOLDS",
-    "IGNORE_INDEX",
     "LossConfig",
     "LossOutput",
     "PerspectivePseudoLabels",

@@ -21,7 +21,6 @@ import torch.nn.functional as F
 from segprep.labels import IGNORE
 
 __all__ = [
-    "IGNORE_INDEX",
     "TERMS",
     "LossConfig",
     "LossOutput",
@@ -33,7 +32,6 @@ __all__ = [
     "semantic_loss",
 ]
 
-IGNORE_INDEX = IGNORE  # labels.IGNORE
 TERMS = ("vox3d", "nerf3d", "nerf2d")  # L3D_vox, L3D_nerf, L2D_nerf
 
 
@@ -55,7 +53,7 @@ def lovasz_grad(fg_sorted: torch.Tensor) -> torch.Tensor:
     return jaccard
 
 
-def lovasz_softmax(probs: torch.Tensor, labels: torch.Tensor, ignore_index: int = IGNORE_INDEX) -> torch.Tensor:
+def lovasz_softmax(probs: torch.Tensor, labels: torch.Tensor, ignore_index: int = IGNORE) -> torch.Tensor:
     """Lovász-softmax loss (classes='present') of probabilities (N, C) against labels (N,)."""
     valid = labels != ignore_index
     probs, labels = probs[valid], labels[valid]
@@ -73,7 +71,7 @@ def lovasz_softmax(probs: torch.Tensor, labels: torch.Tensor, ignore_index: int 
     return per_class[present].mean()
 
 
-def cross_entropy(logits: torch.Tensor, labels: torch.Tensor, ignore_index: int = IGNORE_INDEX) -> torch.Tensor:
+def cross_entropy(logits: torch.Tensor, labels: torch.Tensor, ignore_index: int = IGNORE) -> torch.Tensor:
     """Mean cross-entropy over rows whose label is not `ignore_index`; 0 (not NaN) when there are none."""
     if not bool((labels != ignore_index).any()):
         return _zero(logits)
@@ -89,7 +87,7 @@ class TermLoss:
 
 
 def semantic_loss(logits: torch.Tensor, labels: torch.Tensor, mu: float = 3.0, nu: float = 1.0,
-                  ignore_index: int = IGNORE_INDEX) -> TermLoss:
+                  ignore_index: int = IGNORE) -> TermLoss:
     """mu CE(logits) + nu Lovász(softmax(logits)) over the rows with a valid label (eq. 5)."""
     present = bool((labels != ignore_index).any())
     ce = cross_entropy(logits, labels, ignore_index)
@@ -121,7 +119,7 @@ class LossConfig:
     nu: float = 1.0  # Lovász within each term
     gamma_start: float = 1.0  # L3D_nerf weight at the first epoch ...
     gamma_end: float = 0.0  # ... and at the last
-    ignore_index: int = IGNORE_INDEX
+    ignore_index: int = IGNORE
 
     def gamma(self, epoch: float, num_epochs: int) -> float:
         return gamma_schedule(epoch, num_epochs, self.gamma_start, self.gamma_end)

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import torch
 
-from segprep.train.losses import IGNORE_INDEX
+from segprep.labels import IGNORE
 
 __all__ = [
     "ENTROPY_THRESHOLDS",
@@ -89,7 +89,7 @@ def _segments(probs, view, segment, threshold, log_base, ignore_index) -> Segmen
 
 @torch.no_grad()
 def confidence_sampler(probs: torch.Tensor, view: torch.Tensor, segment: torch.Tensor, threshold: float, *,
-                       log_base: float = math.e, ignore_index: int = IGNORE_INDEX) -> SegmentPseudoLabels:
+                       log_base: float = math.e, ignore_index: int = IGNORE) -> SegmentPseudoLabels:
     """The paper's confidence sampler (mode nerf, eq. 3; REFERENCE §6).
 
     probs (P, C): rendered ray probabilities y_p = softmax(l_p); view (P,) int: the image of each ray
@@ -102,7 +102,7 @@ def confidence_sampler(probs: torch.Tensor, view: torch.Tensor, segment: torch.T
 
 @torch.no_grad()
 def no_sam_pseudo_labels(probs: torch.Tensor, threshold: float, *, log_base: float = math.e,
-                         ignore_index: int = IGNORE_INDEX) -> torch.Tensor:
+                         ignore_index: int = IGNORE) -> torch.Tensor:
     """(P,) int64: each ray's argmax where its entropy is below `threshold`, else ignore_index."""
     probs = probs.detach()
     return torch.where(entropy(probs, log_base) < threshold, probs.argmax(1), ignore_index)
@@ -118,7 +118,7 @@ class PerspectivePseudoLabels:
 def perspective_pseudo_labels(point_probs: torch.Tensor, proj_point: torch.Tensor, proj_view: torch.Tensor,
                               proj_segment: torch.Tensor, *, threshold: float | None = None,
                               log_base: float = math.e,
-                              ignore_index: int = IGNORE_INDEX) -> PerspectivePseudoLabels:
+                              ignore_index: int = IGNORE) -> PerspectivePseudoLabels:
     """The Perspective Projection ablation: 3D pseudo-labels from SAM segments via projected points.
 
     point_probs (N, C): vox-head class probabilities of the N points of the unlabeled scan(s).
