@@ -256,7 +256,7 @@ class MixedReader:
                 cv2.imwrite(str(root / path), rng.integers(0, 255, (h, w, 3), dtype=np.uint8))
                 views.append(View(camera=cam, image=path, hw=(h, w), K=K, T_lidar_cam=make_T(np.eye(3), [0, 0, 0]),
                                   T_lidar_cam_lidar_time=make_T(np.eye(3), [0, 0, 0]), t_cam_us=s, t_lidar_us=s))
-            self.scans.append(ScanInfo(id=f"l{s}", token=f"t{s}", lidar=f"l{s}.bin", label=None, split="train",
+            self.scans.append(ScanInfo(id=f"l{s}", token=f"t{s}", lidar=f"l{s}.bin", label=None, split="val",
                                        timestamp_us=s, views=tuple(views)))
 
     def verify(self, info):
