@@ -145,6 +145,30 @@ def test_overwrite_swaps_the_store_whole_or_keeps_the_old_one(tmp_path, monkeypa
     assert sorted(p.name for p in tmp_path.iterdir() if p.name != "samples") == ["s.zarr"]
 
 
+def test_a_store_a_killed_swap_moved_aside_is_named_then_deleted_by_the_next_calib(tmp_path):
+    """SIGKILL between the swap's two renames leaves no store at the path and the old one as .NAME.old-PID: opening
+    the path names it (not just "no store here"); the next calib writes the store and deletes it, and every
+    store moved aside by swaps killed while deleting theirs."""
+    import os
+
+    store = tmp_path / "s.zarr"
+    write_calibration(FakeReader(tmp_path), store, set(), PARAMS)
+    aside = tmp_path / ".s.zarr.old-4242"
+    os.replace(store, aside)
+    with pytest.raises(InputError, match=rf"s.zarr: no segprep store here, but .s.zarr.old-4242 beside it is the store "
+                                         r"here before a `segprep calib --overwrite` that was killed while replacing it: "
+                                         r"rerun that calib to finish, or rename .s.zarr.old-4242 back to s.zarr"):
+        open_store(store)
+    (tmp_path / ".s.zarr.old-77" / "masks").mkdir(parents=True)  # a delete cut short
+    (tmp_path / ".s.zarr.old-77" / "masks" / "zarr.json").write_text("{}")
+    (tmp_path / ".t.zarr.old-77").mkdir()  # another store's: not this one's business
+    write_calibration(FakeReader(tmp_path, n_scans=2), store, set(), PARAMS)
+    assert open_store(store)["scans"].attrs["count"] == 2
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name != "samples") == [".t.zarr.old-77", "s.zarr"]
+    with pytest.raises(InputError, match=r"s.zarr: no segprep store here \(run `segprep calib` first\)"):
+        open_store(tmp_path / "other" / "s.zarr")
+
+
 def test_bad_calibration_writes_nothing(tmp_path):
     with pytest.raises(InputError, match=r"CAM_FRONT/0.jpg: invalid intrinsics"):
         write_calibration(FakeReader(tmp_path, focal=0.0), tmp_path / "s.zarr", set(), PARAMS)

@@ -157,6 +157,11 @@ def open_store(path: str | Path, mode: str = "r", dataset: str | None = None,
     `segprep masks / rays` leave their own group to ShardedGroup.open, which replaces it under --overwrite."""
     path = Path(path)
     if not (path / "zarr.json").is_file():
+        aside = stores_moved_aside(path)
+        if aside and not path.exists():
+            raise InputError(path, f"no segprep store here, but {aside[0].name} beside it is the store here before a "
+                                   "`segprep calib --overwrite` that was killed while replacing it: rerun that calib "
+                                   f"to finish, or rename {aside[0].name} back to {path.name} to keep the old store")
         raise InputError(path, "no segprep store here (run `segprep calib` first)")
     try:
         group = zarr.open_group(str(path), mode=mode, zarr_format=3)
@@ -186,9 +191,16 @@ def write_table(group: zarr.Group, name: str, columns: dict[str, np.ndarray]) ->
     return table
 
 
+def stores_moved_aside(path: Path) -> list[Path]:
+    """Stores an atomic_store swap moved aside (`.NAME.old-PID`) and did not get to delete: its process was
+    killed after the first rename (SIGKILL; Ctrl-C and SIGTERM wait for both) or during the delete."""
+    return sorted(p for p in path.parent.glob(f".{path.name}.old-*") if p.is_dir())
+
+
 @contextmanager
 def atomic_store(path: str | Path, overwrite: bool):
-    """Yield a fresh Zarr v3 group that replaces `path` only if the block completes."""
+    """Yield a fresh Zarr v3 group that replaces `path` only if the block completes. Once it has, every store
+    moved aside for `path` (this swap's, and those of swaps killed before deleting theirs) is deleted."""
     path = Path(path)
     if path.exists() and not overwrite:
         raise InputError(path, "already exists (use --overwrite to replace it)")
@@ -223,7 +235,8 @@ def atomic_store(path: str | Path, overwrite: bool):
                         hold.release()
         finally:
             if swapped:  # also when the Ctrl-C held back above is raised now
-                shutil.rmtree(old, ignore_errors=True)
+                for aside in stores_moved_aside(path):  # the replaced store; and earlier swaps' that were killed
+                    shutil.rmtree(aside, ignore_errors=True)
     except OSError as e:
         shutil.rmtree(tmp, ignore_errors=True)
         raise write_error(path, e, "cannot write the store") from None
