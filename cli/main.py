@@ -84,8 +84,9 @@ def main() -> None:
 INTERRUPTED = 130
 PEER_EXIT_DELAY_S = 1.0
 RESUMABLE = {"masks", "rays", "train"}  # finished views / the last epoch's checkpoint are kept: --resume continues
-# a stop signal ends these as Ctrl-C does (their writes are atomic); train stops after its step, checkpointed
-STOPPED_AS_INTERRUPTED = {"calib", "masks", "rays"}
+# a stop signal ends these as Ctrl-C does (their writes are atomic: synth's dataset and export-sam's model, built
+# beside their path, are deleted, not left behind by the signal's default kill); train stops after its step
+STOPPED_AS_INTERRUPTED = {"calib", "masks", "rays", "synth", "export-sam"}
 
 
 def command_of(argv: list[str]) -> str:

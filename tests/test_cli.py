@@ -88,6 +88,30 @@ def test_a_sigterm_that_turned_into_another_error_is_still_the_stop_line(tmp_pat
     assert (r.returncode, r.stdout, r.stderr) == (143, "", "error: stopped by SIGTERM\n")
 
 
+@pytest.mark.parametrize("command", ["synth", "export-sam"])
+def test_a_sigterm_mid_build_leaves_nothing_beside_the_output(command, tmp_path):
+    """synth and export-sam build their output in a directory beside it: a scheduler's SIGTERM while they do is
+    the stop line and exit 143, and that directory is deleted, not left by the signal's default kill."""
+    target = ("segprep.synth.nuscenes", "write_nuscenes") if command == "synth" else ("segprep.sam.export",
+                                                                                     "export_model")
+    code = ("import os, signal, sys, time\n"
+            f"import {target[0]} as module\n"
+            "from pathlib import Path\n"
+            "def build(*args, **kwargs):\n"
+            "    out = next(a for a in (*args, *kwargs.values()) if isinstance(a, Path))\n"
+            "    (out / 'half-written').write_bytes(b'x' * 1000)\n"
+            "    os.kill(os.getpid(), signal.SIGTERM)\n"
+            "    time.sleep(30)\n"
+            f"module.{target[1]} = build\n"
+            "from segprep.cli import entry_point\n"
+            "entry_point()\n")
+    args = (["synth", "--format", "nuscenes"] if command == "synth" else ["export-sam", "--variant", "sam", "--tiny"])
+    r = subprocess.run([sys.executable, "-c", code, *args, "--out", str(tmp_path / "out")], capture_output=True,
+                       text=True, timeout=120)
+    assert (r.returncode, r.stdout, r.stderr) == (143, "", "error: stopped by SIGTERM\n")
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_a_peer_failure_is_said_by_rank_0_only_with_the_failing_rank_and_its_exit_code(tmp_path):
     """A DDP process stopping for another's failure (segprep.train.distributed): rank 0 names the failing
     rank and its error, another rank prints nothing; both exit with the failing process's code. A diverged
