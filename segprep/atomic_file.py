@@ -4,11 +4,15 @@ writer's rerun) sees the old file or the new one, never a partial one."""
 from __future__ import annotations
 
 import os
+import re
+import shutil
 import uuid
-from contextlib import contextmanager, suppress
+from collections.abc import Callable
+from contextlib import contextmanager, nullcontext, suppress
 from pathlib import Path
 
 from segprep.errors import write_error
+from segprep.interrupts import deferred_interrupts
 
 TMP_MARK = ".segprep-tmp-"  # infix of the temporary files of atomic writes
 
@@ -73,3 +77,48 @@ def fsync_dir(path: Path) -> None:
         pass
     finally:
         os.close(fd)
+
+
+# ---- whole directories ----------------------------------------------------------------------------
+
+def moved_aside(target: Path) -> list[Path]:
+    """What swap_directory moved aside for `target` and did not get to delete (its process was killed after the
+    first rename, or while deleting), by name."""
+    name = re.compile(rf"\.{re.escape(target.name)}\.old-\d+-[0-9a-f]{{8}}")
+    try:
+        return sorted(p for p in target.parent.iterdir() if name.fullmatch(p.name))
+    except OSError:
+        return []
+
+
+def _remove(path: Path) -> None:
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path, ignore_errors=True)
+    else:
+        with suppress(OSError):
+            path.unlink()
+
+
+def swap_directory(built: Path, target: Path, hold: Callable = nullcontext) -> None:
+    """Rename the finished directory `built` to `target`, replacing what is there: that is renamed aside first
+    and deleted after, with what earlier swaps killed midway left (moved_aside). A Ctrl-C or stop signal waits
+    until both renames are done; a failed second rename puts the old `target` back. `hold()`: a context held
+    over the renames (the store's group locks)."""
+    aside = target.with_name(f".{target.name}.old-{os.getpid()}-{uuid.uuid4().hex[:8]}")
+    swapped, moved = False, False
+    try:
+        with deferred_interrupts(), hold():
+            if os.path.lexists(target):
+                os.replace(target, aside)
+                moved = True
+            try:
+                os.replace(built, target)
+            except OSError:
+                if moved and not os.path.lexists(target):
+                    os.replace(aside, target)
+                raise
+            swapped = True
+    finally:
+        if swapped:  # also when a Ctrl-C held back above is raised now
+            for path in moved_aside(target):  # this swap's, and those of swaps killed before deleting theirs
+                _remove(path)

@@ -100,7 +100,7 @@ def test_threshold_in_box_is_stability_boxes_and_crops_of_the_whole_mask():
     logits[11] = -9.0
     logits[11, 20:23, 30:40] = -0.5  # > t - offset only: stability 0, empty mask
     stability, boxes, tight = amg.threshold_in_box(logits, 0.0, 1.0)
-    np.testing.assert_array_equal(stability, amg.stability_score(logits, 0.0, 1.0))
+    assert stability.tobytes() == amg.stability_score(logits, 0.0, 1.0).tobytes()  # the empty mask's NaN too
     masks = logits > 0.0
     np.testing.assert_array_equal(boxes, amg.masks_to_boxes(masks))
     for k, (x0, y0, x1, y1) in enumerate(boxes):
@@ -129,6 +129,13 @@ def test_small_regions_in_box_equal_the_image_size_clean_up(area):
         bx0, by0, bx1, by1 = box
         np.testing.assert_array_equal(tight, want[by0:by1 + 1, bx0:bx1 + 1], err_msg=str(trial))
         assert changed == (holes or islands)
+    # every island small and two of the largest size: the one kept is OpenCV's first label, as at image size
+    tight = np.zeros((2, 3), bool)
+    tight[0, 2] = tight[1, 0] = True
+    want, _ = amg.remove_small_regions(np.pad(tight, ((6, 12), (5, 12))), 100, "islands")
+    kept, box, changed = amg.remove_small_regions_in_box(tight, (5, 6, 7, 7), (20, 20), 100)
+    np.testing.assert_array_equal(box, amg.masks_to_boxes(want[None])[0])
+    assert kept.tolist() == [[True]] and changed
 
 
 def test_near_crop_edge():

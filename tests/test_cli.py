@@ -88,28 +88,44 @@ def test_a_sigterm_that_turned_into_another_error_is_still_the_stop_line(tmp_pat
     assert (r.returncode, r.stdout, r.stderr) == (143, "", "error: stopped by SIGTERM\n")
 
 
+@pytest.mark.parametrize("when", ["build", "delete of the old"])
 @pytest.mark.parametrize("command", ["synth", "export-sam"])
-def test_a_sigterm_mid_build_leaves_nothing_beside_the_output(command, tmp_path):
-    """synth and export-sam build their output in a directory beside it: a scheduler's SIGTERM while they do is
-    the stop line and exit 143, and that directory is deleted, not left by the signal's default kill."""
+def test_a_sigterm_leaves_the_old_output_or_the_new_one_and_nothing_half_built(command, when, tmp_path):
+    """synth and export-sam build their output beside it, then swap it in (--overwrite): a scheduler's SIGTERM
+    is the stop line and exit 143; during the build the old output stays and the half-built one is deleted,
+    during the old one's delete the new one is in place (not a half-deleted old one)."""
+    out = tmp_path / "out"
+    out.mkdir()  # what --overwrite replaces: a dataset synth wrote, a model directory
+    (out / "segprep_gt").mkdir() if command == "synth" else (out / "model.json").write_text("{}")
     target = ("segprep.synth.nuscenes", "write_nuscenes") if command == "synth" else ("segprep.sam.export",
                                                                                      "export_model")
     code = ("import os, signal, sys, time\n"
             f"import {target[0]} as module\n"
+            "import segprep.atomic_file as atomic_file\n"
             "from pathlib import Path\n"
-            "def build(*args, **kwargs):\n"
-            "    out = next(a for a in (*args, *kwargs.values()) if isinstance(a, Path))\n"
-            "    (out / 'half-written').write_bytes(b'x' * 1000)\n"
+            "def stop():\n"
             "    os.kill(os.getpid(), signal.SIGTERM)\n"
             "    time.sleep(30)\n"
+            "def build(*args, **kwargs):\n"
+            "    new = next(a for a in (*args, *kwargs.values()) if isinstance(a, Path))\n"
+            "    (new / 'new').write_bytes(b'x' * 1000)\n"
+            f"    {'stop()' if when == 'build' else 'pass'}\n"
+            "    return {'checksums': {}}\n"
             f"module.{target[1]} = build\n"
+            f"atomic_file._remove = lambda path: stop()\n"
             "from segprep.cli import entry_point\n"
             "entry_point()\n")
     args = (["synth", "--format", "nuscenes"] if command == "synth" else ["export-sam", "--variant", "sam", "--tiny"])
-    r = subprocess.run([sys.executable, "-c", code, *args, "--out", str(tmp_path / "out")], capture_output=True,
+    r = subprocess.run([sys.executable, "-c", code, *args, "--out", str(out), "--overwrite"], capture_output=True,
                        text=True, timeout=120)
     assert (r.returncode, r.stdout, r.stderr) == (143, "", "error: stopped by SIGTERM\n")
-    assert list(tmp_path.iterdir()) == []
+    if when == "build":
+        assert [p.name for p in tmp_path.iterdir()] == ["out"]
+        assert [p.name for p in out.iterdir()] == ["segprep_gt" if command == "synth" else "model.json"]
+    else:
+        assert "new" in [p.name for p in out.iterdir()]
+        [aside] = [p for p in tmp_path.iterdir() if p.name != "out"]  # its delete was stopped: the next swap's
+        assert aside.name.startswith(".out.old-")
 
 
 def test_a_peer_failure_is_said_by_rank_0_only_with_the_failing_rank_and_its_exit_code(tmp_path):

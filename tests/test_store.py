@@ -146,27 +146,56 @@ def test_overwrite_swaps_the_store_whole_or_keeps_the_old_one(tmp_path, monkeypa
 
 
 def test_a_store_a_killed_swap_moved_aside_is_named_then_deleted_by_the_next_calib(tmp_path):
-    """SIGKILL between the swap's two renames leaves no store at the path and the old one as .NAME.old-PID: opening
-    the path names it (not just "no store here"); the next calib writes the store and deletes it, and every
-    store moved aside by swaps killed while deleting theirs."""
+    """SIGKILL between the swap's two renames leaves no store at the path and the old one moved aside: opening the
+    path names it (not one whose delete was cut short); the next calib writes the store and deletes both, and not
+    what another store's swap left (a name with glob characters matches only itself)."""
     import os
 
-    store = tmp_path / "s.zarr"
+    store = tmp_path / "s[1].zarr"
     write_calibration(FakeReader(tmp_path), store, set(), PARAMS)
-    aside = tmp_path / ".s.zarr.old-4242"
+    aside = tmp_path / ".s[1].zarr.old-4242-0a1b2c3d"
     os.replace(store, aside)
-    with pytest.raises(InputError, match=rf"s.zarr: no segprep store here, but .s.zarr.old-4242 beside it is the store "
-                                         r"here before a `segprep calib --overwrite` that was killed while replacing it: "
-                                         r"rerun that calib to finish, or rename .s.zarr.old-4242 back to s.zarr"):
+    (tmp_path / ".s[1].zarr.old-77-ffffffff" / "masks").mkdir(parents=True)  # a delete cut short
+    others = [tmp_path / ".s1.zarr.old-4242-0a1b2c3d", tmp_path / ".s[1].zarr.old-4242"]  # not this swap's names
+    for other in others:
+        shutil.copytree(aside, other)
+    with pytest.raises(InputError, match=r"s\[1\].zarr: no segprep store here, but .s\[1\].zarr.old-4242-0a1b2c3d "
+                                         r"beside it is the store here before a `segprep calib --overwrite` that was "
+                                         r"killed while replacing it: rerun that calib to finish, or rename "
+                                         r".s\[1\].zarr.old-4242-0a1b2c3d back to s\[1\].zarr"):
         open_store(store)
-    (tmp_path / ".s.zarr.old-77" / "masks").mkdir(parents=True)  # a delete cut short
-    (tmp_path / ".s.zarr.old-77" / "masks" / "zarr.json").write_text("{}")
-    (tmp_path / ".t.zarr.old-77").mkdir()  # another store's: not this one's business
     write_calibration(FakeReader(tmp_path, n_scans=2), store, set(), PARAMS)
     assert open_store(store)["scans"].attrs["count"] == 2
-    assert sorted(p.name for p in tmp_path.iterdir() if p.name != "samples") == [".t.zarr.old-77", "s.zarr"]
-    with pytest.raises(InputError, match=r"s.zarr: no segprep store here \(run `segprep calib` first\)"):
-        open_store(tmp_path / "other" / "s.zarr")
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name != "samples") == sorted(
+        [store.name] + [p.name for p in others])
+    with pytest.raises(InputError, match=r"t.zarr: no segprep store here \(run `segprep calib` first\)"):
+        open_store(tmp_path / "t.zarr")
+
+
+def test_swap_directory_replaces_whole_and_a_second_rename_that_fails_puts_the_old_back(tmp_path, monkeypatch):
+    import os
+
+    from segprep import atomic_file as af
+
+    target, built = tmp_path / "out", tmp_path / ".out.new"
+    target.mkdir()
+    (target / "old").write_text("old")
+    built.mkdir()
+    (built / "new").write_text("new")
+    real = os.replace
+
+    def second_fails(src, dst):
+        if Path(src) == built:
+            raise OSError(28, "No space left on device")
+        return real(src, dst)
+
+    monkeypatch.setattr(af.os, "replace", second_fails)
+    with pytest.raises(OSError):
+        af.swap_directory(built, target)
+    monkeypatch.undo()
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".out.new", "out"] and (target / "old").is_file()
+    af.swap_directory(built, target)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"] and [p.name for p in target.iterdir()] == ["new"]
 
 
 def test_bad_calibration_writes_nothing(tmp_path):

@@ -149,7 +149,7 @@ def threshold_in_box(logits: np.ndarray, mask_threshold: float, offset: float):
     one image-size pass per mask. With offset >= 0 the t and t + offset masks lie in the bounding box of the
     t - offset mask, where they are counted; an empty mask gets NaN, box 0 and a (1, 1) False crop."""
     n = logits.shape[0]
-    stability, boxes, tight = np.full(n, np.nan, np.float32), np.zeros((n, 4), np.int64), []
+    inter, union, boxes, tight = np.zeros(n, np.int64), np.zeros(n, np.int64), np.zeros((n, 4), np.int64), []
     for k in range(n):
         outer = logits[k] > mask_threshold - offset
         rows = np.flatnonzero(outer.any(1))
@@ -160,14 +160,14 @@ def threshold_in_box(logits: np.ndarray, mask_threshold: float, offset: float):
         cols = np.flatnonzero(outer[y0:y1].any(0))
         x0, x1 = cols[0], cols[-1] + 1
         inside = logits[k, y0:y1, x0:x1]
-        stability[k] = (np.float32(np.count_nonzero(inside > mask_threshold + offset))
-                        / np.float32(np.count_nonzero(outer[y0:y1, x0:x1])))
+        inter[k], union[k] = np.count_nonzero(inside > mask_threshold + offset), np.count_nonzero(outer[y0:y1, x0:x1])
         mask = inside > mask_threshold
         bx0, by0, bx1, by1 = masks_to_boxes(mask[None])[0]
         tight.append(mask[by0:by1 + 1, bx0:bx1 + 1].copy())
         if mask.any():
             boxes[k] = bx0 + x0, by0 + y0, bx1 + x0, by1 + y0
-    return stability, boxes, tight
+    with np.errstate(invalid="ignore", divide="ignore"):  # as stability_score, to the NaN's bits
+        return inter.astype(np.float32) / union.astype(np.float32), boxes, tight
 
 
 def masks_to_boxes(masks):
@@ -282,41 +282,60 @@ def remove_small_regions(mask: np.ndarray, area_thresh: float, mode: str) -> tup
 
     assert mode in ("holes", "islands")
     holes = mode == "holes"
-    n_labels, regions, stats, _ = cv2.connectedComponentsWithStats((holes ^ mask).astype(np.uint8), 8)
-    sizes = stats[1:, cv2.CC_STAT_AREA]  # label 0: the other side
+    _, regions, stats, _ = cv2.connectedComponentsWithStats((holes ^ mask).astype(np.uint8), 8)
+    keep = regions_kept(stats[1:, cv2.CC_STAT_AREA], area_thresh, holes)  # label 0: the other side
+    return (mask, False) if keep is None else (keep[regions], True)
+
+
+def regions_kept(sizes: np.ndarray, area_thresh: float, holes: bool) -> np.ndarray | None:
+    """(n,) sizes of regions 1..n -> (n + 1,) bool: the labels of the cleaned mask, label 0 the other side;
+    None when no region is small. Holes: the mask plus its small holes; islands: every large island, else the
+    first largest one (OpenCV's label order)."""
     small = np.flatnonzero(sizes < area_thresh) + 1
     if len(small) == 0:
-        return mask, False
-    keep = np.zeros(n_labels, bool)
-    if holes:  # the mask itself (label 0) plus the small holes
+        return None
+    keep = np.zeros(len(sizes) + 1, bool)
+    if holes:
         keep[0], keep[small] = True, True
-    else:  # every large island, else the largest one
+    else:
         keep[1:] = True
         keep[small] = False
         if not keep.any():
             keep[int(np.argmax(sizes)) + 1] = True
-    return keep[regions], True
+    return keep
 
 
-def remove_small_regions_in_box(tight: np.ndarray, box, image_size: tuple[int, int], area_thresh: float):
+def remove_small_regions_in_box(tight: np.ndarray, box, image_size: tuple[int, int], area_thresh: float, *,
+                                crop: bool = True):
     """remove_small_regions 'holes' then 'islands' of the image-size mask that is `tight` inside `box` (x0, y0,
     x1, y1 inclusive) and background elsewhere -> (tight result, its box, changed), computed on the box padded
     with background. The same result: a mask's regions all lie in its box, and around a box clear of the image
     edges the background is one region that no threshold calls small when the image and the pad are large
-    enough. Other boxes are cleaned at image size."""
+    enough. Other boxes are cleaned at image size, and so is a mask whose islands are all small with two or
+    more of the largest size: which one is kept follows OpenCV's label order, which the crop changes. `crop`
+    False: at image size."""
+    import cv2
+
     h, w = image_size
     x0, y0, x1, y1 = (int(v) for v in box)
     pad = max(1, math.ceil(math.sqrt(area_thresh) / 2))  # the pad's ring alone holds >= 4 pad^2 pixels
-    if x0 > 0 and y0 > 0 and x1 < w - 1 and y1 < h - 1 and h * w - tight.size >= area_thresh:
+    in_box = crop and x0 > 0 and y0 > 0 and x1 < w - 1 and y1 < h - 1 and h * w - tight.size >= area_thresh
+    if in_box:
         mask, ox, oy = np.pad(tight, pad), x0 - pad, y0 - pad
     else:
         mask, ox, oy = np.zeros((h, w), bool), 0, 0
         mask[y0:y1 + 1, x0:x1 + 1] = tight
     mask, holes = remove_small_regions(mask, area_thresh, "holes")
-    mask, islands = remove_small_regions(mask, area_thresh, "islands")
+    _, regions, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), 8)
+    sizes = stats[1:, cv2.CC_STAT_AREA]
+    if in_box and len(sizes) > 1 and sizes.max() < area_thresh and np.count_nonzero(sizes == sizes.max()) > 1:
+        return remove_small_regions_in_box(tight, box, image_size, area_thresh, crop=False)
+    keep = regions_kept(sizes, area_thresh, holes=False)
+    if keep is not None:
+        mask = keep[regions]
     bx0, by0, bx1, by1 = masks_to_boxes(mask[None])[0]
     return (mask[by0:by1 + 1, bx0:bx1 + 1].copy(), np.array([bx0 + ox, by0 + oy, bx1 + ox, by1 + oy], np.int64),
-            holes or islands)
+            holes or keep is not None)
 
 
 # ------------------------------------------------------------------------------------------- painting

@@ -26,6 +26,7 @@ import torch
 from torch import nn
 
 import segprep
+from segprep.atomic_file import swap_directory
 from segprep.errors import InputError
 from segprep.sam.model_dir import (
     FORMAT,
@@ -426,9 +427,7 @@ def export_sam(out: str | Path, variant: str, model_type: str | None = None, che
         if tiny:
             meta["checksums"]["tiny_config.json"] = sha256_file(tmp / "tiny_config.json")
             (tmp / MODEL_JSON).write_text(json.dumps(meta, indent=1) + "\n")
-        if out.exists():
-            shutil.rmtree(out) if out.is_dir() else out.unlink()
-        os.replace(tmp, out)
+        swap_directory(tmp, out)
     except Exception as e:
         ose = os_error_in(e)  # disk full / no permission while writing: one line naming the model directory
         if ose is None or isinstance(e, InputError):

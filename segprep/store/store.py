@@ -18,8 +18,8 @@ import numpy as np
 import zarr
 
 from segprep import __version__
+from segprep.atomic_file import moved_aside, swap_directory
 from segprep.errors import InputError, write_error
-from segprep.interrupts import deferred_interrupts
 from segprep.store.integrity import (
     EVERY_CHUNK_STORED, STORE_EVERY_CHUNK, arrays_without_metadata, missing_files_error, missing_shard_files,
     missing_table_files)
@@ -157,11 +157,12 @@ def open_store(path: str | Path, mode: str = "r", dataset: str | None = None,
     `segprep masks / rays` leave their own group to ShardedGroup.open, which replaces it under --overwrite."""
     path = Path(path)
     if not (path / "zarr.json").is_file():
-        aside = stores_moved_aside(path)
-        if aside and not path.exists():
-            raise InputError(path, f"no segprep store here, but {aside[0].name} beside it is the store here before a "
+        aside = [p for p in moved_aside(path) if (p / "zarr.json").is_file()]  # not one whose delete was cut short
+        if aside and not os.path.lexists(path):
+            aside.sort(key=lambda p: p.stat().st_mtime)
+            raise InputError(path, f"no segprep store here, but {aside[-1].name} beside it is the store here before a "
                                    "`segprep calib --overwrite` that was killed while replacing it: rerun that calib "
-                                   f"to finish, or rename {aside[0].name} back to {path.name} to keep the old store")
+                                   f"to finish, or rename {aside[-1].name} back to {path.name} to keep the old store")
         raise InputError(path, "no segprep store here (run `segprep calib` first)")
     try:
         group = zarr.open_group(str(path), mode=mode, zarr_format=3)
@@ -191,16 +192,20 @@ def write_table(group: zarr.Group, name: str, columns: dict[str, np.ndarray]) ->
     return table
 
 
-def stores_moved_aside(path: Path) -> list[Path]:
-    """Stores an atomic_store swap moved aside (`.NAME.old-PID`) and did not get to delete: its process was
-    killed after the first rename (SIGKILL; Ctrl-C and SIGTERM wait for both) or during the delete."""
-    return sorted(p for p in path.parent.glob(f".{path.name}.old-*") if p.is_dir())
+@contextmanager
+def _holding_every_group(path: Path):
+    """No masks / rays job or train run is using the store being replaced (hold_every_group)."""
+    holds = hold_every_group(path)
+    try:
+        yield
+    finally:
+        for hold in holds:
+            hold.release()
 
 
 @contextmanager
 def atomic_store(path: str | Path, overwrite: bool):
-    """Yield a fresh Zarr v3 group that replaces `path` only if the block completes. Once it has, every store
-    moved aside for `path` (this swap's, and those of swaps killed before deleting theirs) is deleted."""
+    """Yield a fresh Zarr v3 group that replaces `path` only if the block completes (swap_directory)."""
     path = Path(path)
     if path.exists() and not overwrite:
         raise InputError(path, "already exists (use --overwrite to replace it)")
@@ -215,28 +220,7 @@ def atomic_store(path: str | Path, overwrite: bool):
         raise write_error(path, e, "cannot write the store") from None
     try:
         yield group
-        old = path.with_name(f".{path.name}.old-{os.getpid()}")
-        swapped = False
-        try:
-            with deferred_interrupts():  # a Ctrl-C never falls between the two renames (no store at `path`)
-                holds = hold_every_group(path)  # no masks / rays job or train run is using the store being replaced
-                try:
-                    if path.exists():
-                        os.replace(path, old)
-                    try:
-                        os.replace(tmp, path)
-                    except OSError:
-                        if old.exists() and not path.exists():
-                            os.replace(old, path)  # the old store back in its place
-                        raise
-                    swapped = True
-                finally:
-                    for hold in holds:
-                        hold.release()
-        finally:
-            if swapped:  # also when the Ctrl-C held back above is raised now
-                for aside in stores_moved_aside(path):  # the replaced store; and earlier swaps' that were killed
-                    shutil.rmtree(aside, ignore_errors=True)
+        swap_directory(tmp, path, hold=lambda: _holding_every_group(path))
     except OSError as e:
         shutil.rmtree(tmp, ignore_errors=True)
         raise write_error(path, e, "cannot write the store") from None

@@ -10,6 +10,7 @@ import os
 import shutil
 from pathlib import Path
 
+from segprep.atomic_file import swap_directory
 from segprep.errors import InputError
 
 FORMATS = ("nuscenes", "semantickitti", "scribblekitti")
@@ -68,9 +69,7 @@ def synthesize(format: str, out: str | Path, scans: int = 2, sequences: int = 1,
             write_kitti(tmp, scans=scans, sequences=sequences, seed=seed, image_scale=image_scale,
                         scribbles=format == "scribblekitti")
         _check_target(out, overwrite)  # again: files put there while rendering are somebody's too
-        if out.exists():
-            shutil.rmtree(out)  # does not follow the links it holds: it unlinks them
-        os.replace(tmp, out)
+        swap_directory(tmp, out)  # the old dataset's links are unlinked, not followed
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
