@@ -719,6 +719,7 @@ def test_sigterm_to_the_process_group_stops_after_the_step_with_a_checkpoint(dat
     (run / ".checkpoint.pt.segprep-tmp-123-0a1b2c3d").write_bytes(b"partial")  # segprep.atomic_file's
     (run / ".model.pt.segprep-tmp-456-0a1b2c3d").write_bytes(b"partial")
     (run / ".metrics.jsonl.segprep-tmp-789-0a1b2c3d").write_bytes(b"partial")
+    (run / ".checkpoint.pt.tmp-321").write_bytes(b"partial")  # the name earlier versions gave it
     r = _check(segprep_cli("train", "--out", run, "--resume", "--max-steps", step + 1))
     assert f"step {step + 1} (1 this run" in r.stdout
     assert not [f for f in run.iterdir() if "tmp-" in f.name]

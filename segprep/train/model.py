@@ -104,11 +104,15 @@ def atomic_torch_save(obj, path: Path) -> None:
         raise
 
 
+OLD_TMP_INFIX = ".tmp-"  # .checkpoint.pt.tmp-PID: the temporary name earlier segprep versions gave a checkpoint
+
+
 def remove_stale_temporaries(directory: Path, names: tuple[str, ...]) -> list[Path]:
     """Delete the temporary files segprep.atomic_file leaves beside `directory / name` when killed mid-write
     (atomic_torch_save's are each as large as a checkpoint). Only for a directory this process holds the lock
     of: then no other process can be writing one. Returns what was deleted."""
-    gone = sorted(t for name in names for t in directory.glob(f".{name}{TMP_MARK}*") if t.is_file())
+    gone = sorted(t for name in names for infix in (TMP_MARK, OLD_TMP_INFIX)
+                  for t in directory.glob(f".{name}{infix}*") if t.is_file())
     for tmp in gone:
         tmp.unlink(missing_ok=True)
     return gone
