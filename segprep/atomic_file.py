@@ -15,6 +15,7 @@ from segprep.errors import write_error
 from segprep.interrupts import deferred_interrupts
 
 TMP_MARK = ".segprep-tmp-"  # infix of the temporary files of atomic writes
+NAME_MAX = 255  # bytes in one file name on the file systems segprep writes to (ext4, xfs, NFS, Lustre)
 
 
 def atomic_write(path: Path, data, durable: bool = True, exclusive: bool = False) -> None:
@@ -44,7 +45,7 @@ def atomic_path(path: Path, durable: bool = True, exclusive: bool = False, suffi
     With `durable`, the file is fsynced before the rename and its directory after, so the rename order survives
     a power loss too. With `exclusive`, an existing `path` is kept (FileExistsError)."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}{TMP_MARK}{os.getpid()}-{uuid.uuid4().hex[:8]}{suffix}")
+    tmp = path.with_name(temporary_name(path.name, suffix))
     try:
         yield tmp
         if durable:
@@ -64,6 +65,14 @@ def atomic_path(path: Path, durable: bool = True, exclusive: bool = False, suffi
         raise
     if durable:
         fsync_dir(path.parent)
+
+
+def temporary_name(name: str, suffix: str = "") -> str:
+    """`.NAME.segprep-tmp-PID-8HEX[suffix]`, unique to this writer; NAME is cut short (whole characters) where
+    the whole would pass NAME_MAX, so any file name that fits can be written atomically."""
+    tail = f"{TMP_MARK}{os.getpid()}-{uuid.uuid4().hex[:8]}{suffix}"
+    room = NAME_MAX - 1 - len(tail.encode())
+    return f".{name.encode()[:room].decode(errors='ignore')}{tail}"
 
 
 def fsync_dir(path: Path) -> None:

@@ -68,24 +68,25 @@ def test_ctrl_c_while_the_front_end_loads_is_one_line():
     assert (r.returncode, r.stdout, r.stderr) == (130, "", "error: interrupted\n")
 
 
-def test_a_sigterm_that_turned_into_another_error_is_still_the_stop_line(tmp_path):
-    """A SIGTERM to calib raises Stopped where Python is. Code that catches it may raise another error (an
-    import cut short raises TypeError "expected a message argument"): still the stop's line and exit 143, not
-    an unexplained failure with exit 1."""
-    code = ("import os, signal, time\n"
-            "import segprep.datasets as datasets\n"
-            "def open_dataset(*args, **kwargs):\n"
-            "    try:\n"
-            "        os.kill(os.getpid(), signal.SIGTERM)\n"
-            "        time.sleep(30)\n"
-            "    except BaseException:\n"
-            "        raise TypeError('expected a message argument') from None\n"
-            "datasets.open_dataset = open_dataset\n"
-            "from segprep.cli import entry_point\n"
-            "entry_point()\n")
-    r = subprocess.run([sys.executable, "-c", code, "calib", "--dataset", "nuscenes", "--root", str(tmp_path),
+@pytest.mark.parametrize("signame, code", [("SIGTERM", 143), ("SIGUSR1", 138)])
+def test_a_stop_signal_that_turned_into_another_error_is_still_the_stop_line(signame, code, tmp_path):
+    """A SIGTERM (or SLURM's --signal=USR1) to calib raises Stopped where Python is. Code that catches it may
+    raise another error (an import cut short raises TypeError "expected a message argument"): still the stop's
+    line and exit 128 + signal, not an unexplained failure with exit 1."""
+    script = ("import os, signal, time\n"
+              "import segprep.datasets as datasets\n"
+              "def open_dataset(*args, **kwargs):\n"
+              "    try:\n"
+              f"        os.kill(os.getpid(), signal.{signame})\n"
+              "        time.sleep(30)\n"
+              "    except BaseException:\n"
+              "        raise TypeError('expected a message argument') from None\n"
+              "datasets.open_dataset = open_dataset\n"
+              "from segprep.cli import entry_point\n"
+              "entry_point()\n")
+    r = subprocess.run([sys.executable, "-c", script, "calib", "--dataset", "nuscenes", "--root", str(tmp_path),
                         "--store", str(tmp_path / "s.zarr")], capture_output=True, text=True, timeout=60)
-    assert (r.returncode, r.stdout, r.stderr) == (143, "", "error: stopped by SIGTERM\n")
+    assert (r.returncode, r.stdout, r.stderr) == (code, "", f"error: stopped by {signame}\n")
 
 
 @pytest.mark.parametrize("when", ["build", "delete of the old"])

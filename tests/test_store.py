@@ -341,3 +341,17 @@ def test_atomic_path_renames_whole_files_durably_and_leaves_nothing_on_failure(t
     synced.clear()
     af.atomic_write(tmp_path / "b.bin", b"fast", durable=False)
     assert (tmp_path / "b.bin").read_bytes() == b"fast" and synced == []
+
+
+def test_atomic_write_takes_any_file_name_that_fits(tmp_path):
+    import segprep.atomic_file as af
+
+    for name in ("a" * 255, "é" * 125 + "a.png"):  # the longest names; a multi-byte character cut mid-way
+        path = tmp_path / name
+        af.atomic_write(path, b"x")
+        assert path.read_bytes() == b"x"
+        with af.atomic_path(path, suffix=".png") as tmp:
+            assert len(tmp.name.encode()) <= af.NAME_MAX and tmp.name.endswith(".png")
+            tmp.write_bytes(b"y")
+        assert path.read_bytes() == b"y"
+    assert len(list(tmp_path.iterdir())) == 2
