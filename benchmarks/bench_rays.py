@@ -16,7 +16,8 @@ from __future__ import annotations
 
 import os
 
-ONE_THREAD = {k: "1" for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "OPENCV_FOR_THREADS_NUM")}
+from machine import ONE_THREAD, machine_line  # benchmarks/machine.py
+
 os.environ.update(ONE_THREAD)  # before numpy is imported
 
 import argparse  # noqa: E402
@@ -36,7 +37,6 @@ from segprep.rays.cover import Camera, Sampling, min_cover, project_points  # no
 from segprep.store import open_store  # noqa: E402
 from segprep.store.calib import write_calibration  # noqa: E402
 from segprep.voxel_grid import VoxelGrid  # noqa: E402
-from machine import machine_line  # benchmarks/machine.py  # noqa: E402
 
 
 

@@ -33,15 +33,10 @@ import sys
 import time
 
 import numpy as np
-from machine import machine_line  # benchmarks/machine.py
+from machine import machine_line, status_kib  # benchmarks/machine.py
 
 M, NEAR, FAR, CLASSES = 458, 2.3, 50.0, 16
 
-
-
-def _status_kib(field: str) -> int:
-    with open("/proc/self/status") as f:
-        return next(int(line.split()[1]) for line in f if line.startswith(field + ":"))
 
 
 def _mem_available_gib() -> float:
@@ -125,11 +120,11 @@ def worker(P: int, width: int, skip: bool, threads: int, repeats: int) -> dict:
     gc.collect()
     with open("/proc/self/clear_refs", "w") as f:
         f.write("5")
-    rss0 = _status_kib("VmRSS")
+    rss0 = status_kib("VmRSS")
     t0 = time.perf_counter()
     nonempty = step(P)
     times = [time.perf_counter() - t0]
-    peak = _status_kib("VmHWM") - rss0
+    peak = status_kib("VmHWM") - rss0
     for _ in range(repeats - 1):
         field.zero_grad(set_to_none=True)
         sp.features.grad = None

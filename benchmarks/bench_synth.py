@@ -14,9 +14,8 @@ import subprocess
 import sys
 import tempfile
 import time
-from machine import machine_line  # benchmarks/machine.py
+from machine import ONE_THREAD, machine_line  # benchmarks/machine.py
 
-ONE_THREAD = {k: "1" for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "OPENCV_FOR_THREADS_NUM")}
 CASES = [("nuscenes", 1.0, 60.0), ("nuscenes", 0.25, 10.0), ("semantickitti", 1.0, None), ("scribblekitti", 1.0, None)]
 
 

@@ -38,7 +38,7 @@ import time
 from pathlib import Path
 
 import torch
-from machine import machine_line  # benchmarks/machine.py
+from machine import machine_line, status_kib  # benchmarks/machine.py
 
 
 
@@ -67,18 +67,13 @@ def reset_peak(device: str) -> float:
         Path("/proc/self/clear_refs").write_text("5")  # VmHWM := current RSS (Linux >= 4.0)
     except OSError:
         return float("nan")
-    return _status_kib("VmRSS") * 1024.0
+    return status_kib("VmRSS") * 1024.0
 
 
 def peak_bytes(device: str) -> float:
     if device.startswith("cuda"):
         return float(torch.cuda.max_memory_allocated(torch.device(device)))
-    return _status_kib("VmHWM") * 1024.0
-
-
-def _status_kib(key: str) -> float:
-    with open("/proc/self/status") as f:
-        return float(next(ln.split()[1] for ln in f if ln.startswith(key + ":")))
+    return status_kib("VmHWM") * 1024.0
 
 
 def bench(base: Path, mode: str, width: int, workers: int, max_points, steps: int, warmup: int, threads: int,

@@ -1,10 +1,20 @@
 """The machine line every benchmark prints beside its table: CPU, cores, Python, the benchmark's own
-details (library versions, threads, memory), and the load average when it is printed."""
+details (library versions, threads, memory), and the load average when it is printed; and what the
+benchmarks share to measure with (one thread per library, this process's memory)."""
 
 from __future__ import annotations
 
 import os
 import platform
+
+# one thread per numerical library: in os.environ before numpy is imported, or a subprocess's env
+ONE_THREAD = {k: "1" for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "OPENCV_FOR_THREADS_NUM")}
+
+
+def status_kib(field: str) -> int:
+    """A field of /proc/self/status in KiB: VmRSS (resident now), VmHWM (the peak)."""
+    with open("/proc/self/status") as f:
+        return next(int(line.split()[1]) for line in f if line.startswith(field + ":"))
 
 
 def cpu_model() -> str:

@@ -23,7 +23,7 @@ def synth(
 ) -> None:
     """Write a synthetic dataset in the real nuScenes / SemanticKITTI / ScribbleKITTI layout."""
     from segprep.errors import write_error
-    from segprep.synth import synthesize
+    from segprep.synth import GT_DIR, synthesize
 
     t0 = time.perf_counter()
     try:
@@ -32,7 +32,7 @@ def synth(
     except OSError as e:  # synthesize leaves nothing behind; say which dataset could not be written
         raise write_error(out, e, "cannot write the synthetic dataset") from None
     typer.echo(f"wrote synthetic {format.value} ({sequences} sequence(s) x {scans} scans) to {out} "
-               f"in {time.perf_counter() - t0:.1f} s; ground truth in {out / 'segprep_gt'}")
+               f"in {time.perf_counter() - t0:.1f} s; ground truth in {out / GT_DIR}")
 
 
 @app.command()
@@ -49,21 +49,11 @@ def calib(
     overwrite: bool = typer.Option(False, help="Replace an existing store."),
 ) -> None:
     """Write the calibration of every (scan, camera) view into a new store."""
-    from segprep.datasets import open_dataset
-    from segprep.datasets.subsets import labeled_ids
-    from segprep.store.calib import write_calibration
+    from segprep.store.calib import calibrate
 
-    from segprep.errors import InputError
-
-    if split_seed is not None and labeled_fraction is None:  # it would be ignored, silently
-        raise InputError(None, "--split-seed seeds the --labeled-fraction draw: give --labeled-fraction too")
-    split_seed = 0 if split_seed is None else split_seed
-    reader = open_dataset(dataset.value, root, version=version, split=split.value)
-    labeled = labeled_ids(reader.scans, labeled_fraction, split_seed, labeled_list)
-    params = {"labeled_fraction": labeled_fraction, "split_seed": split_seed,
-              "labeled_list": None if labeled_list is None else labeled_list.name}
-    summary = write_calibration(reader, store, labeled, params, overwrite=overwrite, check_points=check_points,
-                                progress=progress("scans", "scan"))
+    summary = calibrate(dataset.value, root, store, version=version, split=split.value,
+                        labeled_fraction=labeled_fraction, split_seed=split_seed, labeled_list=labeled_list,
+                        overwrite=overwrite, check_points=check_points, progress=progress("scans", "scan"))
     state = "unchanged" if summary["unchanged"] else "wrote"
     typer.echo(f"{state} {store}: {summary['scans']} scans, {summary['views']} views, "
                f"{summary['labeled']} in the labeled subset")

@@ -2,7 +2,7 @@
 
 Exit codes: 0 success, 1 failure (also an environment failure such as a full disk), 2 bad input or usage
 (also an output location the user cannot write), 130 interrupted (Ctrl-C), 128 + signal: stopped by SIGTERM /
-SIGUSR1 (`train` after its checkpoint, cli/train.py; `masks` and `rays` as by Ctrl-C).
+SIGUSR1 (`train` after its checkpoint, cli/train.py; the commands of STOPPED_AS_INTERRUPTED as by Ctrl-C).
 """
 
 from __future__ import annotations
@@ -46,7 +46,7 @@ def main() -> None:
     try:
         with stops as stop:
             code = app(standalone_mode=False)
-    except Stopped as e:  # SIGTERM / SIGUSR1 to calib, masks or rays: what Ctrl-C does, with the signal's exit code
+    except Stopped as e:  # a stop signal to a STOPPED_AS_INTERRUPTED command: as Ctrl-C, with the signal's exit code
         typer.echo(interrupted_line(sys.argv[1:], f"stopped by {e.name}"), err=True)
         _exit(128 + e.signal)
     except TyperException as e:  # bad options or arguments: one line, as for any other bad input

@@ -64,10 +64,10 @@ def train(
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out exactly where it stopped."),
 ) -> None:
     """Train Cylinder3D with NeRF self-supervision (or an ablation) on a store's labeled + unlabeled scans."""
-    from segprep.train.config import CONFIG_NAME, TrainConfig, resolve_config, restart_config, resume_config
+    from segprep.train.config import run_config
     from segprep.train.distributed import DistInfo
     from segprep.train.engine import train as run_train
-    from segprep.train.model import CHECKPOINT_NAME
+    from segprep.train.run_dir import BEST_MODEL_NAME
 
     overrides = {
         "dataset": None if dataset is None else dataset.value, "root": _str(root), "store": _str(store),
@@ -84,16 +84,7 @@ def train(
     here = DistInfo.from_env()
     rank0 = here.main  # torchrun's process 0 shows progress and the summary
     try:
-        if resume:
-            if not (out / CONFIG_NAME).is_file():
-                raise InputError(out, "nothing to resume: no config.json in this run directory")
-            saved = TrainConfig.load(out / CONFIG_NAME)
-            if (out / CHECKPOINT_NAME).is_file():
-                cfg = resume_config(saved, overrides, config)
-            else:  # it stopped before its first checkpoint: nothing was kept, so it starts over with any settings
-                cfg = restart_config(saved, out / CONFIG_NAME, overrides, config)
-        else:
-            cfg = resolve_config(overrides, config)
+        cfg = run_config(out, overrides, config, resume)
         if split_seed is not None and cfg.labeled_fraction is None:  # it would be ignored, silently
             raise InputError(None, "--split-seed seeds the --labeled-fraction draw: give --labeled-fraction too")
     except InputError:
@@ -121,7 +112,7 @@ def train(
 
     def on_validation(v):  # rank 0 only, as on_step
         miou = "n/a" if v["miou"] is None else f"{v['miou']:.2f}"
-        best = f" (best: {out / 'model_best.pt'})" if v["best"] else ""
+        best = f" (best: {out / BEST_MODEL_NAME})" if v["best"] else ""
         bar.write(f"{_when(v)}: {v['split']} mIoU {miou} over {v['scans']} scans{best}")
 
     try:
@@ -139,7 +130,7 @@ def train(
         if s["best_val"] is not None:
             b = s["best_val"]
             typer.echo(f"  best {b['split']} mIoU {b['miou']:.2f} at {_when(b)}: "
-                       f"{out / 'model_best.pt'}")
+                       f"{out / BEST_MODEL_NAME}")
     if s["stopped"]:  # SIGTERM / SIGUSR1: the step finished, the checkpoint is written; 128 + signal, as a kill
         if rank0:
             typer.echo(f"error: stopped by {s['stopped']} after step {s['steps']}; the checkpoint is saved: rerun "
@@ -194,15 +185,9 @@ def predict(
 ) -> None:
     """Per-point predictions in the dataset's own label format (nuScenes lidarseg .bin, KITTI .label), or in the
     benchmark's layout (--format challenge)."""
-    from segprep.train.predict import predict_run
+    from segprep.train.predict import prediction_files, predict_run
 
     s = predict_run(run, dataset.value, root, out, version=version, split=split.value, device=device, workers=workers,
                     progress=progress(f"predict {split.value}", "scan"), layout=layout.value)
-    if dataset.value != "nuscenes":
-        files = "sequences/SS/predictions/NNNNNN.label (uint32 raw label)"
-    elif layout is Layout.challenge:
-        files = f"lidarseg/{split.value}/<token>_lidarseg.bin (uint8 class 1-16), {split.value}/submission.json"
-    else:
-        files = "lidarseg/<version>/<token>_lidarseg.bin (uint8 raw category)"
     typer.echo(f"predicted {s['scans']} scans ({s['points']} points) of {dataset.value} {split.value} into {out}: "
-               f"{files}, {s['seconds']:.1f} s")
+               f"{prediction_files(dataset.value, layout.value, split.value)}, {s['seconds']:.1f} s")

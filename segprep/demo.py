@@ -184,20 +184,15 @@ def _step_synth(c: Context) -> dict:
 
 def _step_calib(c: Context) -> dict:
     from segprep.datasets import open_dataset
-    from segprep.datasets.subsets import labeled_ids
-    from segprep.store.calib import write_calibration
+    from segprep.store.calib import calibrate, write_calibration
 
     s = c.s
-    reader = open_dataset(s.format, c.data)
-    labeled = labeled_ids(reader.scans, s.labeled_fraction, 0, None)
-    params = {"labeled_fraction": s.labeled_fraction, "split_seed": 0, "labeled_list": None}
-    a = write_calibration(reader, c.store, labeled, params, progress=c.progress("calib", "scan"))
+    a = calibrate(s.format, c.data, c.store, labeled_fraction=s.labeled_fraction, progress=c.progress("calib", "scan"))
     # the SAM store: the same dataset, only the first sam_scans scans (see the module doc)
     sam_reader = open_dataset(s.format, c.data)
     sam_reader.scans = sam_reader.scans[:s.sam_scans]
-    b = write_calibration(sam_reader, c.sam_store, set(), {**params, "labeled_fraction": None,
-                                                            "demo_first_scans": s.sam_scans},
-                          progress=c.progress("calib sam", "scan"))
+    params = {"labeled_fraction": None, "split_seed": 0, "labeled_list": None, "demo_first_scans": s.sam_scans}
+    b = write_calibration(sam_reader, c.sam_store, set(), params, progress=c.progress("calib sam", "scan"))
     return {"outputs": {"training store": str(c.store), "SAM store": str(c.sam_store)},
             "lines": [f"training store: {a['scans']} scans, {a['views']} views, {a['labeled']} labeled",
                       f"SAM store: the first {b['scans']} scan(s), {b['views']} views"]}
@@ -274,7 +269,8 @@ def _step_rays(c: Context) -> dict:
 def _train(c: Context, mode: str, steps: int) -> dict:
     from segprep.train.config import TrainConfig, resolve_config
     from segprep.train.data import MixedBatchSampler, build_index
-    from segprep.train.engine import CHECKPOINT_NAME, read_checkpoint, train
+    from segprep.train.engine import read_checkpoint, train
+    from segprep.train.run_dir import CHECKPOINT_NAME, CONFIG_NAME, METRICS_NAME, MODEL_NAME
 
     s = c.s
     run = c.run_dir(mode)
@@ -289,7 +285,7 @@ def _train(c: Context, mode: str, steps: int) -> dict:
     cfg = dataclasses.replace(cfg, epochs=max(1, math.ceil(steps / per_epoch)), max_steps=steps)
     resume = (run / CHECKPOINT_NAME).is_file()
     if resume:
-        saved = TrainConfig.load(run / "config.json")
+        saved = TrainConfig.load(run / CONFIG_NAME)
         if dataclasses.replace(saved, threads=cfg.threads, device=cfg.device) != cfg:
             resume = False
     if not resume and run.exists():
@@ -302,7 +298,7 @@ def _train(c: Context, mode: str, steps: int) -> dict:
     r = train(cfg, run, resume=resume, progress=lambda m: next(ticks, None))
     for _ in ticks:
         pass
-    return {"outputs": {"run": str(run), "model": str(run / "model.pt"), "metrics": str(run / "metrics.jsonl")},
+    return {"outputs": {"run": str(run), "model": str(run / MODEL_NAME), "metrics": str(run / METRICS_NAME)},
             "lines": [f"{mode}: step {r['steps']} ({r['steps_this_run']} this run), {r['labeled']} labeled + "
                       f"{r['unlabeled']} unlabeled scans, width {s.width}, {r['device']}"
                       + (" (resumed)" if resume else "")]}

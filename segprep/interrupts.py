@@ -103,9 +103,9 @@ def stops_raise(signums: tuple[int, ...] = STOP_SIGNALS) -> Iterator[StopRequest
     """Within the block, the first of `signums` raises Stopped where the main thread is (later ones are
     ignored, so that the cleanup it runs is not cut short), and is recorded in the yielded StopRequest: Python
     code that catches the Stopped may raise another error instead (an import it cut short raises TypeError).
-    For jobs whose every write is atomic and whose Ctrl-C path already finishes the write in flight (calib,
-    masks, rays): a scheduler's SIGTERM then ends them as Ctrl-C does, with a line saying so, instead of
-    killing them silently."""
+    For jobs whose every write is atomic and whose Ctrl-C path already finishes the write in flight
+    (calib, masks, rays, synth, export-sam): a scheduler's SIGTERM then ends them as Ctrl-C does, with a line
+    saying so, instead of killing them silently."""
     request = StopRequest()
     if threading.current_thread() is not threading.main_thread():
         yield request

@@ -179,17 +179,6 @@ class VoxelGrid:
         return np.stack([self.axis_index(cyl[..., 0], 0), self.axis_index(self.wrap_phi(cyl[..., 1]), 1),
                          self.axis_index(cyl[..., 2], 2)], axis=-1)
 
-    def cylindrical_ids(self, rho: np.ndarray, phi: np.ndarray, z: np.ndarray) -> np.ndarray:
-        """Linear voxel ids of cylindrical coordinates given as three arrays (phi is wrapped here)."""
-        ir = self.axis_index(rho, 0)
-        ip = self.axis_index(self.wrap_phi(phi), 1)
-        iz = self.axis_index(z, 2)
-        ir *= self.size[1]
-        ir += ip
-        ir *= self.size[2]
-        ir += iz
-        return ir
-
     def point_voxels(self, xyz: np.ndarray) -> np.ndarray:
         """(N, 3) Cartesian LiDAR-frame points -> (N, 3) bin indices."""
         return self.voxel_index(cartesian_to_cylindrical(xyz))

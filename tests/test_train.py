@@ -619,7 +619,8 @@ def test_fp16s_scaler_skips_non_finite_losses_until_too_many_in_a_row(data, tmp_
     assert unchanged == [i in nan_steps for i in range(1, last)]  # exactly the NaN steps left the weights alone
     tr.close()
 
-    from segprep.train.engine import CHECKPOINT_NAME, read_checkpoint, train
+    from segprep.train.engine import read_checkpoint, train
+    from segprep.train.run_dir import CHECKPOINT_NAME
 
     train(dataclasses.replace(cfg, max_steps=1), tmp_path / "b")  # no scaler (CPU): its state is {}
     state = read_checkpoint(tmp_path / "b" / CHECKPOINT_NAME)
@@ -1031,7 +1032,7 @@ def test_ddp_input_errors_are_one_line_and_every_rank_stops(data, tmp_path):
     run directory's lock is held) each give one error line, and the job ends (no rank waits for a peer). A
     bad scan that one rank reads in a batch: its own error line, no "Connection closed by peer" from the other."""
     from segprep.file_lock import FileLock
-    from segprep.train.engine import LOCK_NAME
+    from segprep.train.run_dir import LOCK_NAME
 
     cfg = tiny(data, deterministic=False, max_points=1000, rays_per_view=50)
     conf = tmp_path / "tiny.json"

@@ -39,7 +39,6 @@ from segprep.datasets.records import MAX_ABS_TIME_US, Scan, ScanInfo, View
 
 TRAIN_SEQUENCES = ("00", "01", "02", "03", "04", "05", "06", "07", "09", "10")
 VAL_SEQUENCES = ("08",)
-TEST_SEQUENCES = tuple(f"{i:02d}" for i in range(11, 22))
 SPLITS = ("train", "val", "test", "all")
 CAMERA = "image_2"
 _POINT_BYTES = 16

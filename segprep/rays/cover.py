@@ -428,7 +428,7 @@ def marched_cover(origin: np.ndarray, directions: np.ndarray, voxel_ids: np.ndar
 # --------------------------------------------------------------------------------------------
 
 def greedy_cover(rays: np.ndarray, vox: np.ndarray, n_rays: int, n_vox: int) -> list[int]:
-    """A small set of rays covering every voxel some ray covers (pairs sorted by ray).
+    """A small set of rays covering every voxel some ray covers ((ray, voxel) pairs distinct, sorted by ray).
 
     Forced picks (a voxel only one ray covers), lazy greedy, then redundant picks pruned.
     """
@@ -439,35 +439,26 @@ def greedy_cover(rays: np.ndarray, vox: np.ndarray, n_rays: int, n_vox: int) -> 
     covered = np.zeros(n_vox, dtype=bool)
     forced = np.unique(rays[holders[vox] == 1])
     picks: list[int] = forced.tolist()
-    if len(forced):
-        sel = np.isin(rays, forced)
-        covered[vox[sel]] = True
-    vox_list = vox.tolist()
-    ptr_list = ptr.tolist()
-    cov = bytearray(covered.tobytes())
+    covered[vox[np.isin(rays, forced)]] = True
     gains = np.bincount(rays, weights=~covered[vox], minlength=n_rays).astype(np.int64)
     heap = [(-g, r) for r, g in enumerate(gains.tolist()) if g > 0]
     heapq.heapify(heap)
     reachable = np.zeros(n_vox, dtype=bool)
     reachable[vox] = True
     remaining = int(np.count_nonzero(reachable & ~covered))
-    while heap and remaining:
+    bounds = ptr.tolist()
+    while heap and remaining:  # lazy: a popped ray's gain is recounted; it is picked if still the largest
         _, r = heapq.heappop(heap)
-        members = vox_list[ptr_list[r]:ptr_list[r + 1]]
-        gain = 0
-        for x in members:
-            if not cov[x]:
-                gain += 1
-        if gain == 0:
+        members = vox[bounds[r]:bounds[r + 1]]
+        new = members[~covered[members]]
+        if len(new) == 0:
             continue
-        if heap and gain < -heap[0][0]:
-            heapq.heappush(heap, (-gain, r))
+        if heap and len(new) < -heap[0][0]:
+            heapq.heappush(heap, (-len(new), r))
             continue
         picks.append(r)
-        for x in members:
-            if not cov[x]:
-                cov[x] = 1
-                remaining -= 1
+        covered[new] = True
+        remaining -= len(new)
     # prune: drop picks whose voxels other picks cover, last pick first
     count = np.zeros(n_vox, dtype=np.int64)
     pick_arr = np.array(picks, dtype=np.int64)

@@ -188,6 +188,37 @@ def warn_incomplete(reader, store: Path, labeled: set[str], subset_asked: bool) 
             "the store): segprep train needs one"), stacklevel=3)
 
 
+def calibrate(
+    dataset: str,
+    root: str | Path,
+    store: str | Path,
+    *,
+    version: str | None = None,
+    split: str = "all",
+    labeled_fraction: float | None = None,
+    split_seed: int | None = None,
+    labeled_list: Path | None = None,
+    overwrite: bool = False,
+    check_points: bool = True,
+    progress: Callable[[Iterable], Iterable] = lambda it: it,
+) -> dict:
+    """`segprep calib`: the calibration of dataset `dataset` at `root` (`split`), with its labeled subset
+    (labeled_ids: a fraction drawn with `split_seed`, default 0, a list file, or every labeled train scan),
+    written into a new store (write_calibration), which records how the subset was chosen. Returns its summary."""
+    from segprep.datasets import open_dataset
+    from segprep.datasets.subsets import labeled_ids
+
+    if split_seed is not None and labeled_fraction is None:  # it would be ignored, silently
+        raise InputError(None, "--split-seed seeds the --labeled-fraction draw: give --labeled-fraction too")
+    split_seed = 0 if split_seed is None else split_seed
+    reader = open_dataset(dataset, root, version=version, split=split)
+    labeled = labeled_ids(reader.scans, labeled_fraction, split_seed, labeled_list)
+    parameters = {"labeled_fraction": labeled_fraction, "split_seed": split_seed,
+                  "labeled_list": None if labeled_list is None else Path(labeled_list).name}
+    return write_calibration(reader, Path(store), labeled, parameters, overwrite=overwrite,
+                             check_points=check_points, progress=progress)
+
+
 def write_calibration(
     reader,
     store: Path,

@@ -83,12 +83,6 @@ DEFAULT_VIEWS_PER_SHARD = 16
 MODES = ("create", "resume", "overwrite")
 
 
-# --------------------------------------------------------------------------------------------
-# Failed writes
-# --------------------------------------------------------------------------------------------
-
-
-
 class AtomicLocalStore(LocalStore):
     """A Zarr LocalStore whose every file write is atomic (temporary file + rename), see atomic_write."""
 

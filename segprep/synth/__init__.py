@@ -11,9 +11,10 @@ import shutil
 from pathlib import Path
 
 from segprep.atomic_file import swap_directory
+from segprep.datasets import DATASETS
 from segprep.errors import InputError
 
-FORMATS = ("nuscenes", "semantickitti", "scribblekitti")
+FORMATS = DATASETS  # synth writes every format segprep reads
 GT_DIR = "segprep_gt"  # the ground truth (see `groundtruth`)
 # the top-level entries synth writes, in any format; every dataset it writes holds GT_DIR (one image at least)
 WRITTEN = (GT_DIR, "sequences", "v1.0-mini", "lidarseg", "maps", "samples", "sweeps")

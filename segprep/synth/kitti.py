@@ -130,10 +130,11 @@ def scribble_mask(raw: np.ndarray, ring: np.ndarray, rng: np.random.Generator,
     order = rng.permutation(len(starts))
     covered = np.cumsum(run[order])
     take = order[: int(np.searchsorted(covered, target)) + 1]
-    for i in take:  # at most a few thousand runs per scan
-        s = starts[i] + off[i]
-        mask[s : s + run[i]] = True
-    return mask
+    first = starts[take] + off[take]
+    edges = np.zeros(n + 1, dtype=np.int64)  # +1 where a stroke starts, -1 after it ends
+    np.add.at(edges, first, 1)
+    np.add.at(edges, first + run[take], -1)
+    return np.cumsum(edges[:n]) > 0
 
 
 def write_kitti(out: Path, scans: int = 2, sequences: int = 1, seed: int = 0,

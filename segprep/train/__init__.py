@@ -1,37 +1,12 @@
-"""Training pieces: losses (`losses`) and pseudo-labels (`pseudo_labels`)."""
+"""Training (`segprep train`, `eval`, `predict`), one concern per module:
 
-from segprep.train.losses import (
-    LossConfig,
-    LossOutput,
-    combined_loss,
-    cross_entropy,
-    gamma_schedule,
-    lovasz_softmax,
-    semantic_loss,
-)
-from segprep.train.pseudo_labels import (
-    ENTROPY_THRESHOLDS,
-    PerspectivePseudoLabels,
-    SegmentPseudoLabels,
-    confidence_sampler,
-    entropy,
-    no_sam_pseudo_labels,
-    perspective_pseudo_labels,
-)
-
-__all__ = [
-    "ENTROPY_THRESHOLDS",
-    "LossConfig",
-    "LossOutput",
-    "PerspectivePseudoLabels",
-    "SegmentPseudoLabels",
-    "combined_loss",
-    "confidence_sampler",
-    "cross_entropy",
-    "entropy",
-    "gamma_schedule",
-    "lovasz_softmax",
-    "no_sam_pseudo_labels",
-    "perspective_pseudo_labels",
-    "semantic_loss",
-]
+- `config`: every setting of a run (`TrainConfig`), resolved from options, a config file and a saved run
+- `run_dir`: the file names of a run directory
+- `data`: the dataset of scans with their rays and segment ids, the mixed labeled / unlabeled sampler, collate
+- `model`: Cylinder3D with the NeRF head (`SegmentationModel`), the inference model's save and load
+- `losses`: cross-entropy, Lovasz-softmax and the paper's combined loss
+- `pseudo_labels`: the SAM confidence sampler, no-sam and perspective pseudo-labels
+- `engine`: the training loop (`train`): checkpoints, resume, stop signals, DDP
+- `validation`, `evaluate`, `predict`: LiDAR-only inference, mIoU, predictions in the dataset's label format
+- `distributed`: torchrun / DDP set-up
+"""

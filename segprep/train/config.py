@@ -23,6 +23,7 @@ from segprep.atomic_file import atomic_write
 from segprep.errors import InputError, read_text
 from segprep.train.losses import LossConfig
 from segprep.train.pseudo_labels import ENTROPY_THRESHOLDS
+from segprep.train.run_dir import CHECKPOINT_NAME, CONFIG_NAME
 
 __all__ = ["BACKENDS", "MODES", "RESUME_MUTABLE", "TrainConfig", "fixed_setting_changes", "load_config_file",
            "refuse_fixed_changes", "resolve_config", "restart_config", "resume_config"]
@@ -35,7 +36,6 @@ HAS_NERF_HEAD = ("nerf", "no-sam")
 # ScribbleKITTI labels ~8 % of the points (scribbles), so a voxel's majority vote is mostly ignore: its
 # authors' Cylinder3D (ouenal/scribblekitti) computes the loss on the points' logits instead
 VOX_LOSS_PRESETS = {"scribblekitti": "points"}
-CONFIG_NAME = "config.json"
 
 # settings a resumed run may change (everything else must equal the saved config)
 RESUME_MUTABLE = ("max_steps", "workers", "device", "root", "store", "threads", "prefetch_factor", "val_every")
@@ -332,6 +332,22 @@ def _validated(doc: dict, files: dict[str, str | Path | None]) -> TrainConfig:
         return TrainConfig.from_dict(doc, files.get("")).validate()
     except InputError as e:
         raise _told_with_file(e, files) from None
+
+
+def run_config(run_dir: str | Path, overrides: dict, config_file: str | Path | None = None,
+               resume: bool = False) -> TrainConfig:
+    """The config `segprep train --out RUN_DIR [--resume]` runs with: a new run's (resolve_config); a resumed
+    run's saved config with only RESUME_MUTABLE settings changed (resume_config); a run that stopped before its
+    first checkpoint kept nothing, so it starts over with any setting changed (restart_config)."""
+    if not resume:
+        return resolve_config(overrides, config_file)
+    saved_file = Path(run_dir) / CONFIG_NAME
+    if not saved_file.is_file():
+        raise InputError(run_dir, f"nothing to resume: no {CONFIG_NAME} in this run directory")
+    saved = TrainConfig.load(saved_file)
+    if (Path(run_dir) / CHECKPOINT_NAME).is_file():
+        return resume_config(saved, overrides, config_file)
+    return restart_config(saved, saved_file, overrides, config_file)
 
 
 def resolve_config(overrides: dict, config_file: str | Path | None = None) -> TrainConfig:

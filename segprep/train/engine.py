@@ -94,15 +94,12 @@ from segprep.interrupts import STOP_SIGNALS, StopRequest, deferred_interrupts, s
 from segprep.labels import CLASSES, IGNORE, num_classes
 from segprep.model.cylinder3d import load_weights
 from segprep.store.sharded import hold_for_reading
-from segprep.train.config import (CONFIG_NAME, RESUME_MUTABLE, TrainConfig, fixed_setting_changes,
-                                   refuse_fixed_changes)
+from segprep.train.config import RESUME_MUTABLE, TrainConfig, fixed_setting_changes, refuse_fixed_changes
 from segprep.train.data import MixedBatchSampler, ScanDataset, build_index, dead_worker_error, make_loader
 from segprep.train.distributed import DistInfo, any_process, collective_device, failing_together
 from segprep.train.evaluate import holds_split
 from segprep.train.losses import combined_loss, semantic_loss
 from segprep.train.model import (
-    CHECKPOINT_NAME,
-    MODEL_NAME,
     SegmentationModel,
     atomic_torch_save,
     remove_stale_temporaries,
@@ -110,12 +107,12 @@ from segprep.train.model import (
     weights_of,
 )
 from segprep.train.pseudo_labels import confidence_sampler, no_sam_pseudo_labels, perspective_pseudo_labels
-from segprep.train.validation import BEST_MODEL_NAME, VAL_NAME, ValidationSet, append_line, validation_due
+from segprep.train.run_dir import (
+    BEST_MODEL_NAME, CHECKPOINT_NAME, CONFIG_NAME, LOCK_NAME, METRICS_NAME, MODEL_NAME, VAL_NAME)
+from segprep.train.validation import ValidationSet, append_line, validation_due
 
-__all__ = ["CHECKPOINT_NAME", "METRICS_NAME", "Trainer", "resolve_device", "train", "voxel_majority"]
+__all__ = ["Trainer", "resolve_device", "train", "voxel_majority"]
 
-LOCK_NAME = ".segprep-train.lock"  # flock'ed by the run's rank 0 (a second train on the directory is refused)
-METRICS_NAME = "metrics.jsonl"
 CHECKPOINT_FORMAT = "segprep-train-checkpoint-1"
 # fp16: the gradient scaler skips a step with a non-finite loss, but its scale does not act on the forward
 # pass, so a loss that stays non-finite this many steps in a row ends the run

@@ -29,7 +29,7 @@ from segprep.atomic_file import atomic_write
 from segprep.errors import InputError
 from segprep.labels import CLASSES, IGNORE
 from segprep.prefetch import Prefetcher
-from segprep.train.model import MODEL_NAME
+from segprep.train.run_dir import MODEL_NAME
 
 __all__ = ["confusion_matrix", "evaluate", "format_table", "iou_from_confusion", "iou_summary", "labeled_split",
            "predict_scan", "scan_loader"]

@@ -25,13 +25,12 @@ from segprep.errors import InputError, os_error_in, write_error
 from segprep.interrupts import deferred_interrupts
 from segprep.model.cylinder3d import Cylinder3D, WeightsMismatch
 from segprep.nerf import NeRFField, VoxelHash, predict_points, render_rays
+from segprep.train.run_dir import CHECKPOINT_NAME, MODEL_NAME
 from segprep.voxel_grid import VoxelGrid
 
-__all__ = ["MODEL_FORMAT", "MODEL_NAME", "SegmentationModel", "atomic_torch_save", "load_inference_model",
+__all__ = ["MODEL_FORMAT", "SegmentationModel", "atomic_torch_save", "load_inference_model",
            "remove_stale_temporaries", "save_inference_model", "weights_of"]
 
-MODEL_NAME = "model.pt"
-CHECKPOINT_NAME = "checkpoint.pt"  # the training state beside it (segprep.train.engine)
 MODEL_FORMAT = "segprep-inference-model-1"
 
 

@@ -31,7 +31,7 @@ from segprep.errors import InputError, write_error
 from segprep.labels import train_to_raw
 from segprep.atomic_file import atomic_write
 
-__all__ = ["LAYOUTS", "prediction_path", "predict_run", "refuse_label_targets", "submission_meta",
+__all__ = ["LAYOUTS", "prediction_files", "prediction_path", "predict_run", "refuse_label_targets", "submission_meta",
            "write_prediction"]
 
 LAYOUTS = ("dataset", "challenge")
@@ -45,6 +45,15 @@ def prediction_path(out: Path, dataset: str, scan_id: str, version: str | None, 
         return out / "lidarseg" / str(split if layout == "challenge" else version) / f"{scan_id}_lidarseg.bin"
     seq, frame = scan_id.split("/")
     return out / "sequences" / seq / "predictions" / f"{frame}.label"
+
+
+def prediction_files(dataset: str, layout: str = "dataset", split: str | None = None) -> str:
+    """What predict_run writes (prediction_path), in words, for its summary line."""
+    if dataset != "nuscenes":
+        return "sequences/SS/predictions/NNNNNN.label (uint32 raw label)"
+    if layout == "challenge":
+        return f"lidarseg/{split}/<token>_lidarseg.bin (uint8 class 1-16), {split}/submission.json"
+    return "lidarseg/<version>/<token>_lidarseg.bin (uint8 raw category)"
 
 
 def prediction_values(dataset: str, classes: np.ndarray, layout: str = "dataset") -> np.ndarray:

@@ -31,10 +31,8 @@ from segprep.labels import CLASSES
 from segprep.train.distributed import DistInfo, collective_device, failing_together
 from segprep.train.evaluate import confusion_matrix, iou_summary, labeled_split, predict_scan, scan_loader
 
-__all__ = ["BEST_MODEL_NAME", "VAL_NAME", "ValidationSet", "append_line", "validation_due"]
+__all__ = ["ValidationSet", "append_line", "validation_due"]
 
-VAL_NAME = "val.jsonl"
-BEST_MODEL_NAME = "model_best.pt"
 
 
 def validation_due(epochs_done: int, val_every: int, epochs: int) -> bool:

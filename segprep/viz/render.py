@@ -20,6 +20,7 @@ import numpy as np
 from segprep.datasets.image_files import read_image
 from segprep.errors import InputError
 from segprep.labels import CLASSES, IGNORE
+from segprep.train.run_dir import CHECKPOINT_NAME, CONFIG_NAME
 from segprep.viz.colors import class_palette, colorize_labels, entropy_colors
 from segprep.viz.image import blend, boundaries, caption, legend_strip, save_png, tile, upsample_grid
 from segprep.viz.source import load_scan, open_viz_store, refuse_inside_inputs, resolve_view, view_info
@@ -32,7 +33,7 @@ def _checkpoint_path(run_dir: str | Path) -> Path:
     if Path(run_dir).is_file():  # the run's model.pt, say
         raise InputError(run_dir, "is a file, not a run directory: rendering needs the NeRF head in the run's "
                                   "checkpoint.pt (the inference model has none); pass the run directory")
-    path = Path(run_dir) / "checkpoint.pt"  # segprep.train.engine.CHECKPOINT_NAME
+    path = Path(run_dir) / CHECKPOINT_NAME
     if not path.is_file():
         raise InputError(run_dir, "no checkpoint.pt in this run directory (train a run first: `segprep train "
                                   "--out RUN_DIR`)")
@@ -43,7 +44,7 @@ def run_mode(run_dir: str | Path) -> str | None:
     """The training mode of RUN_DIR from its config.json (None when there is none); no torch needed."""
     import json
 
-    p = Path(run_dir) / "config.json"
+    p = Path(run_dir) / CONFIG_NAME
     try:
         return json.loads(p.read_text()).get("mode")
     except (OSError, ValueError):
@@ -59,7 +60,7 @@ def load_run_model(run_dir: str | Path, device="cpu"):
 
     from segprep.model.cylinder3d import load_weights
     from segprep.train.config import TrainConfig
-    from segprep.train.engine import CHECKPOINT_NAME, read_checkpoint, resolve_backend
+    from segprep.train.engine import read_checkpoint, resolve_backend
     from segprep.train.model import SegmentationModel, weights_of
     from segprep.voxel_grid import VoxelGrid
 
