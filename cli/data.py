@@ -63,11 +63,17 @@ def calib(
 def inspect(
     store: Path = typer.Argument(..., help="A segprep store."),
     json_out: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
+    verify: bool = typer.Option(False, "--verify", help="Also read every data file: the first corrupt one (checksum "
+                                                        "or codec) is named, exit code 2."),
 ) -> None:
     """Print what a store holds: groups, counts, completeness, parameters."""
     from segprep import strict_json
     from segprep.store import open_store
-    from segprep.store.summary import format_summary, store_summary
+    from segprep.store.summary import format_summary, store_summary, verify_store
 
-    summary = store_summary(open_store(store))
+    root = open_store(store)
+    arrays = verify_store(store, root) if verify else None
+    summary = store_summary(root)
     typer.echo(strict_json.dumps(summary, indent=1, default=str) if json_out else format_summary(str(store), summary))
+    if arrays is not None and not json_out:
+        typer.echo(f"verified  every data file of {arrays} arrays decodes")

@@ -25,7 +25,8 @@ from segprep.cli import rays  # noqa: F401  (registers rays, parallax)
 from segprep.cli import train  # noqa: F401  (registers train, eval, predict)
 from segprep.cli import viz  # noqa: F401  (registers viz masks|rays|render|bev|parallax|all)
 from segprep.cli.app import app
-from segprep.errors import InputError, PeerFailure, ProcessLost, SegprepWarning, TrainingDiverged, failure_line
+from segprep.errors import (
+    InputError, PeerFailure, ProcessLost, SegprepWarning, TrainingDiverged, failure_line, is_corrupt_chunk)
 from segprep.interrupts import StopRequest, Stopped, stops_raise
 
 __all__ = ["app", "main"]
@@ -63,14 +64,14 @@ def main() -> None:
             time.sleep(PEER_EXIT_DELAY_S)
         _exit(e.exit_code)
     except Exception as e:  # bad input (2), a diverged run, the environment failing (disk full), a bug (1)
-        told = isinstance(e, (InputError, TrainingDiverged, ProcessLost))
+        told = isinstance(e, (InputError, TrainingDiverged, ProcessLost)) or is_corrupt_chunk(e)
         bug = not told and not isinstance(e, OSError)
         if bug and stop.signal is not None:  # what the Stopped turned into (an import it cut short: TypeError)
             typer.echo(interrupted_line(sys.argv[1:], f"stopped by {stop.name}"), err=True)
             _exit(128 + stop.signal)
         if not told and os.environ.get("SEGPREP_DEBUG"):
             traceback.print_exc()
-        line, code = failure_line(e)
+        line, code = failure_line(e, option_value(sys.argv[1:], "--store"))
         typer.echo(f"error: {line}" + (" (set SEGPREP_DEBUG=1 for a traceback)" if bug else ""), err=True)
         _exit(code)
     if code == INTERRUPTED:  # Typer's exit code for Ctrl-C, after which it prints nothing
@@ -87,6 +88,17 @@ RESUMABLE = {"masks", "rays", "train"}  # finished views / the last epoch's chec
 # a stop signal ends these as Ctrl-C does (their writes are atomic: synth's dataset and export-sam's model, built
 # beside their path, are deleted, not left behind by the signal's default kill); train stops after its step
 STOPPED_AS_INTERRUPTED = {"calib", "masks", "rays", "synth", "export-sam"}
+
+
+def option_value(argv: list[str], option: str) -> str | None:
+    """The value given to `option` in `argv` (`--store S` or `--store=S`; the last one), or None."""
+    value = None
+    for i, a in enumerate(argv):
+        if a == option and i + 1 < len(argv):
+            value = argv[i + 1]
+        elif a.startswith(option + "="):
+            value = a[len(option) + 1:]
+    return value
 
 
 def command_of(argv: list[str]) -> str:

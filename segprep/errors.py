@@ -104,10 +104,22 @@ def file_stat(path: str | Path, missing: str) -> os.stat_result:
 NOT_WRITABLE = (errno.EACCES, errno.EPERM, errno.EROFS, errno.EEXIST, errno.ENOTDIR, errno.EISDIR)
 
 
-def failure_line(e: BaseException) -> tuple[str, int]:
-    """How the CLI tells a failure: the text after "error: " and the exit code (2: bad input, 1: the rest)."""
+def is_corrupt_chunk(e: BaseException) -> bool:
+    """`e` is zarr failing to decode a chunk file: its CRC-32C (segprep's chunks, every shard index) or codec."""
+    text = str(e)
+    return isinstance(e, (ValueError, RuntimeError)) and ("checksum do not match" in text
+                                                          or "decompression error" in text.lower())
+
+
+def failure_line(e: BaseException, store: str | None = None) -> tuple[str, int]:
+    """How the CLI tells a failure: the text after "error: " and the exit code (2: bad input, 1: the rest).
+    `store`: the command's --store, named for a corrupt chunk."""
     if isinstance(e, InputError):
         return e.message, 2
+    if is_corrupt_chunk(e):  # a read that does not name its array: `inspect --verify` finds the file
+        where = f"{store}: the store" if store else "a store"
+        return (f"{where} holds a corrupt data file ({e}); `segprep inspect {store or 'STORE'} --verify` names "
+                "it (then copy the store again, or recompute that group)"), 2
     if isinstance(e, (TrainingDiverged, ProcessLost)):
         return str(e), 1
     if isinstance(e, OSError):  # the environment failed (disk full, I/O error): the file, then the problem

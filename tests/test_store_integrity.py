@@ -438,3 +438,41 @@ def test_groups_from_before_the_check_are_not_checked_and_continue(data, store):
     r = ok(masks(store, data["root"], "--resume"))
     assert "12 skipped" in r.stdout
     assert EVERY_CHUNK_STORED not in zarr.open_group(str(store / "masks"), mode="r").attrs
+
+
+# ---- a flipped bit: every chunk ends in a CRC-32C -------------------------------------------
+
+def flip_byte(path: Path, at: int = 0) -> None:
+    """Change one bit of a data file, in its compressed bytes (not the shard index at its end)."""
+    data = bytearray(path.read_bytes())
+    data[at % len(data)] ^= 0x04
+    path.write_bytes(bytes(data))
+
+
+@pytest.mark.parametrize("file", ["views/K/c/0/0/0", "scans/num_points/c/0", "masks/segments/c/1/0/0",
+                                  "rays/direction/c/2/0/0"])
+def test_a_flipped_bit_in_any_group_is_found_by_inspect_verify(data, store, file):
+    """zstd alone decodes most flipped bits into wrong data without a word; the CRC-32C after it fails, and
+    `inspect --verify` reads every data file to name the corrupt one."""
+    ok(segprep("inspect", store, "--verify"))
+    flip_byte(store / file, at=20)
+    group = file.split("/")[0]
+    fix = ("rerun `segprep calib` with --overwrite, which also deletes the masks and rays" if group in ("views", "scans")
+           else f"recompute it with `segprep {group} --overwrite`")
+    line = one_line(segprep("inspect", store, "--verify"))
+    assert line.startswith(f"error: {store}/{file}: corrupt (Stored and computed checksum do not match.") and \
+        line.endswith(f"): copy the store again, or {fix}"), line
+
+
+def test_a_command_reading_a_corrupt_chunk_says_so_in_one_line(data, store, tmp_path):
+    """A read that does not name its array (here the calib table every command reads) still gives one line, exit
+    2, naming the store and how to find the file; the rays group it did not get to stays as it was."""
+    flip_byte(store / "views" / "T_lidar_cam" / "c" / "0" / "0" / "0", at=30)
+    for args in (readers(store, data["root"], tmp_path / "run")["parallax"], ("rays", "--dataset", "nuscenes",
+                 "--root", data["root"], "--store", store, "--resume")):
+        line = one_line(segprep(*args))
+        assert line.startswith(f"error: {store}: the store holds a corrupt data file (Stored and computed checksum "
+                               "do not match.") and line.endswith(f"`segprep inspect {store} --verify` names it "
+                                                                  "(then copy the store again, or recompute that "
+                                                                  "group)"), line
+    assert tree_digest(store / "rays") == data["rays"]

@@ -1,4 +1,9 @@
-"""Missing data files of a store, found from directory listings and zarr metadata alone (no data is read).
+"""Missing and corrupt data files of a store.
+
+Every chunk segprep writes ends in a CRC-32C of its compressed bytes (CHUNK_COMPRESSORS), so a flipped bit is
+a decode error, not silently wrong data; `corrupt_files` reads every file to find them (`inspect --verify`).
+
+Missing files are found from directory listings and zarr metadata alone (no data is read).
 
 Zarr reads a chunk (or shard) file that is not there as fill values, so a file lost on the way (an
 interrupted rsync, a partial restore) would pass unnoticed: a checksum catches a corrupt file, not an
@@ -23,11 +28,13 @@ from pathlib import Path
 
 import numpy as np
 import zarr
+from zarr.codecs import Crc32cCodec, ZstdCodec
 
 from segprep.errors import InputError
 
 EVERY_CHUNK_STORED = "every_chunk_stored"  # group attribute: an absent chunk file is lost data
 STORE_EVERY_CHUNK = {"write_empty_chunks": True}  # zarr array config of segprep's writes
+CHUNK_COMPRESSORS = (ZstdCodec(level=3), Crc32cCodec())  # of every chunk segprep writes (stores before: zstd only)
 _MARK = 918273645546372819  # an axis-0 index no array reaches: encoded, then cut out
 
 
@@ -123,3 +130,19 @@ def missing_files_error(path: Path, name: str, found: list[tuple[int, str]], rem
     n = len(found)
     return InputError(path / found[0][1], f"missing ({n} data file{'s' if n != 1 else ''} of group {name} "
                                           f"{'are' if n != 1 else 'is'} absent: copied incompletely? {remedy})")
+
+
+def corrupt_files(path: Path, group: zarr.Group) -> list[tuple[str, str]]:
+    """(file relative to `path`, zarr's error) of each storage file of the group's arrays that fails to decode
+    (checksum, codec), reading every file once; files not there read as fill values and are not reported (see
+    missing_table_files / missing_shard_files)."""
+    bad = []
+    for name, array in sorted(group.arrays()):
+        per_file = _rows_per_file(array)
+        for i in range(-(-array.shape[0] // per_file) if array.ndim else 0):
+            try:
+                array[i * per_file:(i + 1) * per_file]
+            except (ValueError, RuntimeError, TypeError) as e:
+                head, tail = key_templates(array)[0]
+                bad.append((f"{name}/{head}{i}{tail}", str(e)))
+    return bad

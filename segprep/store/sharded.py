@@ -69,14 +69,14 @@ from typing import Any
 
 import numpy as np
 import zarr
-from zarr.codecs import ZstdCodec
 from zarr.storage import LocalStore
 
 from segprep.atomic_file import TMP_MARK, atomic_write, fsync_dir
 from segprep.errors import InputError, SegprepWarning, write_error
 from segprep.file_lock import FileLock
 from segprep.store.integrity import (
-    EVERY_CHUNK_STORED, STORE_EVERY_CHUNK, arrays_without_metadata, missing_files_error, missing_shard_files)
+    CHUNK_COMPRESSORS, EVERY_CHUNK_STORED, STORE_EVERY_CHUNK, arrays_without_metadata, missing_files_error,
+    missing_shard_files)
 
 WORK_DIR = ".segprep"  # under the store root: locks/ and tmp/ (staging and trash of whole groups)
 DEFAULT_VIEWS_PER_SHARD = 16
@@ -438,7 +438,7 @@ class ShardedGroup:
             for c in columns:
                 group.create_array(c.name, shape=(rows, *c.shape), dtype=c.dtype, chunks=(chunk_rows(c, per_shard), *c.shape),
                                    shards=(per_shard, *c.shape), fill_value=c.fill_value,
-                                   compressors=ZstdCodec(level=3))
+                                   compressors=CHUNK_COMPRESSORS)
             os.rename(staging, store / name)
         except OSError as e:
             shutil.rmtree(staging, ignore_errors=True)

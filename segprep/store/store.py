@@ -21,8 +21,8 @@ from segprep import __version__
 from segprep.atomic_file import moved_aside, swap_directory
 from segprep.errors import InputError, write_error
 from segprep.store.integrity import (
-    EVERY_CHUNK_STORED, STORE_EVERY_CHUNK, arrays_without_metadata, missing_files_error, missing_shard_files,
-    missing_table_files)
+    CHUNK_COMPRESSORS, EVERY_CHUNK_STORED, STORE_EVERY_CHUNK, arrays_without_metadata, missing_files_error,
+    missing_shard_files, missing_table_files)
 from segprep.store.schema import SCHEMA_VERSION, describe_group, has_schema, schema_errors
 from segprep.store.sharded import (
     WORK_DIR, hold_every_group, incomplete_error, recompute_hint, resume_hint, views_fingerprint)
@@ -186,7 +186,8 @@ def write_table(group: zarr.Group, name: str, columns: dict[str, np.ndarray]) ->
     for col, values in columns.items():
         dtype = str if values.dtype.kind in ("U", "O", "T") else values.dtype
         chunks = (ROW_CHUNK,) + values.shape[1:]
-        arr = table.create_array(col, shape=values.shape, dtype=dtype, chunks=chunks, config=STORE_EVERY_CHUNK)
+        arr = table.create_array(col, shape=values.shape, dtype=dtype, chunks=chunks, config=STORE_EVERY_CHUNK,
+                                 compressors=CHUNK_COMPRESSORS)
         arr[...] = values
     table.attrs.update({"count": count, EVERY_CHUNK_STORED: True})  # so an absent chunk file is lost data
     return table

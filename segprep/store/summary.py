@@ -8,7 +8,7 @@ import numpy as np
 import zarr
 
 from segprep.errors import InputError
-from segprep.store.integrity import EVERY_CHUNK_STORED
+from segprep.store.integrity import EVERY_CHUNK_STORED, corrupt_files
 
 
 def group_summary(group: zarr.Group) -> dict:
@@ -95,3 +95,21 @@ def format_summary(path: str, summary: dict) -> str:
         for k, v in g["attributes"].items():
             lines.append(f"  {'':<8} {k} = {v}")
     return "\n".join(lines)
+
+
+def verify_store(path: str | Path, root: zarr.Group) -> int:
+    """Read every data file of every group (corrupt_files); InputError naming the first corrupt one, and how to
+    replace it, else the number of arrays read."""
+    from segprep.store.sharded import recompute_hint
+    from segprep.store.store import RECALIB
+
+    bad, arrays = [], 0
+    for name, group in sorted(root.groups()):
+        arrays += len(list(group.array_keys()))
+        bad += [(name, f, e) for f, e in corrupt_files(Path(path) / name, group)]
+    if bad:
+        name, file, problem = bad[0]
+        more = f"; {len(bad)} corrupt files in all" if len(bad) > 1 else ""
+        fix = RECALIB if name in ("views", "scans") else recompute_hint(name)
+        raise InputError(Path(path) / name / file, f"corrupt ({problem}){more}: copy the store again, or {fix}")
+    return arrays
