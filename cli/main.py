@@ -42,6 +42,8 @@ def main() -> None:
     # and Python would print a RuntimeWarning after the error line (segprep itself has no coroutines)
     warnings.filterwarnings("ignore", message="coroutine .* was never awaited", category=RuntimeWarning)
     warnings.formatwarning = one_line_warnings(warnings.formatwarning)
+    # OpenCV logs a warning of its own before segprep's error line for an undecodable image (read before cv2 is)
+    os.environ.setdefault("OPENCV_LOG_LEVEL", "ERROR")
     stoppable = command_of(sys.argv[1:]) in STOPPED_AS_INTERRUPTED
     stops = stops_raise() if stoppable else contextlib.nullcontext(StopRequest())
     try:

@@ -551,6 +551,10 @@ def _damage(root: Path, store: Path, i: int, how: str) -> Path:
         image.write_bytes(data[: len(data) // 2])
     elif how == "garbage":
         image.write_bytes(b"not an image at all" * 10)
+    elif how == "png garbage":  # PNG signature and end intact, the chunks between random: OpenCV logs a warning
+        ok, png = cv2.imencode(".png", np.zeros((45, 80, 3), np.uint8))
+        body = np.random.default_rng(1).integers(0, 256, len(png) - 60, dtype=np.uint8).tobytes()
+        image.write_bytes(png.tobytes()[:40] + body + png.tobytes()[-20:])
     elif how == "resized":
         cv2.imwrite(str(image), cv2.resize(cv2.imread(str(image)), (123, 45)))
     elif how == "directory":
@@ -564,6 +568,7 @@ def _damage(root: Path, store: Path, i: int, how: str) -> Path:
     ("directory", "is a directory, not a file"),
     ("truncated", "truncated JPEG (no end-of-image marker)"),
     ("garbage", "cannot decode the image (corrupt, or not an image)"),
+    ("png garbage", "cannot decode the image (corrupt, or not an image)"),
     ("resized", "image is 123x45 (WxH), the store's views table says 400x225 (images changed since calib?)"),
 ])
 def test_bad_image_is_one_line_and_keeps_earlier_shards(store, own_root, how, problem):

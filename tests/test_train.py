@@ -1185,6 +1185,8 @@ def test_cuda_device_backend_and_autocast_choices(monkeypatch):
     assert engine.resolve_backend("auto", gpu) == "spconv"
     assert engine.resolve_backend("auto", gpu, deterministic=True) == "torch"
     assert engine.resolve_backend("auto", torch.device("cpu")) == "torch"
+    with pytest.raises(InputError, match="backend spconv runs on CUDA only"):  # before the run directory is made
+        engine.resolve_backend("spconv", torch.device("cpu"))
 
 
 def test_deterministic_sets_a_fixed_cublas_workspace_unless_the_user_chose_one(monkeypatch):

@@ -171,10 +171,14 @@ def use_deterministic_algorithms() -> None:
 def resolve_backend(backend: str, device: torch.device, deterministic: bool = False) -> str:
     """'auto' is spconv on CUDA when a CUDA build of it is installed, else torch (spconv's CPU build is
     wrong with several threads); with `deterministic`, torch (spconv's CUDA kernels are not covered by
-    torch.use_deterministic_algorithms). InputError for spconv on CUDA without a CUDA build of it."""
+    torch.use_deterministic_algorithms). InputError for spconv on CUDA without a CUDA build of it, and for spconv
+    off CUDA (wrong with several threads, REFERENCE §8; the CPU wheel's backward pass needs CUDA)."""
     from segprep.model.sparse import spconv_cuda_available
 
-    if backend == "spconv" and device.type == "cuda" and not spconv_cuda_available():
+    if backend == "spconv" and device.type != "cuda":
+        raise InputError(None, f"backend spconv runs on CUDA only (on the {device.type} its results are wrong with "
+                               "several threads and its backward pass needs CUDA): use backend torch or auto")
+    if backend == "spconv" and not spconv_cuda_available():
         raise InputError(None, "backend spconv on CUDA: no CUDA build of spconv is importable (install "
                                "spconv-cu12x matching your CUDA, not the CPU wheel `spconv`)")
     if backend != "auto":
