@@ -69,7 +69,7 @@ def bev_cmd(dataset: Format = _DATASET, root: Path = _ROOT, store: Path = _STORE
             view: Optional[int] = typer.Option(None, "--view", help="Instead of --scan: "
                                                                              "the scan of this views row."),
             extent: float = typer.Option(50.0, "--extent", min=1.0, help="Half-width of the map (m)."),
-            size: int = typer.Option(600, "--size", min=64, help="Pixels per panel side."),
+            size: int = typer.Option(600, "--size", min=64, max=8192, help="Pixels per panel side."),
             version: Optional[str] = _VERSION, device: str = _DEVICE) -> None:
     """Bird's-eye-view error map of a scan: ground truth, then correct / incorrect points per run."""
     from segprep.viz.bev import bev_figure

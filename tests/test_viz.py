@@ -243,7 +243,7 @@ def test_a_figure_name_that_is_not_png_is_refused(vdata, tmp_path):
     assert not list(tmp_path.iterdir())
 
 
-@pytest.mark.parametrize("case", ["masks", "rays", "render", "bev", "parallax"])
+@pytest.mark.parametrize("case", ["masks", "rays", "render", "bev", "bev size", "parallax"])
 def test_cli_bad_input_is_one_line_exit_2(vdata, tmp_path, case):
     root, store = str(vdata["root"]), str(vdata["store"])
     out = ["--out", str(tmp_path / "x.png")]
@@ -254,10 +254,12 @@ def test_cli_bad_input_is_one_line_exit_2(vdata, tmp_path, case):
         "render": ["viz", "render", "--dataset", "nuscenes", "--root", root, "--store", store, "--view", "0",
                    "--run", str(vdata["base"] / "empty_run")],
         "bev": ["viz", "bev", "--dataset", "nuscenes", "--root", root, "--store", store, "--scan", "7"],
+        "bev size": ["viz", "bev", "--dataset", "nuscenes", "--root", root, "--store", store, "--scan", "0",
+                     "--size", "100000"],  # a raster of tens of GiB: refused, not a MemoryError
         "parallax": ["viz", "parallax", "--dataset", "nuscenes", "--root", root, "--store", str(tmp_path / "none")],
     }[case]
     expect = {"masks": "no masks group", "rays": "out of range", "render": "no checkpoint.pt",
-              "bev": "out of range", "parallax": "no segprep store"}[case]
+              "bev": "out of range", "bev size": "less than or equal to 8192", "parallax": "no segprep store"}[case]
     r = segprep_cli(*args, *out, timeout=120)
     assert r.returncode == 2, r.stdout + r.stderr
     lines = r.stderr.strip().splitlines()
