@@ -96,8 +96,9 @@ def parallax_cmd(dataset: Format = _DATASET, root: Path = _ROOT, store: Path = _
 @viz.command("all")
 def all_cmd(dataset: Format = _DATASET, root: Path = _ROOT, store: Path = _STORE,
             out_dir: Path = typer.Option(..., "--out-dir", help="Directory for the PNG files."),
-            run: Optional[list[Path]] = typer.Option(None, "--run", help="Run directories (repeat; the first is "
-                                                                         "rendered, the first two in the BEV)."),
+            run: Optional[list[Path]] = typer.Option(None, "--run", help="Run directories (repeat; the first "
+                                                                         "with a NeRF head is rendered, the first two "
+                                                                         "are in the BEV)."),
             view: Optional[int] = _VIEW, scan: Optional[int] = typer.Option(None, "--scan", help="Store scan row of "
                                                                                                  "the BEV figure."),
             version: Optional[str] = _VERSION) -> None:

@@ -476,3 +476,35 @@ def test_a_command_reading_a_corrupt_chunk_says_so_in_one_line(data, store, tmp_
                                                                   "(then copy the store again, or recompute that "
                                                                   "group)"), line
     assert tree_digest(store / "rays") == data["rays"]
+
+
+# ---- a damaged zarr.json (present, not JSON) -----------------------------------------------
+
+@pytest.mark.parametrize("file", ["views/zarr.json", "views/K/zarr.json", "scans/num_points/zarr.json"])
+def test_a_damaged_table_metadata_file_is_named_by_every_command(data, store, tmp_path, file):
+    (store / file).write_text("garbage")
+    table = file.split("/")[0]
+    line = (f"error: {store}/{file}: cannot be read (JSONDecodeError: Expecting value: line 1 column 1 (char 0)); "
+            + ("copy the store again, or " if file.count("/") > 1 else "")
+            + "rerun `segprep calib` with --overwrite, which also deletes the masks and rays")
+    for name, args in readers(store, data["root"], tmp_path / "run").items():
+        assert one_line(segprep(*args)) == line, (name, table)
+    assert one_line(masks(store, data["root"], "--resume")) == line
+
+
+@pytest.mark.parametrize("group, file", [("masks", "zarr.json"), ("masks", "segments/zarr.json"),
+                                         ("rays", "zarr.json"), ("rays", "uv/zarr.json")])
+def test_a_damaged_group_metadata_file_is_named_and_overwrite_replaces_the_group(data, store, tmp_path, group, file):
+    """As for a lost zarr.json: the group's readers and its --resume name the file; a command that does not read
+    the group is not stopped by it (zarr's own listing would fail on it); --overwrite recomputes the group."""
+    (store / group / file).write_text("garbage")
+    line = (f"error: {store}/{group}/{file}: cannot be read (JSONDecodeError: Expecting value: line 1 column 1 "
+            f"(char 0)); recompute it with `segprep {group} --overwrite`")
+    run = masks if group == "masks" else rays
+    assert one_line(run(store, data["root"], "--resume")) == line
+    assert one_line(segprep("inspect", store)) == line
+    if group == "masks":  # train --mode no-sam reads the rays only
+        ok(segprep(*readers(store, data["root"], tmp_path / "run")["train"]))
+    ok(run(store, data["root"], "--overwrite"))
+    assert tree_digest(store / group) == data[group]
+    ok(segprep("inspect", store, "--verify"))

@@ -152,10 +152,15 @@ def test_write_figures_writes_every_kind(vdata, tmp_path):
         _not_blank(img, min_colors=8)
     assert np.any(np.all(imgs["masks"] == 255, axis=2))  # boundaries drawn
     assert np.any(np.all(imgs["rays"] == (255, 235, 0), axis=2))  # ray dots
-    # only the store's figures without runs; a sup-only first run is not rendered
+    # only the store's figures without runs; a sup-only run is not rendered
     few = write_figures(tmp_path / "few", dataset="nuscenes", root=vdata["root"], store=vdata["bare"],
                         runs=[vdata["runs"]["sup-only"]])
     assert [p.name.split("_")[0].split(".")[0] for p in few] == ["bev", "parallax"]
+    # the render is of the first run with a NeRF head, wherever it is given
+    swapped = write_figures(tmp_path / "swapped", dataset="nuscenes", root=vdata["root"], store=vdata["store"],
+                            runs=runs[::-1], view=v)
+    assert [p.name for p in swapped][:3] == names[:3]
+    assert np.array_equal(_png(swapped[2]), r)
 
 
 def test_render_view_arrays(vdata):

@@ -31,7 +31,7 @@ from segprep.rays.store import (
     ray_columns,
     ray_parameters,
 )
-from segprep.store import open_store
+from segprep.store import child_groups, open_store
 from segprep.store.calib import StoreScans, read_view_calibration
 from segprep.store.sharded import ShardedGroup, hold_for_reading, rows_to_compute, warn_if_left_undone
 from segprep.voxel_grid import VoxelGrid
@@ -57,7 +57,7 @@ def _check_resume_masks(top, where: Path, masks_id: int, mode: str, shard: tuple
     """A group being continued (--resume, or joined by one of N > 1 processes) must not mix segment
     ids of two different masks."""
     continued = mode == "resume" or (mode == "create" and shard[1] > 1)
-    if not continued or GROUP not in top:
+    if not continued or GROUP not in child_groups(top):
         return
     try:
         rays = top[GROUP]
@@ -186,7 +186,7 @@ def run_rays(
 @contextmanager
 def _masks_held(store: Path, top):
     """While a job reads group masks, a `masks --overwrite` that would replace it is refused (and waits)."""
-    hold = hold_for_reading(store, "masks") if "masks" in top else None
+    hold = hold_for_reading(store, "masks") if "masks" in child_groups(top) else None
     try:
         yield
     finally:
@@ -263,7 +263,7 @@ def run_segments_only(
     store = Path(store)
     t_start = time.perf_counter()
     top = open_store(store, mode="r", dataset=dataset, reads=("masks", GROUP))
-    if GROUP not in top:
+    if GROUP not in child_groups(top):
         raise InputError(store, "has no rays group (run `segprep rays` first)")
     with _masks_held(store, top):
         masks, masks_id = store_masks(top)

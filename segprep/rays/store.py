@@ -33,6 +33,7 @@ import numpy as np
 from segprep.errors import InputError
 from segprep.rays.bundle import RayBundle, stride_count
 from segprep.store.sharded import Column, ShardedGroup
+from segprep.store.store import child_groups
 from segprep.voxel_grid import VoxelGrid
 
 GROUP = "rays"
@@ -114,7 +115,7 @@ def masks_source_id(masks) -> int:
 def store_masks(top) -> tuple[object | None, int]:
     """The store's masks group and its source id, or (None, 0) when there is none. `top` is opened with masks in
     `reads`: open_store has checked that they are the masks of this store's views."""
-    if "masks" not in top:
+    if "masks" not in child_groups(top):
         return None, 0
     return top["masks"], masks_source_id(top["masks"])
 

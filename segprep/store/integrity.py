@@ -22,6 +22,7 @@ Groups written before the marker existed may lack all-fill files legitimately an
 from __future__ import annotations
 
 import itertools
+import json
 import os
 from collections.abc import Iterable
 from pathlib import Path
@@ -112,6 +113,26 @@ def missing_shard_files(path: Path, group: zarr.Group, arrays: dict[str, zarr.Ar
                 np.unique(views[written[views // per_shard]] // per_file)
             found += _absent_files(path, name, array, files.tolist())
     return sorted(found)
+
+
+def unreadable_metadata(path: Path) -> tuple[Path, str] | None:
+    """(file, problem) of the first zarr.json of the group at `path` or of its arrays that is not a JSON object
+    (a damaged copy), or None. Zarr reports one only as a JSON error, without the file."""
+    try:
+        with os.scandir(path) as entries:
+            folders = sorted(e.name for e in entries if e.is_dir() and not e.name.startswith("."))
+    except OSError:
+        return None
+    for file in [path / "zarr.json", *(path / name / "zarr.json" for name in folders)]:
+        try:
+            doc = json.loads(file.read_bytes())
+        except FileNotFoundError:
+            continue
+        except (OSError, ValueError) as e:
+            return file, f"{type(e).__name__}: {e}"
+        if not isinstance(doc, dict):
+            return file, "not a JSON object"
+    return None
 
 
 def arrays_without_metadata(path: Path) -> list[str]:

@@ -76,7 +76,7 @@ from segprep.errors import InputError, SegprepWarning, write_error
 from segprep.file_lock import FileLock
 from segprep.store.integrity import (
     CHUNK_COMPRESSORS, EVERY_CHUNK_STORED, STORE_EVERY_CHUNK, arrays_without_metadata, missing_files_error,
-    missing_shard_files)
+    missing_shard_files, unreadable_metadata)
 
 WORK_DIR = ".segprep"  # under the store root: locks/ and tmp/ (staging and trash of whole groups)
 DEFAULT_VIEWS_PER_SHARD = 16
@@ -325,8 +325,12 @@ class ShardedGroup:
             tmp = store / WORK_DIR / "tmp"
             _remove_stale(tmp, name)  # staging or trash a killed process left behind
             exists = (gpath / "zarr.json").is_file()
-            broken = not exists and os.path.lexists(gpath)  # e.g. its zarr.json lost in a copy
+            unreadable = unreadable_metadata(gpath) if exists else None  # a damaged zarr.json: (file, problem)
+            broken = os.path.lexists(gpath) and (not exists or unreadable is not None)  # e.g. lost in a copy
+            exists = exists and unreadable is None
             if broken and mode != "overwrite":
+                if unreadable:
+                    raise InputError(unreadable[0], f"cannot be read ({unreadable[1]}); {recompute_hint(name)}")
                 raise incomplete_error(gpath)
             if exists and mode != "overwrite" and (headless := arrays_without_metadata(gpath)):
                 raise incomplete_error(gpath / headless[0], name)
@@ -414,7 +418,10 @@ class ShardedGroup:
                 return "was computed for other views (another dataset, split or calibration)"
             key = key.removeprefix("parameters.")
             return f"was made with {key}={json.dumps(old)}, this run has {key}={json.dumps(new)}"
-        arrays = dict(group.arrays())
+        try:
+            arrays = dict(group.arrays())
+        except Exception as e:  # noqa: BLE001 - an array's zarr.json unreadable
+            return f"holds an array whose metadata cannot be read ({type(e).__name__}: {e})"
         for c in columns:
             a = arrays.get(c.name)
             if a is None:
@@ -664,7 +671,7 @@ def rows_to_compute(store: Path, top, name: str, rows: int, mode: str, shard: tu
     resume also recomputes the shards that lost files), known before the group is opened or replaced, so that the
     inputs they need are checked first."""
     done = np.zeros(rows, dtype=bool)
-    if name in top and (mode != "overwrite" or shard[1] > 1):  # N > 1: the siblings' group, as `ShardedGroup.open`
+    if (Path(store) / name / "zarr.json").is_file() and (mode != "overwrite" or shard[1] > 1):  # N > 1: the siblings' group, as `ShardedGroup.open`
         try:
             existing = top[name]
             per_shard = per_shard or int(existing.attrs["views_per_shard"])

@@ -22,7 +22,7 @@ from segprep.atomic_file import moved_aside, swap_directory
 from segprep.errors import InputError, write_error
 from segprep.store.integrity import (
     CHUNK_COMPRESSORS, EVERY_CHUNK_STORED, STORE_EVERY_CHUNK, arrays_without_metadata, missing_files_error,
-    missing_shard_files, missing_table_files)
+    missing_shard_files, missing_table_files, unreadable_metadata)
 from segprep.store.schema import SCHEMA_VERSION, describe_group, has_schema, schema_errors
 from segprep.store.sharded import (
     WORK_DIR, hold_every_group, incomplete_error, recompute_hint, resume_hint, views_fingerprint)
@@ -72,6 +72,8 @@ def _check(path: Path, group: zarr.Group, reads: Iterable[str] | None = None) ->
         for array in arrays_without_metadata(path / name):
             raise InputError(path / name / array, f"is incomplete (its zarr.json is missing); copy the store again, "
                                                   f"or {RECALIB}")
+        if bad := unreadable_metadata(path / name):
+            raise InputError(bad[0], f"cannot be read ({bad[1]}); copy the store again, or {RECALIB}")
         arrays = dict(table.arrays())
         count = table.attrs.get("count")
         _raise_first(path, _schema_problems(name, table, arrays) + [
@@ -104,7 +106,9 @@ def _children(path: Path, group: zarr.Group) -> tuple[dict[str, zarr.Group], dic
             try:
                 child = group[name]
             except Exception as e:  # noqa: BLE001 - zarr raises assorted types for corrupt metadata
-                unusable[name] = InputError(path / name, f"cannot read the group ({type(e).__name__}: {e})")
+                file, problem = unreadable_metadata(path / name) or (path / name, f"{type(e).__name__}: {e}")
+                unusable[name] = InputError(file, f"cannot be read ({problem}); "
+                                                  + (RECALIB if name in TABLES else recompute_hint(name)))
                 continue
             if isinstance(child, zarr.Group):
                 groups[name] = child
@@ -144,13 +148,25 @@ def _group_problem(path: Path, name: str, group: zarr.Group, views: int,
     except InputError as e:
         return e
     except Exception as e:  # noqa: BLE001 - an array's corrupt metadata
-        return InputError(path / name, f"cannot read the group ({type(e).__name__}: {e})")
+        file, problem = unreadable_metadata(path / name) or (path / name, f"{type(e).__name__}: {e}")
+        return InputError(file, f"cannot be read ({problem}); {recompute_hint(name)}")
     return missing_files_error(path / name, name, lost, f"copy it again, or {resume_hint(name)}") if lost else None
+
+
+def child_groups(top: zarr.Group) -> frozenset[str]:
+    """Names of the store's child directories that hold a zarr.json, from a listing alone: no metadata is
+    parsed, so a group whose metadata is unreadable stops only the commands that read it (open_store's `reads`),
+    and --overwrite can replace it. (zarr's `name in top` and `top.groups()` parse every child's.)"""
+    path = Path(str(top.store.root))
+    with os.scandir(path) as entries:
+        return frozenset(e.name for e in entries if e.is_dir() and e.name != WORK_DIR
+                         and (path / e.name / "zarr.json").is_file())
 
 
 def open_store(path: str | Path, mode: str = "r", dataset: str | None = None,
                reads: Iterable[str] | None = None) -> zarr.Group:
     """Open an existing store and check its layout and files; with `dataset`, refuse a store of another one.
+    Test for a group with child_groups, not `name in group`.
 
     A problem of the store or its calib tables is always raised; one of a per-view group (masks, rays) only
     when the caller `reads` it (None: every group). So a job goes on beside a group it does not use, and

@@ -9,6 +9,7 @@ import zarr
 
 from segprep.errors import InputError
 from segprep.store.integrity import EVERY_CHUNK_STORED, corrupt_files
+from segprep.store.store import child_groups
 
 
 def group_summary(group: zarr.Group) -> dict:
@@ -36,7 +37,7 @@ def ray_segment_sources(root: zarr.Group) -> dict:
 
     rays = root["rays"]
     source = np.asarray(rays["masks_source"][...], dtype=np.int64)[np.asarray(rays["done"][...], dtype=bool)]
-    current = masks_source_id(root["masks"]) if "masks" in root else 0
+    current = masks_source_id(root["masks"]) if "masks" in child_groups(root) else 0
     none = int(np.count_nonzero(source == 0))
     ours = int(np.count_nonzero(source == current)) if current else 0
     return {"store_masks": ours, "other_masks": len(source) - none - ours, "none": none}

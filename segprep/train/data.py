@@ -107,7 +107,7 @@ def build_index(cfg: TrainConfig) -> DataIndex:
     calibration is not a pinhole camera on a rigid rig."""
     from segprep.datasets import open_dataset
     from segprep.datasets.subsets import labeled_ids
-    from segprep.store import open_store
+    from segprep.store import child_groups, open_store
     from segprep.store.calib import check_root_holds, check_scan, read_scans, read_view_calibration
     from segprep.voxel_grid import VoxelGrid
 
@@ -145,6 +145,11 @@ def build_index(cfg: TrainConfig) -> DataIndex:
     else:
         labeled = [r for r in train_rows if stored_labeled[r] and has_labels[r]]
     labeled = [r for r in labeled if infos[r].label is not None]
+    if not labeled and cfg.labeled_fraction is not None:  # floor(p * N) = 0
+        n = sum(infos[r].label is not None for r in train_rows)
+        raise InputError(store_path, f"the labeled subset is empty: --labeled-fraction {cfg.labeled_fraction:g} of "
+                                     f"the {n} train scans with labels is floor({cfg.labeled_fraction:g} x {n}) = 0 "
+                                     "scans (give a larger fraction)")
     if not labeled:
         raise InputError(store_path, "the labeled subset is empty: no train scan of the store is labeled "
                                      "(calib --labeled-fraction / --labeled-list, or train --labeled-fraction)")
@@ -179,7 +184,7 @@ def build_index(cfg: TrainConfig) -> DataIndex:
     uviews = sorted(v for r in unlabeled for v in views_of[r])
     if cfg.mode != "sup-only" and not uviews:
         raise InputError(store_path, "the unlabeled scans have no camera views")
-    groups = {name for name, _ in top.groups()}
+    groups = child_groups(top)
 
     if cfg.uses_masks:
         from segprep.rays.store import store_masks

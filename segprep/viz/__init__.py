@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from segprep.errors import write_error
+from segprep.store.store import child_groups
 
 __all__ = ["default_view", "write_figures"]
 
@@ -27,7 +28,7 @@ __all__ = ["default_view", "write_figures"]
 def default_view(top) -> int:
     """A view worth showing: the first view whose rays and masks are both done, preferring views of unlabeled
     train scans (what the NeRF self-supervision renders); else the first with either; else 0."""
-    groups = {n for n, _ in top.groups()}
+    groups = child_groups(top)
     n = int(top["views"].attrs["count"])
     rays = np.asarray(top["rays"]["done"][...], bool) if "rays" in groups else np.zeros(n, bool)
     masks = np.asarray(top["masks"]["done"][...], bool) if "masks" in groups else np.zeros(n, bool)
@@ -47,7 +48,8 @@ def write_figures(out_dir, *, dataset: str, root, store, runs: list, version: st
     """Write every figure kind the inputs allow into `out_dir` and return their paths, in this order:
 
     masks_view<V>.png (the store has masks for the view), rays_view<V>.png (it has rays for the view),
-    render_view<V>.png (runs[0] has a NeRF head: mode nerf, or no-sam; nerf also needs the view's masks),
+    render_view<V>.png (of the first run with a NeRF head: mode nerf, or no-sam; nerf also needs the view's
+    masks),
     bev_scan<S>.png (ground truth and runs[:2]; the scan needs labels), parallax.png (always).
 
     view: the views row (default `default_view`); scan: the store scan row of the BEV figure (default: the first
@@ -65,12 +67,12 @@ def write_figures(out_dir, *, dataset: str, root, store, runs: list, version: st
     runs = [Path(r) for r in runs]
     refuse_inside_inputs(out_dir, "--out-dir", root=root, store=store)
     top = open_viz_store(store, dataset, reads=None)  # every input checked before the first figure is written
-    groups = {n for n, _ in top.groups()}
+    groups = child_groups(top)
     v = default_view(top) if view is None else resolve_view(top, store, view)
     s = resolve_scan(top, store, scan) if scan is not None else default_bev_scan(top, store)
     for r in runs[:2]:
         inference_model_path(r)
-    mode = run_mode(runs[0]) if runs else None
+    rendered, mode = next(((r, m) for r in runs if (m := run_mode(r)) in ("nerf", "no-sam")), (None, None))
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
     except OSError as e:
@@ -84,7 +86,7 @@ def write_figures(out_dir, *, dataset: str, root, store, runs: list, version: st
     if has_rays:
         paths.append(rays_figure(out_dir / f"rays_view{v}.png", view=v, **common))
     if mode == "no-sam" or (mode == "nerf" and has_masks):
-        paths.append(render_figure(out_dir / f"render_view{v}.png", runs[0], view=v, version=version, **common))
+        paths.append(render_figure(out_dir / f"render_view{v}.png", rendered, view=v, version=version, **common))
     paths.append(bev_figure(out_dir / f"bev_scan{s}.png", runs[:2], scan=s, version=version, **common))
     paths.append(parallax_figure(out_dir / "parallax.png", **common))
     return paths

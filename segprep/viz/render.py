@@ -23,6 +23,7 @@ from segprep.labels import CLASSES, IGNORE
 from segprep.train.run_dir import CHECKPOINT_NAME, CONFIG_NAME
 from segprep.viz.colors import class_palette, colorize_labels, entropy_colors
 from segprep.viz.image import blend, boundaries, caption, legend_strip, save_png, tile, upsample_grid
+from segprep.store.store import child_groups
 from segprep.viz.source import load_scan, open_viz_store, refuse_inside_inputs, resolve_view, view_info
 
 __all__ = ["grid_rays", "load_run_model", "render_figure", "render_panels", "render_view", "run_mode"]
@@ -97,7 +98,7 @@ def grid_rays(K: np.ndarray, T_lidar_cam: np.ndarray, hw: tuple[int, int], strid
 def _sample_range(cfg, top) -> tuple[float, float, int]:
     from segprep.rays.bundle import DEFAULT_FAR, DEFAULT_NEAR, DEFAULT_SAMPLES
 
-    params = dict(top["rays"].attrs.get("parameters", {})) if "rays" in {n for n, _ in top.groups()} else {}
+    params = dict(top["rays"].attrs.get("parameters", {})) if "rays" in child_groups(top) else {}
     near = cfg.near if cfg.near is not None else params.get("near", DEFAULT_NEAR)
     far = cfg.far if cfg.far is not None else params.get("far", DEFAULT_FAR)
     samples = cfg.samples if cfg.samples is not None else params.get("samples", DEFAULT_SAMPLES)
@@ -132,7 +133,7 @@ def render_view(run_dir: str | Path, *, store: str | Path, root: str | Path, dat
     if cfg.dataset != ds:
         raise InputError(run_dir, f"the run was trained on {cfg.dataset}, the store holds {ds}")
     segments = None
-    if "masks" in {n for n, _ in top.groups()} and bool(top["masks"]["done"][i]):
+    if "masks" in child_groups(top) and bool(top["masks"]["done"][i]):
         from segprep.viz.masks import view_segments
 
         segments = view_segments(top, store, i, v.hw)

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from segprep.errors import InputError
+from segprep.store.store import child_groups
 
 __all__ = ["ViewInfo", "load_scan", "open_viz_store", "refuse_inside_inputs", "require_group", "resolve_scan",
            "resolve_view", "view_info"]
@@ -38,7 +39,7 @@ def open_viz_store(store: str | Path, dataset: str | None = None, reads: tuple[s
 
 def require_group(top, store: str | Path, name: str, hint: str):
     """Group `name` of the store, or InputError naming the command that makes it."""
-    if name not in {n for n, _ in top.groups()}:
+    if name not in child_groups(top):
         raise InputError(store, f"no {name} group in this store ({hint})")
     return top[name]
 
