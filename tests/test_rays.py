@@ -613,6 +613,11 @@ def test_bad_options(nus, store):
     before = digest(store)
     assert "(2.5 m apart) miss it" in one_error_line(rays_cli(store, root, *coarse, "--overwrite"))
     assert digest(store) == before
+    # --resume with them: the group's other parameters are the problem, not the sampling
+    assert one_error_line(rays_cli(store, root, *coarse, "--resume")) == (
+        f"error: {store / 'rays'}: was made with near=2.3, this run has near=45.0; run with the same parameters to "
+        "continue it, or use --overwrite to recompute it")
+    assert digest(store) == before
     # a grid finer than the samples can reach (cells 0.05 m thick, samples 0.1 m apart): the same, before the
     # group is replaced
     line = one_error_line(rays_cli(store, root, "--grid", "960,720,80", "--overwrite"))
