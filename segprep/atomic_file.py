@@ -68,11 +68,12 @@ def atomic_path(path: Path, durable: bool = True, exclusive: bool = False, suffi
 
 
 def temporary_name(name: str, suffix: str = "") -> str:
-    """`.NAME.segprep-tmp-PID-8HEX[suffix]`, unique to this writer; NAME is cut short (whole characters) where
-    the whole would pass NAME_MAX, so any file name that fits can be written atomically."""
+    """`.NAME.segprep-tmp-PID-8HEX[suffix]`, unique to this writer; NAME's bytes (os.fsencode: any name the file
+    system gave) are cut short where the whole would pass NAME_MAX, so any file name that fits can be written
+    atomically."""
     tail = f"{TMP_MARK}{os.getpid()}-{uuid.uuid4().hex[:8]}{suffix}"
-    room = NAME_MAX - 1 - len(tail.encode())
-    return f".{name.encode()[:room].decode(errors='ignore')}{tail}"
+    room = NAME_MAX - 1 - len(os.fsencode(tail))
+    return f".{os.fsdecode(os.fsencode(name)[:room])}{tail}"
 
 
 def fsync_dir(path: Path) -> None:

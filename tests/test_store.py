@@ -344,14 +344,19 @@ def test_atomic_path_renames_whole_files_durably_and_leaves_nothing_on_failure(t
 
 
 def test_atomic_write_takes_any_file_name_that_fits(tmp_path):
+    import os
+
     import segprep.atomic_file as af
 
-    for name in ("a" * 255, "é" * 125 + "a.png"):  # the longest names; a multi-byte character cut mid-way
+    # the longest names, a multi-byte character cut at either byte (whatever the PID's digits), a name that is
+    # not UTF-8 (a Latin-1 path from argv)
+    names = ["a" * 255, "é" * 125 + "a.png", "b" + "é" * 125 + ".png", os.fsdecode(b"caf\xe9.bin")]
+    for name in names:
         path = tmp_path / name
         af.atomic_write(path, b"x")
         assert path.read_bytes() == b"x"
         with af.atomic_path(path, suffix=".png") as tmp:
-            assert len(tmp.name.encode()) <= af.NAME_MAX and tmp.name.endswith(".png")
+            assert len(os.fsencode(tmp.name)) <= af.NAME_MAX and tmp.name.endswith(".png")
             tmp.write_bytes(b"y")
         assert path.read_bytes() == b"y"
-    assert len(list(tmp_path.iterdir())) == 2
+    assert sorted(os.listdir(tmp_path)) == sorted(names)

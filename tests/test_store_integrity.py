@@ -508,3 +508,30 @@ def test_a_damaged_group_metadata_file_is_named_and_overwrite_replaces_the_group
     ok(run(store, data["root"], "--overwrite"))
     assert tree_digest(store / group) == data[group]
     ok(segprep("inspect", store, "--verify"))
+
+
+@pytest.mark.parametrize("group", ["masks", "rays"])
+def test_a_group_metadata_file_zarr_refuses_is_named_and_overwrite_replaces_it(data, store, group):
+    """JSON, but not zarr metadata: the same, with zarr's reason."""
+    (store / group / "zarr.json").write_text("{}")
+    run = masks if group == "masks" else rays
+    line = one_line(run(store, data["root"], "--resume"))
+    assert line == (f"error: {store}/{group}/zarr.json: cannot be read (MetadataValidationError: Required key "
+                    "'node_type' is missing from the provided metadata document.); recompute it with "
+                    f"`segprep {group} --overwrite`")
+    ok(run(store, data["root"], "--overwrite"))
+    assert tree_digest(store / group) == data[group]
+
+
+def test_an_empty_shard_file_is_lost_data(data, store):
+    """zarr reads a 0-byte shard as fill values: the open check counts it as lost (the shard files it stats),
+    `inspect --verify` reads every file and names any empty one."""
+    (store / "rays" / "uv" / "c" / "1" / "0" / "0").write_bytes(b"")
+    assert one_line(segprep("inspect", store)).startswith(f"error: {store}/rays/uv/c/1/0/0: missing (1 data file of "
+                                                          "group rays is absent")
+    ok(rays(store, data["root"], "--resume"))
+    assert tree_digest(store / "rays") == data["rays"]
+    (store / "rays" / "count" / "c" / "0").write_bytes(b"")  # a 1-D array's shards: listed, not stat'ed, on open
+    assert one_line(segprep("inspect", store, "--verify")) == (
+        f"error: {store}/rays/count/c/0: corrupt (empty file): copy the store again, or recompute it with "
+        "`segprep rays --overwrite`")

@@ -126,7 +126,12 @@ def test_write_figures_checks_every_input_before_writing_one(vdata, tmp_path):
     from segprep.viz import write_figures
 
     common = dict(dataset="nuscenes", root=vdata["root"], store=vdata["store"])
+    headless = tmp_path / "headless"  # a nerf run that lost its checkpoint: the render's run, past the BEV's two
+    shutil.copytree(vdata["runs"]["nerf"], headless)
+    (headless / "checkpoint.pt").unlink()
+    sup = vdata["runs"]["sup-only"]
     for kw, problem in ((dict(runs=[vdata["runs"]["nerf"], tmp_path / "none"]), "no inference model here"),
+                        (dict(runs=[sup, sup, headless]), "no checkpoint.pt in this run directory"),
                         (dict(runs=[], scan=99), "out of range"), (dict(runs=[], view=999), "out of range")):
         with pytest.raises(InputError, match=problem):
             write_figures(tmp_path / "figs", **common, **kw)

@@ -24,6 +24,7 @@ from __future__ import annotations
 import itertools
 import json
 import os
+import stat
 from collections.abc import Iterable
 from pathlib import Path
 
@@ -55,12 +56,22 @@ def key_templates(array: zarr.Array) -> list[tuple[str, str]]:
 
 def absent(folder: str, head: str, tail: str, indices: Iterable[int]) -> list[int]:
     """The indices i with no file folder/head<i>tail. With the index in a directory name (a sharded array:
-    one file per shard directory) each file is stat'ed; with it in the file name, the directory is listed once."""
+    one file per shard directory) each file is stat'ed, and an empty one is absent too (zarr reads a 0-byte
+    shard as fill values; the stat is made anyway); with it in the file name, the directory is listed once."""
     if "/" in tail:
-        return [i for i in indices if not os.path.isfile(f"{folder}/{head}{i}{tail}")]
+        return [i for i in indices if not nonempty_file(f"{folder}/{head}{i}{tail}")]
     parent, _, stem = head.rpartition("/")
     present = _files_in(f"{folder}/{parent}")
     return [i for i in indices if f"{stem}{i}{tail}" not in present]
+
+
+def nonempty_file(path: str | Path) -> bool:
+    """A regular file with data: what a written shard file is (zarr reads an empty one as fill values)."""
+    try:
+        st = os.stat(path)
+    except OSError:
+        return False
+    return stat.S_ISREG(st.st_mode) and st.st_size > 0
 
 
 def _files_in(folder: str) -> frozenset[str]:
@@ -154,16 +165,23 @@ def missing_files_error(path: Path, name: str, found: list[tuple[int, str]], rem
 
 
 def corrupt_files(path: Path, group: zarr.Group) -> list[tuple[str, str]]:
-    """(file relative to `path`, zarr's error) of each storage file of the group's arrays that fails to decode
-    (checksum, codec), reading every file once; files not there read as fill values and are not reported (see
-    missing_table_files / missing_shard_files)."""
+    """(file relative to `path`, problem) of each storage file (shard, or chunk) of the group's arrays that is
+    empty (zarr would read fill values) or fails to decode (checksum, codec), reading every file once; files
+    not there are not reported (see missing_table_files / missing_shard_files)."""
     bad = []
     for name, array in sorted(group.arrays()):
-        per_file = _rows_per_file(array)
-        for i in range(-(-array.shape[0] // per_file) if array.ndim else 0):
+        per_file = array.shards or array.chunks
+        encode = array.metadata.chunk_key_encoding.encode_chunk_key
+        for index in itertools.product(*(range(-(-n // c)) for n, c in zip(array.shape, per_file))):
+            key = f"{name}/{encode(index)}"
             try:
-                array[i * per_file:(i + 1) * per_file]
+                if os.path.getsize(path / key) == 0:
+                    bad.append((key, "empty file"))
+                    continue
+            except OSError:
+                continue
+            try:
+                array[tuple(slice(i * c, (i + 1) * c) for i, c in zip(index, per_file))]
             except (ValueError, RuntimeError, TypeError) as e:
-                head, tail = key_templates(array)[0]
-                bad.append((f"{name}/{head}{i}{tail}", str(e)))
+                bad.append((key, str(e)))
     return bad

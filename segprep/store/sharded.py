@@ -76,7 +76,7 @@ from segprep.errors import InputError, SegprepWarning, write_error
 from segprep.file_lock import FileLock
 from segprep.store.integrity import (
     CHUNK_COMPRESSORS, EVERY_CHUNK_STORED, STORE_EVERY_CHUNK, arrays_without_metadata, missing_files_error,
-    missing_shard_files, unreadable_metadata)
+    missing_shard_files, nonempty_file, unreadable_metadata)
 
 WORK_DIR = ".segprep"  # under the store root: locks/ and tmp/ (staging and trash of whole groups)
 DEFAULT_VIEWS_PER_SHARD = 16
@@ -325,7 +325,7 @@ class ShardedGroup:
             tmp = store / WORK_DIR / "tmp"
             _remove_stale(tmp, name)  # staging or trash a killed process left behind
             exists = (gpath / "zarr.json").is_file()
-            unreadable = unreadable_metadata(gpath) if exists else None  # a damaged zarr.json: (file, problem)
+            unreadable = _unreadable_group(root, name) if exists else None  # a damaged zarr.json: (file, problem)
             broken = os.path.lexists(gpath) and (not exists or unreadable is not None)  # e.g. lost in a copy
             exists = exists and unreadable is None
             if broken and mode != "overwrite":
@@ -575,7 +575,7 @@ class ShardedGroup:
         for j in sorted(by_shard.keys() & owned):
             try:
                 with self.claim(j):
-                    if not all((self.path / f).is_file() for f in by_shard[j]):  # not rewritten meanwhile
+                    if not all(nonempty_file(self.path / f) for f in by_shard[j]):  # not rewritten meanwhile
                         r = self.shard_rows(j)
                         self._arrays["done"][r.start:r.stop] = np.zeros(len(r), dtype=bool)
                         cleared.append(j)
@@ -661,6 +661,20 @@ def incomplete_error(path: Path, group: str | None = None) -> InputError:
     return InputError(path, f"is incomplete (its zarr.json is missing); {recompute_hint(group or path.name)}")
 
 
+def _unreadable_group(root: zarr.Group, name: str) -> tuple[Path, str] | None:
+    """(file, problem) where the metadata of group `name` or of an array of it cannot be read: not JSON (named
+    by unreadable_metadata), or JSON zarr refuses (the group's zarr.json named); None when it reads."""
+    gpath = Path(str(root.store.root)) / name
+    bad = unreadable_metadata(gpath)
+    if bad is None:
+        try:
+            group = root[name]
+            dict(group.attrs), dict(group.arrays())
+        except Exception as e:  # noqa: BLE001 - zarr raises assorted types for metadata it refuses
+            bad = gpath / "zarr.json", f"{type(e).__name__}: {e}"
+    return bad
+
+
 def _rows(rows: int, per_shard: int, j: int) -> range:
     return range(j * per_shard, min((j + 1) * per_shard, rows))
 
@@ -671,7 +685,8 @@ def rows_to_compute(store: Path, top, name: str, rows: int, mode: str, shard: tu
     resume also recomputes the shards that lost files), known before the group is opened or replaced, so that the
     inputs they need are checked first."""
     done = np.zeros(rows, dtype=bool)
-    if (Path(store) / name / "zarr.json").is_file() and (mode != "overwrite" or shard[1] > 1):  # N > 1: the siblings' group, as `ShardedGroup.open`
+    readable = (Path(store) / name / "zarr.json").is_file() and _unreadable_group(top, name) is None
+    if readable and (mode != "overwrite" or shard[1] > 1):  # N > 1: the siblings' group, as `ShardedGroup.open`
         try:
             existing = top[name]
             per_shard = per_shard or int(existing.attrs["views_per_shard"])

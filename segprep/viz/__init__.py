@@ -48,8 +48,8 @@ def write_figures(out_dir, *, dataset: str, root, store, runs: list, version: st
     """Write every figure kind the inputs allow into `out_dir` and return their paths, in this order:
 
     masks_view<V>.png (the store has masks for the view), rays_view<V>.png (it has rays for the view),
-    render_view<V>.png (of the first run with a NeRF head: mode nerf, or no-sam; nerf also needs the view's
-    masks),
+    render_view<V>.png (of the first run that can render the view: mode no-sam, or nerf where the store has the
+    view's masks),
     bev_scan<S>.png (ground truth and runs[:2]; the scan needs labels), parallax.png (always).
 
     view: the views row (default `default_view`); scan: the store scan row of the BEV figure (default: the first
@@ -58,7 +58,7 @@ def write_figures(out_dir, *, dataset: str, root, store, runs: list, version: st
     from segprep.viz.masks import masks_figure
     from segprep.viz.parallax import parallax_figure
     from segprep.viz.rays import rays_figure
-    from segprep.viz.render import render_figure, run_mode
+    from segprep.viz.render import checkpoint_path, render_figure, run_mode
     from segprep.viz.source import open_viz_store, refuse_inside_inputs, resolve_scan, resolve_view
 
     from segprep.train.model import inference_model_path
@@ -72,20 +72,23 @@ def write_figures(out_dir, *, dataset: str, root, store, runs: list, version: st
     s = resolve_scan(top, store, scan) if scan is not None else default_bev_scan(top, store)
     for r in runs[:2]:
         inference_model_path(r)
-    rendered, mode = next(((r, m) for r in runs if (m := run_mode(r)) in ("nerf", "no-sam")), (None, None))
+    has_masks = "masks" in groups and bool(top["masks"]["done"][v])
+    has_rays = "rays" in groups and bool(top["rays"]["done"][v])
+    # the first run that can render the view (nerf casts the view's masks too); its checkpoint checked now
+    rendered = next((r for r in runs if run_mode(r) == "no-sam" or (run_mode(r) == "nerf" and has_masks)), None)
+    if rendered is not None:
+        checkpoint_path(rendered)
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise write_error(out_dir, e, "cannot create the figures directory") from None
-    has_masks = "masks" in groups and bool(top["masks"]["done"][v])
-    has_rays = "rays" in groups and bool(top["rays"]["done"][v])
     common = dict(store=store, root=root, dataset=dataset)
     paths = []
     if has_masks:
         paths.append(masks_figure(out_dir / f"masks_view{v}.png", view=v, **common))
     if has_rays:
         paths.append(rays_figure(out_dir / f"rays_view{v}.png", view=v, **common))
-    if mode == "no-sam" or (mode == "nerf" and has_masks):
+    if rendered is not None:
         paths.append(render_figure(out_dir / f"render_view{v}.png", rendered, view=v, version=version, **common))
     paths.append(bev_figure(out_dir / f"bev_scan{s}.png", runs[:2], scan=s, version=version, **common))
     paths.append(parallax_figure(out_dir / "parallax.png", **common))

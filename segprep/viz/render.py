@@ -26,10 +26,10 @@ from segprep.viz.image import blend, boundaries, caption, legend_strip, save_png
 from segprep.store.store import child_groups
 from segprep.viz.source import load_scan, open_viz_store, refuse_inside_inputs, resolve_view, view_info
 
-__all__ = ["grid_rays", "load_run_model", "render_figure", "render_panels", "render_view", "run_mode"]
+__all__ = ["checkpoint_path", "grid_rays", "load_run_model", "render_figure", "render_panels", "render_view", "run_mode"]
 
 
-def _checkpoint_path(run_dir: str | Path) -> Path:
+def checkpoint_path(run_dir: str | Path) -> Path:
     """RUN_DIR/checkpoint.pt, which holds the NeRF head (model.pt has none); checked before importing torch."""
     if Path(run_dir).is_file():  # the run's model.pt, say
         raise InputError(run_dir, "is a file, not a run directory: rendering needs the NeRF head in the run's "
@@ -66,7 +66,7 @@ def load_run_model(run_dir: str | Path, device="cpu"):
     from segprep.voxel_grid import VoxelGrid
 
     device = torch.device(device)  # (a str too)
-    path = _checkpoint_path(run_dir)
+    path = checkpoint_path(run_dir)
     assert path.name == CHECKPOINT_NAME
     state = read_checkpoint(path)
     cfg = TrainConfig.from_dict(dict(state["config"]), path)
