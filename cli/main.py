@@ -132,7 +132,22 @@ def usage_error_line(e: TyperException) -> str:
     """`error: COMMAND: MESSAGE (see `COMMAND --help`)` on one line, instead of click's usage box."""
     ctx = getattr(e, "ctx", None)
     command = ctx.command_path if ctx is not None else "segprep"
+    if command == "segprep":  # an option without its value is told in the top context: name its command
+        command = " ".join(["segprep", *_command_words(sys.argv[1:])])
     return f"error: {command}: {' '.join(e.format_message().split())} (see `{command} --help`)"
+
+
+def _command_words(argv: list[str]) -> list[str]:
+    """The leading words of `argv` that name a command and its subcommands (`viz bev`)."""
+    import typer.main
+
+    group, words = typer.main.get_command(app), []
+    for word in argv:
+        group = getattr(group, "commands", {}).get(word)
+        if group is None:
+            break
+        words.append(word)
+    return words
 
 
 def _exit(code: int) -> None:

@@ -34,7 +34,9 @@ def test_help(command):
     (("synth", "--format", "waymo", "--out", "/tmp/x"), "synth: Invalid value for '--format': "),
     (("masks", "--sam-model", "m"), "masks: No such option: --sam-model"),
     (("rays", "--resume", "--overwrite", "--dataset", "nuscenes", "--store", "s"), "rays: Invalid value: use either"),
-    (("frobnicate",), "No such command 'frobnicate'."),
+    (("frobnicate",), "segprep: No such command 'frobnicate'."),
+    (("eval", "--run"), "segprep eval: Option '--run' requires an argument."),  # told in the top context
+    (("viz", "bev", "--out"), "segprep viz bev: Option '--out' requires an argument."),
     (("export-sam", "--tiny", "--variant", "sam", "--model-type", "vit_b", "--out", "/tmp/x"),
      "export-sam: Invalid value: --model-type names the encoder of --checkpoint; --tiny builds its own"),
 ])

@@ -492,6 +492,11 @@ def test_a_mini_train_store_says_which_of_its_scans_training_leaves_out(tmp_path
         "(scene-0553, scene-0796); segprep keeps the official splits, so training uses the other 1 (and "
         "--val-split val includes those scenes)"], r.stderr
     assert "1 labeled + 0 unlabeled scans" in r.stdout
+    # an option the mode does not use is said to be ignored, not taken silently
+    r = _check(segprep_cli("train", "--dataset", "nuscenes", "--root", n, "--store", store, "--mode", "sup-only",
+                           "--max-steps", 1, "--width", 4, "--batch-unlabeled", 2, "--out", tmp_path / "run2"))
+    assert "warning: --batch-unlabeled is ignored by mode sup-only (it trains on the labeled scans only)" in \
+        r.stderr.splitlines(), r.stderr
 
 
 def test_model_best_follows_the_best_line_across_resumes(data, tmp_path):
