@@ -85,15 +85,15 @@ def train(
     rank0 = here.main  # torchrun's process 0 shows progress and the summary
     try:
         cfg = run_config(out, overrides, config, resume)
-        if cfg.mode == "sup-only" and batch_unlabeled is not None and rank0:  # not silently
+        if split_seed is not None and cfg.labeled_fraction is None:  # it would be ignored, silently
+            raise InputError(None, "--split-seed seeds the --labeled-fraction draw: give --labeled-fraction too")
+        if cfg.mode == "sup-only" and batch_unlabeled is not None and rank0:  # not silently either
             import warnings
 
             from segprep.errors import SegprepWarning
 
             warnings.warn(SegprepWarning("--batch-unlabeled is ignored by mode sup-only (it trains on the labeled "
                                          "scans only)"), stacklevel=1)
-        if split_seed is not None and cfg.labeled_fraction is None:  # it would be ignored, silently
-            raise InputError(None, "--split-seed seeds the --labeled-fraction draw: give --labeled-fraction too")
     except InputError:
         # the processes of one node have the same options and files: its first says it, once (a file another
         # node lacks is told on that node)
