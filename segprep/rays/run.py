@@ -115,9 +115,9 @@ def run_rays(
         params = ray_parameters(method, stride if method == "stride" else None, near, far, samples, grid, margin)
         capacity = capacity_for(method, stride, scans.num_points, hw, grid)
         sampling = Sampling(grid, near, far, samples, margin)
-        # a group being continued was checked when it was made; with other parameters, opening it says so
-        continued = mode != "overwrite" and GROUP in child_groups(top)
-        if method == "min-cover" and len(hw) and sampling.chosen and not continued:
+        # a group kept (not replaced) was checked when it was made; with other parameters, opening it says so
+        kept = mode != "overwrite" and GROUP in child_groups(top)
+        if method == "min-cover" and len(hw) and sampling.chosen and not kept:
             # The user's sampling may be too coarse for the voxels: find out on one view before the group is
             # created or an --overwrite replaces it. That view's other problems are for its shard's process.
             try:

@@ -145,8 +145,8 @@ def build_index(cfg: TrainConfig) -> DataIndex:
     else:
         labeled = [r for r in train_rows if stored_labeled[r] and has_labels[r]]
     labeled = [r for r in labeled if infos[r].label is not None]
-    n = sum(infos[r].label is not None for r in train_rows)
-    if not labeled and cfg.labeled_fraction is not None and n:  # floor(p * N) = 0
+    if not labeled and cfg.labeled_fraction is not None and (n := sum(infos[r].label is not None
+                                                                       for r in train_rows)):  # floor(p * N) = 0
         raise InputError(store_path, f"the labeled subset is empty: --labeled-fraction {cfg.labeled_fraction:g} of "
                                      f"the {n} train scans with labels is floor({cfg.labeled_fraction:g} x {n}) = 0 "
                                      "scans (give a larger fraction)")

@@ -75,7 +75,7 @@ def write_figures(out_dir, *, dataset: str, root, store, runs: list, version: st
     has_masks = "masks" in groups and bool(top["masks"]["done"][v])
     has_rays = "rays" in groups and bool(top["rays"]["done"][v])
     # the first run that can render the view (nerf casts the view's masks too); its checkpoint checked now
-    rendered = next((r for r in runs if run_mode(r) == "no-sam" or (run_mode(r) == "nerf" and has_masks)), None)
+    rendered = next((r for r in runs if (m := run_mode(r)) == "no-sam" or (m == "nerf" and has_masks)), None)
     if rendered is not None:
         checkpoint_path(rendered)
     try:
