@@ -134,7 +134,18 @@ def usage_error_line(e: TyperException) -> str:
     command = ctx.command_path if ctx is not None else "segprep"
     if command == "segprep":  # an option without its value is told in the top context: name its command
         command = " ".join(["segprep", *_command_words(sys.argv[1:])])
+    if getattr(e, "possibilities", None) is not None and ctx is not None:  # NoSuchOption
+        e.possibilities = close_options(e.option_name, ctx.command)
     return f"error: {command}: {' '.join(e.format_message().split())} (see `{command} --help`)"
+
+
+def close_options(typo: str, command) -> list[str]:
+    """The command's long options close to `typo`, compared without their leading dashes: with them, every
+    option shares a `--` prefix and click suggests unrelated ones (`--foo`: "Possible options: --root")."""
+    from difflib import get_close_matches
+
+    options = {o.lstrip("-"): o for p in command.params for o in (*p.opts, *p.secondary_opts) if o.startswith("--")}
+    return [options[m] for m in get_close_matches(typo.lstrip("-"), options)]
 
 
 def _command_words(argv: list[str]) -> list[str]:

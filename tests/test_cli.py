@@ -48,6 +48,20 @@ def test_usage_error_is_one_line_exit_2(args, problem):
     assert line.startswith("error: ") and problem in line and line.endswith(" --help`)"), line
 
 
+@pytest.mark.parametrize("args, typo, suggestion", [
+    (("masks", "--foo", "x"), "--foo", None),  # click: "(Possible options: --root)", from the shared `--` alone
+    (("masks", "--outt", "x"), "--outt", None),  # masks has no --out
+    (("train", "--stor", "x"), "--stor", "(Possible options: --store)"),  # click also offered --lr
+    (("viz", "bev", "--sise", "3"), "--sise", "(Possible options: --size)"),
+    (("calib", "--no-check-point"), "--no-check-point", "--no-check-points)"),
+])
+def test_an_unknown_option_is_told_with_the_options_close_to_it(args, typo, suggestion):
+    r = run(*args)
+    [line] = r.stderr.splitlines()
+    assert r.returncode == 2 and f"No such option: {typo}" in line, line
+    assert (suggestion in line) if suggestion else ("Possible options" not in line), line
+
+
 @pytest.mark.parametrize("args", [(), ("viz",)])
 def test_no_arguments_prints_the_help(args):
     r = run(*args)
