@@ -7,6 +7,11 @@ view's set cover over the SAME candidate rays (one per seen point, plus the rays
 voxels no point ray reaches), solved with scipy.optimize.linprog(method="highs"). The bound is
 relative to that candidate set: a cover using rays outside it could be smaller still.
 
+Training augments each scan (segprep.train.data.augmentation: rotation, flip, scale, translation of the points
+and the rays alike) and voxelises it again, and that map does not carry the grid onto itself: the last column
+is the fraction of the augmented scan's visible voxels the augmented min-cover rays still traverse, median
+and min over --draws draws of the default augmentation.
+
 Targets (issue 4): <= 100 ms per view on one core, cover <= 1.15 x the LP bound.
 Run: python benchmarks/bench_rays.py [--root DIR] [--repeats 3]   (it pins itself to one core and
 one thread per library, like `taskset -c 0` with OMP/OPENBLAS/MKL_NUM_THREADS=1).
@@ -33,11 +38,12 @@ from scipy.optimize import linprog  # noqa: E402
 
 from segprep.datasets import open_dataset  # noqa: E402
 from segprep.rays.bundle import stored_rays  # noqa: E402
-from segprep.rays.cover import Camera, Sampling, min_cover, project_points  # noqa: E402
+from segprep.rays.cover import Camera, Sampling, min_cover, project_points, visible_voxels  # noqa: E402
 from segprep.store import open_store  # noqa: E402
 from segprep.store.calib import write_calibration  # noqa: E402
+from segprep.train.config import TrainConfig  # noqa: E402
+from segprep.train.data import augmentation, transform_rays  # noqa: E402
 from segprep.voxel_grid import VoxelGrid  # noqa: E402
-
 
 
 def lp_bound(rays: np.ndarray, vox: np.ndarray, n_rays: int) -> float:
@@ -50,10 +56,27 @@ def lp_bound(rays: np.ndarray, vox: np.ndarray, n_rays: int) -> float:
     return float(res.fun)
 
 
+def covered_after_augmentation(pts: np.ndarray, cam: Camera, res, sampling: Sampling, draws: int,
+                                seed: int = 0) -> list[float]:
+    """Per draw of the default training augmentation: the fraction of the augmented seen points' voxels that
+    the augmented rays' samples fall in (the grid's voxel function, as min_cover's own check)."""
+    _, seen, _, _ = visible_voxels(pts, cam, sampling)
+    grid, t, rng = sampling.grid, sampling.t, np.random.default_rng(seed)
+    fractions = []
+    for _ in range(draws):
+        A, shift = augmentation(rng, TrainConfig())
+        visible = np.unique(grid.linear_id(grid.point_voxels(pts[seen] @ A.T + shift)))
+        o, d = transform_rays(A, shift, np.broadcast_to(res.origin, res.directions.shape), res.directions)
+        traversed = grid.cartesian_sample_ids(o[:, None, :] + t[None, :, None] * d[:, None, :])
+        fractions.append(np.isin(visible, traversed).mean())
+    return fractions
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--root", type=Path, help="a synthetic nuScenes dataset (default: write one, 2 scans, 1600x900)")
     ap.add_argument("--repeats", type=int, default=3, help="timed runs per view (median and min reported)")
+    ap.add_argument("--draws", type=int, default=5, help="augmentation draws per view (last column)")
     ap.add_argument("--no-pin", action="store_true", help="do not pin the process to one core")
     args = ap.parse_args()
     if not args.no_pin:
@@ -92,21 +115,25 @@ def main() -> None:
                 uv, _, seen = project_points(pts, cam, sampling.near, sampling.far)
                 stored_rays(cam.K, cam.T_lidar_cam, cam.hw, uv[seen])
                 per_point.append(1e3 * (time.perf_counter() - t0))
+            augmented = covered_after_augmentation(pts, cam, res, sampling, args.draws, seed=i)
             r, v, n = res.incidence
             bound = lp_bound(r, v, n)
             rows.append({"view": i, "camera": str(views["camera"][i]), "seen": res.stats["seen_points"],
                          "visible": res.visible, "candidates": n, "aimed": res.stats["aimed"],
                          "aimed_rays": res.stats["aimed_rays"], "rays": len(res.uv),
                          "ms": statistics.median(times), "ms_min": min(times), "pp_ms": statistics.median(per_point),
-                         "lp": bound, "parts": res.stats["ms"]})
+                         "lp": bound, "parts": res.stats["ms"], "covered": res.covered / res.visible,
+                         "augmented": augmented})
     print()
     print("| view | camera | seen points (= rays, one per point) | visible voxels | min-cover rays | rays / point rays "
-          "| LP bound | rays / LP | ms per view (median, min) | ms, one ray per point |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+          "| LP bound | rays / LP | ms per view (median, min) | ms, one ray per point | covered | covered after "
+          "augmentation (median, min) |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['view']} | {r['camera']} | {r['seen']} | {r['visible']} | {r['rays']} | "
               f"{r['rays'] / r['seen']:.3f} | {r['lp']:.1f} | {r['rays'] / r['lp']:.3f} | "
-              f"{r['ms']:.1f}, {r['ms_min']:.1f} | {r['pp_ms']:.1f} |")
+              f"{r['ms']:.1f}, {r['ms_min']:.1f} | {r['pp_ms']:.1f} | {r['covered']:.3f} | "
+              f"{np.median(r['augmented']):.3f}, {min(r['augmented']):.3f} |")
     ms = np.array([r["ms"] for r in rows])
     gap = np.array([r["rays"] / r["lp"] for r in rows])
     ratio = sum(r["rays"] for r in rows) / sum(r["seen"] for r in rows)
@@ -120,6 +147,9 @@ def main() -> None:
           f"candidates per view {np.mean([r['candidates'] for r in rows]):.0f}, of which "
           f"{np.mean([r['aimed_rays'] for r in rows]):.0f} aimed inside the {np.mean([r['aimed'] for r in rows]):.0f} "
           "voxels no point's ray reaches")
+    aug = np.concatenate([r["augmented"] for r in rows])
+    print(f"after the default training augmentation ({args.draws} draws per view): the min-cover rays traverse "
+          f"{np.median(aug):.3f} of the visible voxels (median; min {aug.min():.3f}, max {aug.max():.3f})")
     print("targets:", "met" if ms.max() <= 100 and gap.max() <= 1.15 else "NOT met")
 
 

@@ -21,6 +21,10 @@ Deliberate differences from the official code:
 - Outputs are sparse (voxel logits at the active voxels, read back per point) instead of a dense
   (B, C, 240, 180, 20) tensor.
 The convolutions do not wrap phi (neither do Cylinder3D's: spconv has no periodic padding).
+Checkpoints trained on spconv 1.x (the original release, whose submanifold convs of different kernels
+share one indice_key) load, but were trained on other convolutions: spconv 1.x reuses the key's first
+index pairs without checking the kernel, so e.g. a (3, 1, 3) conv ran the (1, 3, 3) neighbourhood
+(spconv's author in xinge008/Cylinder3D#102). Each conv here has its own key, as spconv 2.x requires.
 
 Checked once against the official Asymm_3d_spconv run through spconv 2.3.8 on the CPU (one thread,
 eval mode, that block's bn1 set to the identity): identical state-dict keys and shapes, and bitwise
