@@ -3,6 +3,7 @@ writer's rerun) sees the old file or the new one, never a partial one."""
 
 from __future__ import annotations
 
+import errno
 import os
 import re
 import shutil
@@ -109,24 +110,33 @@ def _remove(path: Path) -> None:
             path.unlink()
 
 
-def swap_directory(built: Path, target: Path, hold: Callable = nullcontext) -> None:
+def swap_directory(built: Path, target: Path, hold: Callable = nullcontext, exclusive: bool = False) -> None:
     """Rename the finished directory `built` to `target`, replacing what is there: that is renamed aside first
     and deleted after, with what earlier swaps killed midway left (moved_aside). A Ctrl-C or stop signal waits
     until both renames are done; a failed second rename puts the old `target` back. `hold()`: a context held
-    over the renames (the store's group locks)."""
+    over the renames (the store's group locks). With `exclusive`, a `target` that is there (another process
+    made it meanwhile) is kept and FileExistsError raised, in the one rename (an empty directory is replaced)."""
     aside = target.with_name(f".{target.name}.old-{os.getpid()}-{uuid.uuid4().hex[:8]}")
     swapped, moved = False, False
     try:
         with deferred_interrupts(), hold():
-            if os.path.lexists(target):
-                os.replace(target, aside)
-                moved = True
-            try:
-                os.replace(built, target)
-            except OSError:
-                if moved and not os.path.lexists(target):
-                    os.replace(aside, target)
-                raise
+            if exclusive:
+                try:
+                    os.rename(built, target)  # unlike a check before it, cannot replace what appears meanwhile
+                except OSError as e:
+                    if e.errno in (errno.EEXIST, errno.ENOTEMPTY, errno.ENOTDIR, errno.EISDIR):
+                        raise FileExistsError(errno.EEXIST, "exists", str(target)) from None
+                    raise
+            else:
+                if os.path.lexists(target):
+                    os.replace(target, aside)
+                    moved = True
+                try:
+                    os.replace(built, target)
+                except OSError:
+                    if moved and not os.path.lexists(target):
+                        os.replace(aside, target)
+                    raise
             swapped = True
     finally:
         if swapped:  # also when a Ctrl-C held back above is raised now

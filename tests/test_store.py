@@ -109,6 +109,32 @@ def test_rerun_is_a_no_op_and_a_different_calibration_is_refused(tmp_path):
     assert open_store(store)["scans"].attrs["count"] == 2
 
 
+def test_a_store_another_calib_made_meanwhile_is_kept(tmp_path, monkeypatch):
+    """Two calibs of one new path at once: the one that finishes second is refused, naming the path, and the
+    first one's store is kept as it was (before, the second replaced it, whatever its calibration)."""
+    from segprep.store import calib
+
+    first = tmp_path / "first.zarr"
+    write_calibration(FakeReader(tmp_path, n_scans=2), first, set(), PARAMS)
+    store = tmp_path / "s.zarr"
+    real = calib.write_table
+
+    def beside(group, name, columns):  # while this calib builds its store, the other one's lands at the path
+        if not store.exists():
+            shutil.copytree(first, store)
+        return real(group, name, columns)
+
+    monkeypatch.setattr(calib, "write_table", beside)
+    with pytest.raises(InputError, match=r"s.zarr: was created by another process while this one wrote the store, "
+                                         r"and is kept \(rerun to compare the calibrations\)"):
+        write_calibration(FakeReader(tmp_path), store, set(), PARAMS)
+    monkeypatch.undo()
+    assert _digest(store) == _digest(first)
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name != "samples") == ["first.zarr", "s.zarr"]
+    with pytest.raises(InputError, match="different calibration"):  # the rerun compares
+        write_calibration(FakeReader(tmp_path), store, set(), PARAMS)
+
+
 @pytest.mark.parametrize("fail", ["ctrl-c", "sigterm", "rename"])
 def test_overwrite_swaps_the_store_whole_or_keeps_the_old_one(tmp_path, monkeypatch, fail):
     """A Ctrl-C, or a scheduler's SIGTERM as `segprep calib` takes it, at the first rename of the swap is held

@@ -237,7 +237,11 @@ def atomic_store(path: str | Path, overwrite: bool):
         raise write_error(path, e, "cannot write the store") from None
     try:
         yield group
-        swap_directory(tmp, path, hold=lambda: _holding_every_group(path))
+        try:
+            swap_directory(tmp, path, hold=lambda: _holding_every_group(path), exclusive=not overwrite)
+        except FileExistsError:  # a calib beside this one was first: its store is kept
+            raise InputError(path, "was created by another process while this one wrote the store, and is kept "
+                                   "(rerun to compare the calibrations)") from None
     except OSError as e:
         shutil.rmtree(tmp, ignore_errors=True)
         raise write_error(path, e, "cannot write the store") from None
