@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import signal
 import sys
 import time
 import traceback
@@ -27,7 +28,7 @@ from segprep.cli import viz  # noqa: F401  (registers viz masks|rays|render|bev|
 from segprep.cli.app import app
 from segprep.errors import (
     InputError, PeerFailure, ProcessLost, SegprepWarning, TrainingDiverged, failure_line, is_corrupt_chunk)
-from segprep.interrupts import StopRequest, Stopped, stops_raise
+from segprep.interrupts import STOP_SIGNALS, StopRequest, Stopped, stops_raise
 
 __all__ = ["app", "main"]
 
@@ -49,6 +50,7 @@ def main() -> None:
     try:
         with stops as stop:
             code = app(standalone_mode=False)
+        exit_on_stop(code if isinstance(code, int) else 0)
     except Stopped as e:  # a stop signal to a STOPPED_AS_INTERRUPTED command: as Ctrl-C, with the signal's exit code
         typer.echo(interrupted_line(sys.argv[1:], f"stopped by {e.name}"), err=True)
         _exit(128 + e.signal)
@@ -161,14 +163,23 @@ def _command_words(argv: list[str]) -> list[str]:
     return words
 
 
+def exit_on_stop(code: int) -> None:
+    """From now on a stop signal finds the command done (SLURM's SIGTERM as a job ends): exit with its code at
+    once, instead of being killed during the interpreter's shutdown, exit 143 without a line, which a scheduler
+    takes for a failure and requeues."""
+    for s in STOP_SIGNALS:
+        signal.signal(s, lambda signum, frame: _exit(code))
+
+
 def _exit(code: int) -> None:
     """Exit after an error line, keeping it the only line. A zarr read that failed leaves coroutines pending
     on zarr's event loop; interpreter shutdown would print an "Exception ignored in" traceback or a "Task was
     destroyed" line for each. Everything segprep writes is closed by the time the error gets here (atomic
     writes, finally blocks, locks released with their files), so the shutdown is skipped. Child processes
     (DataLoader workers) would outlive a skipped shutdown by seconds, holding stderr open: stopped first."""
-    sys.stdout.flush()
-    sys.stderr.flush()
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(Exception):  # a closed pipe; a write the signal of exit_on_stop interrupted
+            stream.flush()
     mp = sys.modules.get("multiprocessing")
     if mp is not None:
         children = mp.active_children()

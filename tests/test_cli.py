@@ -105,6 +105,22 @@ def test_a_stop_signal_that_turned_into_another_error_is_still_the_stop_line(sig
     assert (r.returncode, r.stdout, r.stderr) == (code, "", f"error: stopped by {signame}\n")
 
 
+@pytest.mark.parametrize("args", [("--version",), ("synth", "--format", "semantickitti", "--scans", "1",
+                                                 "--image-scale", "0.05")])
+def test_a_stop_signal_after_the_command_finished_is_its_exit_code(args, tmp_path):
+    """SLURM's SIGTERM as a job ends can come while the interpreter shuts down, after the summary: the work is
+    done, so the exit code is the command's, not 143 without a line (a scheduler would requeue it). The signal
+    comes from an atexit handler here, which runs during that shutdown."""
+    script = ("import atexit, os, signal, time\n"
+              "atexit.register(lambda: (os.kill(os.getpid(), signal.SIGTERM), time.sleep(30)))\n"
+              "from segprep.cli import entry_point\n"
+              "entry_point()\n")
+    extra = ("--out", str(tmp_path / "d")) if args[0] == "synth" else ()
+    r = subprocess.run([sys.executable, "-c", script, *args, *extra], capture_output=True, text=True, timeout=120)
+    assert (r.returncode, r.stderr) == (0, ""), r.stderr
+    assert r.stdout.strip() == f"segprep {segprep.__version__}" if args[0] == "--version" else "wrote" in r.stdout
+
+
 @pytest.mark.parametrize("when", ["build", "delete of the old"])
 @pytest.mark.parametrize("command", ["synth", "export-sam"])
 def test_a_sigterm_leaves_the_old_output_or_the_new_one_and_nothing_half_built(command, when, tmp_path):
