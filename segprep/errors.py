@@ -124,7 +124,7 @@ def failure_line(e: BaseException, store: str | None = None) -> tuple[str, int]:
         return str(e), 1
     if isinstance(e, OSError):  # the environment failed (disk full, I/O error): the file, then the problem
         return (f"{e.filename}: " if e.filename else "") + str(e.strerror or e), 1
-    return f"{type(e).__name__}: {e}", 1
+    return f"{type(e).__name__}: {' '.join(str(e).split())}", 1  # one line (OpenCV's messages have several)
 
 
 def write_error(path: str | Path, e: OSError, what: str = "cannot write") -> Exception:

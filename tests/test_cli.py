@@ -337,3 +337,13 @@ def test_under_torchrun_a_bad_option_is_said_by_each_nodes_first_process(tmp_pat
         said[rank] = err.splitlines()
     assert said["0"] == said["2"] and said["3"] == [], said
     assert len(said["0"]) == 1 and said["0"][0].startswith(f"error: {tmp_path / 'missing.yaml'}: "), said
+
+
+def test_an_unexpected_failure_whose_message_has_several_lines_is_one_line():
+    """An error segprep did not foresee (OpenCV's assertions span lines) is still one line, exit 1."""
+    from segprep.errors import failure_line
+
+    line, code = failure_line(RuntimeError("OpenCV(5.1.0) loadsave.cpp:1313: error: (-215:Assertion failed)\n"
+                                           "  !buf.empty() in function 'imdecode_'\n"))
+    assert code == 1 and line == ("RuntimeError: OpenCV(5.1.0) loadsave.cpp:1313: error: (-215:Assertion failed) "
+                                  "!buf.empty() in function 'imdecode_'")

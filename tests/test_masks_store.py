@@ -560,6 +560,8 @@ def _damage(root: Path, store: Path, i: int, how: str) -> Path:
     elif how == "directory":
         image.unlink()
         image.mkdir()
+    elif how == "empty":
+        image.write_bytes(b"")
     return image
 
 
@@ -569,6 +571,7 @@ def _damage(root: Path, store: Path, i: int, how: str) -> Path:
     ("truncated", "truncated JPEG (no end-of-image marker)"),
     ("garbage", "cannot decode the image (corrupt, or not an image)"),
     ("png garbage", "cannot decode the image (corrupt, or not an image)"),
+    ("empty", "empty image file (0 bytes)"),  # was OpenCV's assertion, on two lines, naming no file
     ("resized", "image is 123x45 (WxH), the store's views table says 400x225 (images changed since calib?)"),
 ])
 def test_bad_image_is_one_line_and_keeps_earlier_shards(store, own_root, how, problem):

@@ -110,6 +110,8 @@ def read_image(path: Path, hw: tuple[int, int]) -> np.ndarray:
         raise InputError(path, "image not found") from None
     except OSError as e:
         raise InputError(path, f"cannot read the image ({e.strerror})") from None
+    if not data:  # OpenCV would fail an assertion, naming no file
+        raise InputError(path, "empty image file (0 bytes)")
     import cv2
 
     problem = truncation(data[:8], data)  # decoders "succeed" on truncated files
