@@ -495,6 +495,33 @@ def test_overwrite_waits_for_no_one_and_refuses_a_group_in_use(store, root):
     assert open_store(store)["masks"].attrs["parameters"] == {"n": 4}
 
 
+def test_a_store_replaced_while_the_job_reads_it_is_refused_before_anything_is_written(store, root, monkeypatch,
+                                                                                        tmp_path):
+    """A `calib --overwrite` that lands while masks checks its images (on nuScenes: minutes of stats), before the
+    group's lock keeps it off: the job read the old store's views and would write their masks into the new store
+    as if they were its own. It is refused, naming the store, and nothing is written into the new one."""
+    import segprep.masks.run as masks_run
+
+    real = masks_run._check_images_exist
+    other = tmp_path / "other.zarr"
+    shutil.copytree(store, other)
+
+    def check_then_replace(*args, **kwargs):  # the swap of `calib --overwrite`: another directory at the path
+        real(*args, **kwargs)
+        os.rename(store, tmp_path / "old.zarr")
+        os.rename(other, store)
+
+    monkeypatch.setattr(masks_run, "_check_images_exist", check_then_replace)
+    before = tree_digest(other)
+    with pytest.raises(InputError, match=r"s.zarr: was replaced \(a `segprep calib --overwrite`\?\) while this job "
+                                         r"read it, before it began to write: rerun the job on the new store"):
+        run_masks(store, root, FakeGenerator(), views_per_shard=2)
+    monkeypatch.undo()
+    assert tree_digest(store) == before and not (store / "masks").exists()
+    run_masks(store, root, FakeGenerator(), views_per_shard=2)  # the rerun
+    assert open_store(store)["masks"]["done"][...].all()
+
+
 def test_resume_with_other_parameters_is_refused(store, root):
     run_masks(store, root, FakeGenerator(), views_per_shard=2)
     before = digest(store)

@@ -553,6 +553,56 @@ def test_bad_masks_of_another_dataset(nus, kitti, store, tmp_path):
     assert not (store / "rays").exists()
 
 
+@pytest.mark.parametrize("group, store_masks", [("masks", False), ("rays", False), ("rays", True)])
+def test_a_resume_of_a_group_made_for_other_views_says_so(nus, kitti, store, tmp_path, group, store_masks):
+    """--resume on a group copied from a store of other views (2 KITTI views here, 12 in the store) is refused as
+    such: before, the resumed rows were matched against the group's `done` (a numpy broadcast error, exit 1), or,
+    beside the store's own masks, the rays' segment ids were said to be stale."""
+    foreign = tmp_path / "k.zarr"
+    shutil.copytree(kitti[1], foreign)
+    add_masks(foreign, kitti[0], per_shard=1)
+    if group == "rays":
+        run_rays(foreign, kitti[0], views_per_shard=1)
+    if store_masks:
+        add_masks(store, nus[0])
+    shutil.copytree(foreign / group, store / group)
+    before = digest(store, group)
+    args = (["masks", "--dataset", "nuscenes", "--root", nus[0], "--store", store, "--generator", "slic"]
+            if group == "masks" else ["rays", "--dataset", "nuscenes", "--root", nus[0], "--store", store])
+    line = one_error_line(cli(*args, "--resume"))
+    assert line.startswith(f"error: {store / group}: was computed for other views than the store's (another "
+                           "dataset, split or calibration)"), line
+    assert digest(store, group) == before
+
+
+@pytest.mark.parametrize("when", ["while the scans are checked", "between the group's creation and its lock"])
+def test_a_store_replaced_while_the_job_starts_is_refused(nus, store, tmp_path, monkeypatch, when):
+    """A `calib --overwrite` swap before the rays group's lock keeps it off (the job has read the old store's
+    views and calibration): refused, naming the store; the store now at the path is left as it came."""
+    import segprep.rays.run as rays_run
+    from segprep.store.sharded import ShardedGroup
+
+    other = tmp_path / "other.zarr"
+    shutil.copytree(store, other)
+    before = tree_digest(other)
+
+    def replace():
+        os.rename(store, tmp_path / "old.zarr")
+        os.rename(other, store)
+
+    if when == "while the scans are checked":
+        real = rays_run.rows_to_compute
+        monkeypatch.setattr(rays_run, "rows_to_compute", lambda *a, **k: (real(*a, **k), replace())[0])
+    else:
+        real = ShardedGroup._create
+        monkeypatch.setattr(ShardedGroup, "_create", staticmethod(lambda *a, **k: (real(*a, **k), replace())[0]))
+    with pytest.raises(InputError, match=r"s.zarr: was replaced \(a `segprep calib --overwrite`\?\) while this job "
+                                         r"read it, before it began to write: rerun the job on the new store"):
+        run_rays(store, nus[0], views_per_shard=2)
+    monkeypatch.undo()
+    assert tree_digest(store) == before and not (store / "rays").exists()
+
+
 def test_bad_masks_with_other_parameters(nus, store):
     root = nus[0]
     add_masks(store, root)

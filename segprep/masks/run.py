@@ -22,7 +22,7 @@ from segprep.errors import file_stat
 from segprep.masks.store import open_masks, pack
 from segprep.prefetch import Prefetcher
 from segprep.store import open_store
-from segprep.store.sharded import rows_to_compute, warn_if_left_undone
+from segprep.store.sharded import rows_to_compute, store_identity, warn_if_left_undone
 
 # Test hook: seconds to sleep after each shard is written (lets tests interrupt a run between shards).
 SHARD_DELAY_ENV = "SEGPREP_MASKS_SHARD_DELAY"
@@ -64,6 +64,7 @@ def run_masks(
     """
     store, root = Path(store), Path(root)
     t_start = time.perf_counter()
+    opened_as = store_identity(store)  # before the views are read: a store replaced meanwhile is refused at open
     top = open_store(store, mode="r", dataset=dataset, reads=())  # its own group: open_masks checks it
     images = top["views"]["image"][...].tolist()
     hw = np.asarray(top["views"]["hw"][...], dtype=np.int64)
@@ -71,7 +72,7 @@ def run_masks(
     _check_images_exist(store, top, root, images, mode, shard, views_per_shard)
 
     with open_masks(store, top, generator, mode=mode, shard=shard, views_per_shard=views_per_shard,
-                    durable=durable) as group:
+                    durable=durable, opened_as=opened_as) as group:
         kmax = int(group.group.attrs["kmax"])
         plan, skipped = group.pending()
         order = [i for rows in plan.values() for i in rows]

@@ -33,7 +33,8 @@ from segprep.rays.store import (
 )
 from segprep.store import child_groups, open_store
 from segprep.store.calib import StoreScans, read_view_calibration
-from segprep.store.sharded import ShardedGroup, hold_for_reading, rows_to_compute, warn_if_left_undone
+from segprep.store.sharded import (
+    ShardedGroup, hold_for_reading, rows_to_compute, store_identity, views_fingerprint, warn_if_left_undone)
 from segprep.voxel_grid import VoxelGrid
 
 # Test hook: seconds to sleep after each shard is written (lets tests interrupt a run between shards).
@@ -61,6 +62,8 @@ def _check_resume_masks(top, where: Path, masks_id: int, mode: str, shard: tuple
         return
     try:
         rays = top[GROUP]
+        if rays.attrs.get("views_fingerprint") != views_fingerprint(top["views"]):
+            return  # rays of other views: ShardedGroup.open says that
         done = np.asarray(rays["done"][...], dtype=bool)
         source = np.asarray(rays["masks_source"][...], dtype=np.int64)
     except Exception:
@@ -96,6 +99,7 @@ def run_rays(
     store, root = Path(store), Path(root)
     t_start = time.perf_counter()
     check_parameters(method, stride, near, far, samples, margin)
+    opened_as = store_identity(store)  # before the store is read: a store replaced meanwhile is refused at open
     top = open_store(store, mode="r", dataset=dataset, reads=("masks",))  # rays: ShardedGroup.open checks it
     dataset = top.attrs["segprep"]["dataset"]
     grid = grid or VoxelGrid.preset(dataset)
@@ -135,7 +139,7 @@ def run_rays(
         per_view: list[dict] = []
         compute = 0.0
         with open_rays(store, params, capacity, mode=mode, shard=shard, views_per_shard=views_per_shard,
-                       durable=durable) as group:
+                       durable=durable, opened_as=opened_as) as group:
             plan, skipped = group.pending()
             order = [i for rows in plan.values() for i in rows]
             shards_written = 0
@@ -264,6 +268,7 @@ def run_segments_only(
     """(Re)fill the segment ids of finished rays from the store's masks; the rays stay as they are."""
     store = Path(store)
     t_start = time.perf_counter()
+    opened_as = store_identity(store)
     top = open_store(store, mode="r", dataset=dataset, reads=("masks", GROUP))
     if GROUP not in child_groups(top):
         raise InputError(store, "has no rays group (run `segprep rays` first)")
@@ -285,7 +290,8 @@ def run_segments_only(
         filled = unchanged = waiting = not_computed = shards_written = 0
         held: list[int] = []  # shards another process was writing
         group = ShardedGroup.open(store, GROUP, ray_columns(capacity), attributes, mode="resume", shard=shard,
-                                  views_per_shard=per_shard, durable=durable, recompute_lost=False)
+                                  views_per_shard=per_shard, durable=durable, recompute_lost=False,
+                                  opened_as=opened_as)
         with group:
             owned = group.owned_shards()
             for j in progress(owned):

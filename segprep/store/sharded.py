@@ -156,6 +156,23 @@ def warn_if_left_undone(group: ShardedGroup, held: list[int]) -> None:
             "done: if that process stopped, run this command again with --resume"), stacklevel=3)
 
 
+def store_identity(store: str | Path) -> tuple[int, int] | None:
+    """(device, inode) of the store's directory, None where it cannot be stat'ed: a `calib --overwrite` puts
+    another directory at the path. A job takes it before it reads the store and hands it to ShardedGroup.open,
+    which refuses a store replaced before the job's lock held it off."""
+    try:
+        st = os.stat(store)
+    except OSError:
+        return None
+    return st.st_dev, st.st_ino
+
+
+def _refuse_if_replaced(store: Path, opened_as: tuple[int, int] | None) -> None:
+    if opened_as is not None and store_identity(store) != opened_as:
+        raise InputError(store, "was replaced (a `segprep calib --overwrite`?) while this job read it, before it "
+                                "began to write: rerun the job on the new store")
+
+
 def hold_for_reading(store: str | Path, name: str) -> FileLock | None:
     """A shared hold on group `name`'s use lock for a process that reads the group as it runs (segprep train):
     while it lasts, an --overwrite that would replace the group is refused (release() ends it). None where the
@@ -290,11 +307,14 @@ class ShardedGroup:
     @classmethod
     def open(cls, store: str | Path, name: str, columns: list[Column], attributes: dict, *, mode: str = "create",
              shard: tuple[int, int] = (0, 1), views_per_shard: int | None = None,
-             durable: bool = True, recompute_lost: bool = True) -> ShardedGroup:
+             durable: bool = True, recompute_lost: bool = True,
+             opened_as: tuple[int, int] | None = None) -> ShardedGroup:
         """Create, join, resume or replace group `name` of the store at `store` (already checked).
 
         `views_per_shard` None: the existing group's, or DEFAULT_VIEWS_PER_SHARD for a new one.
         `recompute_lost` False: a "resume" that does not compute shards refuses lost files as "create" does.
+        `opened_as`: the store_identity the caller saw before it read the store (its views, images, scans): a
+        store replaced since, before this group's lock keeps a `calib --overwrite` off, is refused (InputError).
         """
         store = Path(store)
         if mode not in MODES:
@@ -309,6 +329,7 @@ class ShardedGroup:
         reserved = {"done"} & {c.name for c in columns}
         if reserved:
             raise ValueError(f"column names reserved by the writer: {sorted(reserved)}")
+        _refuse_if_replaced(store, opened_as)  # before anything is written into the new store
         root = zarr.open_group(store=AtomicLocalStore(store, durable=durable), mode="r+", zarr_format=3)
         views = root["views"]
         rows = int(views.attrs["count"])
@@ -351,8 +372,9 @@ class ShardedGroup:
                     cls._replace(gpath, tmp, use_lock)
                     exists = False
                 elif problem:
-                    raise InputError(gpath, f"{problem}; run with the same parameters to continue it, or use "
-                                            "--overwrite to recompute it")
+                    raise InputError(gpath, f"{problem}; {recompute_hint(name)}" if problem == OTHER_VIEWS else
+                                     f"{problem}; run with the same parameters to continue it, or use --overwrite "
+                                     "to recompute it")
                 elif mode == "overwrite":
                     recompute = True  # N > 1, same attributes: keep the others' shards, redo ours
                     lost = missing_shard_files(gpath, root[name])  # the others' are told
@@ -367,7 +389,12 @@ class ShardedGroup:
                                                 "continue, or --overwrite to recompute them)")
             if not exists:
                 cls._create(store, tmp, name, wanted, columns, rows, views_per_shard, durable)
-            use_lock.acquire(exclusive=False, blocking=True)  # converts an exclusive lock taken above
+            try:
+                use_lock.acquire(exclusive=False, blocking=True)  # converts an exclusive lock taken above
+            except FileNotFoundError:  # the lock directory is gone: a new store without one may be at the path
+                _refuse_if_replaced(store, opened_as)
+                raise
+            _refuse_if_replaced(store, opened_as)  # again: a swap between that check and this lock
             group = zarr.open_group(store=AtomicLocalStore(gpath, durable=durable), mode="r+", zarr_format=3)
         except BaseException:
             use_lock.release()
@@ -414,8 +441,8 @@ class ShardedGroup:
         diff = _first_difference(have, wanted)
         if diff:
             key, old, new = diff
-            if key in ("count", "views_fingerprint"):
-                return "was computed for other views (another dataset, split or calibration)"
+            if key in ("count", "views_fingerprint"):  # no parameters would continue it
+                return OTHER_VIEWS
             key = key.removeprefix("parameters.")
             return f"was made with {key}={json.dumps(old)}, this run has {key}={json.dumps(new)}"
         try:
@@ -639,6 +666,9 @@ class ShardedGroup:
         self.close()
 
 
+OTHER_VIEWS = "was computed for other views than the store's (another dataset, split or calibration)"
+
+
 def recompute_hint(name: str) -> str:
     """How to recompute group `name`: its command's --overwrite (masks and rays are named as theirs)."""
     return f"recompute it with `segprep {name} --overwrite`" if name in ("masks", "rays") else \
@@ -690,7 +720,7 @@ def rows_to_compute(store: Path, top, name: str, rows: int, mode: str, shard: tu
         try:
             existing = top[name]
             per_shard = per_shard or int(existing.attrs["views_per_shard"])
-            if mode == "resume":
+            if mode == "resume" and existing["done"].shape == (rows,):  # else made for other views: open says so
                 done = np.asarray(existing["done"][...], dtype=bool)
                 for row, _ in missing_shard_files(Path(store) / name, existing):
                     first = row - row % per_shard

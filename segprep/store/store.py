@@ -25,7 +25,7 @@ from segprep.store.integrity import (
     missing_shard_files, missing_table_files, unreadable_metadata)
 from segprep.store.schema import SCHEMA_VERSION, describe_group, has_schema, schema_errors
 from segprep.store.sharded import (
-    WORK_DIR, hold_every_group, incomplete_error, recompute_hint, resume_hint, views_fingerprint)
+    OTHER_VIEWS, WORK_DIR, hold_every_group, incomplete_error, recompute_hint, resume_hint, views_fingerprint)
 
 ROW_CHUNK = 4096  # rows per chunk of the per-view / per-scan tables
 TABLES = ("views", "scans")  # the groups calib writes, which store.schema.json requires
@@ -142,8 +142,7 @@ def _group_problem(path: Path, name: str, group: zarr.Group, views: int,
         if "views_fingerprint" in attrs:  # a view-sharded group (masks, rays)
             rows = {attrs.get("count"), *(a.shape[0] for a in arrays.values())}
             if rows != {views} or attrs["views_fingerprint"] != fingerprint():
-                return InputError(path / name, f"was computed for other views than the store's (another dataset, "
-                                               f"split or calibration); {recompute_hint(name)}")
+                return InputError(path / name, f"{OTHER_VIEWS}; {recompute_hint(name)}")
         lost = missing_shard_files(path / name, group, arrays)
     except InputError as e:
         return e
