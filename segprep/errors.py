@@ -112,8 +112,14 @@ def is_corrupt_chunk(e: BaseException) -> bool:
 
 
 def failure_line(e: BaseException, store: str | None = None) -> tuple[str, int]:
-    """How the CLI tells a failure: the text after "error: " and the exit code (2: bad input, 1: the rest).
-    `store`: the command's --store, named for a corrupt chunk."""
+    """How the CLI tells a failure: the text after "error: ", on one line (OpenCV's and zarr's messages span
+    several), and the exit code (2: bad input, 1: the rest). `store`: the command's --store, named for a corrupt
+    chunk."""
+    text, code = _failure(e, store)
+    return " ".join(text.split()), code
+
+
+def _failure(e: BaseException, store: str | None) -> tuple[str, int]:
     if isinstance(e, InputError):
         return e.message, 2
     if is_corrupt_chunk(e):  # a read that does not name its array: `inspect --verify` finds the file
@@ -124,7 +130,7 @@ def failure_line(e: BaseException, store: str | None = None) -> tuple[str, int]:
         return str(e), 1
     if isinstance(e, OSError):  # the environment failed (disk full, I/O error): the file, then the problem
         return (f"{e.filename}: " if e.filename else "") + str(e.strerror or e), 1
-    return f"{type(e).__name__}: {' '.join(str(e).split())}", 1  # one line (OpenCV's messages have several)
+    return f"{type(e).__name__}: {e}", 1
 
 
 def write_error(path: str | Path, e: OSError, what: str = "cannot write") -> Exception:

@@ -598,7 +598,7 @@ def _damage(root: Path, store: Path, i: int, how: str) -> Path:
     ("truncated", "truncated JPEG (no end-of-image marker)"),
     ("garbage", "cannot decode the image (corrupt, or not an image)"),
     ("png garbage", "cannot decode the image (corrupt, or not an image)"),
-    ("empty", "empty image file (0 bytes)"),  # was OpenCV's assertion, on two lines, naming no file
+    ("empty", "empty image file (0 bytes)"),  # was OpenCV's assertion, on two lines, found at its shard
     ("resized", "image is 123x45 (WxH), the store's views table says 400x225 (images changed since calib?)"),
 ])
 def test_bad_image_is_one_line_and_keeps_earlier_shards(store, own_root, how, problem):
@@ -609,12 +609,19 @@ def test_bad_image_is_one_line_and_keeps_earlier_shards(store, own_root, how, pr
         r = fake(store, own_root)
     assert r.returncode == 2, r.stderr
     assert r.stderr.strip().splitlines() == [f"error: {image}: {problem}"]
-    if how in ("missing", "directory"):  # found before anything is written
+    if how in ("missing", "directory", "empty"):  # found before anything is written
         assert not (store / "masks").exists()
     else:
         done = open_store(store)["masks"]["done"][...]
         assert done[:4].all() and not done[4:].any()  # shards 0, 1 written; shard 2 (views 4, 5) not
         assert not (store / "masks" / "segments" / "c" / "2").exists() and not temp_files(store)
+
+
+def test_an_image_emptied_during_the_job_is_named(tmp_path):
+    path = tmp_path / "a.jpg"
+    path.write_bytes(b"")
+    with pytest.raises(InputError, match=r"a.jpg: empty image file \(0 bytes\)"):
+        read_image(path, (10, 20))
 
 
 def test_truncated_png_is_refused(tmp_path):

@@ -575,32 +575,42 @@ def test_a_resume_of_a_group_made_for_other_views_says_so(nus, kitti, store, tmp
     assert digest(store, group) == before
 
 
-@pytest.mark.parametrize("when", ["while the scans are checked", "between the group's creation and its lock"])
+@pytest.mark.parametrize("when", ["while the scans are checked", "before the lock directory is made",
+                                  "between the group's creation and its lock",
+                                  "between the group's creation and its lock, into a store with locks"])
 def test_a_store_replaced_while_the_job_starts_is_refused(nus, store, tmp_path, monkeypatch, when):
-    """A `calib --overwrite` swap before the rays group's lock keeps it off (the job has read the old store's
-    views and calibration): refused, naming the store; the store now at the path is left as it came."""
+    """A `calib --overwrite` swap before the rays group's locks keep it off (the job has read the old store's
+    views and calibration): refused, naming the store, wherever it lands; nothing is written into the store now
+    at the path (a lock file at most), and the rerun works."""
     import segprep.rays.run as rays_run
-    from segprep.store.sharded import ShardedGroup
+    import segprep.store.sharded as sharded
 
     other = tmp_path / "other.zarr"
     shutil.copytree(store, other)
+    if when.endswith("with locks"):  # a store jobs ran on: the job's use lock is taken, then the check refuses
+        (other / ".segprep" / "locks").mkdir(parents=True)
     before = tree_digest(other)
 
     def replace():
         os.rename(store, tmp_path / "old.zarr")
         os.rename(other, store)
 
+    def then_replace(function):
+        return lambda *a, **k: (function(*a, **k), replace())[0]
+
     if when == "while the scans are checked":
-        real = rays_run.rows_to_compute
-        monkeypatch.setattr(rays_run, "rows_to_compute", lambda *a, **k: (real(*a, **k), replace())[0])
+        monkeypatch.setattr(rays_run, "rows_to_compute", then_replace(rays_run.rows_to_compute))
+    elif when == "before the lock directory is made":
+        monkeypatch.setattr(sharded, "_lock_dir", lambda s, real=sharded._lock_dir: (replace(), real(s))[1])
     else:
-        real = ShardedGroup._create
-        monkeypatch.setattr(ShardedGroup, "_create", staticmethod(lambda *a, **k: (real(*a, **k), replace())[0]))
+        monkeypatch.setattr(sharded.ShardedGroup, "_create", staticmethod(then_replace(sharded.ShardedGroup._create)))
     with pytest.raises(InputError, match=r"s.zarr: was replaced \(a `segprep calib --overwrite`\?\) while this job "
                                          r"read it, before it began to write: rerun the job on the new store"):
         run_rays(store, nus[0], views_per_shard=2)
     monkeypatch.undo()
     assert tree_digest(store) == before and not (store / "rays").exists()
+    run_rays(store, nus[0], views_per_shard=2)
+    assert open_store(store)["rays"]["done"][...].all()
 
 
 def test_bad_masks_with_other_parameters(nus, store):

@@ -21,6 +21,7 @@ JPEG_START = b"\xff\xd8"
 JPEG_END = b"\xff\xd9"
 TAIL_BYTES = 4096  # read from the end of a file for `truncation`, more while it is all padding
 PADDING = b"\x00\r\n\t "  # bytes some writers leave after a JPEG's end-of-image marker
+EMPTY_IMAGE = "empty image file (0 bytes)"
 # JPEG frame headers (SOF0-3, 5-7, 9-11, 13-15) carry the image size; DHT (C4), JPG (C8), DAC (CC) do not
 _SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
 
@@ -111,7 +112,7 @@ def read_image(path: Path, hw: tuple[int, int]) -> np.ndarray:
     except OSError as e:
         raise InputError(path, f"cannot read the image ({e.strerror})") from None
     if not data:  # OpenCV would fail an assertion, naming no file
-        raise InputError(path, "empty image file (0 bytes)")
+        raise InputError(path, EMPTY_IMAGE)
     import cv2
 
     problem = truncation(data[:8], data)  # decoders "succeed" on truncated files

@@ -17,8 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from segprep.datasets.image_files import read_image
-from segprep.errors import file_stat
+from segprep.datasets.image_files import EMPTY_IMAGE, read_image
+from segprep.errors import InputError, file_stat
 from segprep.masks.store import open_masks, pack
 from segprep.prefetch import Prefetcher
 from segprep.store import open_store
@@ -30,9 +30,10 @@ SHARD_DELAY_ENV = "SEGPREP_MASKS_SHARD_DELAY"
 
 def _check_images_exist(store: Path, top, root: Path, images: list[str], mode: str, shard: tuple[int, int],
                         per_shard: int | None) -> None:
-    """Fail fast, before the group is created or changed, when an image this run needs is missing."""
+    """Fail fast, before the group is created or changed, when an image this run needs is missing or empty."""
     for i in np.flatnonzero(rows_to_compute(store, top, "masks", len(images), mode, shard, per_shard)):
-        file_stat(root / images[i], "image not found")
+        if file_stat(root / images[i], "image not found").st_size == 0:
+            raise InputError(root / images[i], EMPTY_IMAGE)
 
 
 def _write_and_release(group, j: int, data: dict, claim) -> None:

@@ -427,7 +427,11 @@ def export_sam(out: str | Path, variant: str, model_type: str | None = None, che
         if tiny:
             meta["checksums"]["tiny_config.json"] = sha256_file(tmp / "tiny_config.json")
             (tmp / MODEL_JSON).write_text(json.dumps(meta, indent=1) + "\n")
-        swap_directory(tmp, out)
+        try:
+            swap_directory(tmp, out, exclusive=not overwrite)
+        except FileExistsError:
+            raise InputError(out, "was filled by another process while this one exported the model, and is "
+                                  "kept") from None
     except Exception as e:
         ose = os_error_in(e)  # disk full / no permission while writing: one line naming the model directory
         if ose is None or isinstance(e, InputError):

@@ -34,6 +34,9 @@ all the machines: local disks, NFSv4, Lustre mounted with -o flock)
     `<group>.use.lock`     held shared by every writer for its lifetime; replacing or deleting the
                            group needs it exclusively, so --overwrite never pulls a group from
                            under a running writer.
+    `calib --overwrite` takes every group's use and create locks (hold_every_group) to replace the
+    whole store; a job checks, under its create lock and again under its use lock, that the store is
+    still the one it read (store_identity).
     `<group>.shard-<j>.lock`  held exclusively while shard j is computed and written; a second
                            writer of the same shard gets ShardHeld: the jobs leave the shard to
                            the holder and go on with their other shards.
@@ -157,13 +160,16 @@ def warn_if_left_undone(group: ShardedGroup, held: list[int]) -> None:
 
 
 def store_identity(store: str | Path) -> tuple[int, int] | None:
-    """(device, inode) of the store's directory, None where it cannot be stat'ed: a `calib --overwrite` puts
-    another directory at the path. A job takes it before it reads the store and hands it to ShardedGroup.open,
-    which refuses a store replaced before the job's lock held it off."""
+    """(device, inode) of the store's directory, None where there is none: a `calib --overwrite` puts another
+    directory at the path. A job takes it before it reads the store and hands it to ShardedGroup.open, which
+    refuses a store replaced before the group's locks kept calib off. On NFS a client may cache the lookup for
+    seconds: a swap made on another machine just before can be missed (the locks still refuse any after)."""
     try:
         st = os.stat(store)
-    except OSError:
-        return None
+    except OSError as e:
+        if e.errno in (errno.ENOENT, errno.ESTALE, errno.ENOTDIR):
+            return None
+        raise
     return st.st_dev, st.st_ino
 
 
@@ -190,13 +196,13 @@ def hold_for_reading(store: str | Path, name: str) -> FileLock | None:
 
 
 def hold_every_group(store: str | Path) -> list[FileLock]:
-    """Exclusive holds on the use locks of all the store's groups, for replacing the whole store (calib
+    """Exclusive holds on the use and create locks of all the store's groups, for replacing the whole store (calib
     --overwrite): InputError naming a group that a segprep process is writing or reading. Release them after.
     Lock files that cannot be opened or locked (a read-only store, no flock) guard nothing and are passed over."""
     path = _lock_path(store)
     holds: list[FileLock] = []
     try:
-        for f in sorted(path.glob("*.use.lock")) if path.is_dir() else ():
+        for f in sorted([*path.glob("*.use.lock"), *path.glob("*.create.lock")]) if path.is_dir() else ():
             lock = FileLock(f)
             try:
                 free = lock.acquire(exclusive=True, blocking=False)
@@ -204,7 +210,7 @@ def hold_every_group(store: str | Path) -> list[FileLock]:
                 continue
             if not free:
                 lock.release()
-                raise InputError(Path(store) / f.name.removesuffix(".use.lock"), "is in use by another segprep "
+                raise InputError(Path(store) / f.name.split(".")[0], "is in use by another segprep "
                                  "process (a masks / rays job writing it, or a train run reading it); not replacing "
                                  "the store (stop that job first)")
             holds.append(lock)
@@ -343,6 +349,7 @@ class ShardedGroup:
         lost: list[tuple[int, str]] = []  # (first row, file) absent from a resumed group's written shards
         create_lock.acquire(exclusive=True, blocking=True)
         try:
+            _refuse_if_replaced(store, opened_as)  # a swap before this lock, which calib's swap waits for
             tmp = store / WORK_DIR / "tmp"
             _remove_stale(tmp, name)  # staging or trash a killed process left behind
             exists = (gpath / "zarr.json").is_file()
@@ -391,10 +398,11 @@ class ShardedGroup:
                 cls._create(store, tmp, name, wanted, columns, rows, views_per_shard, durable)
             try:
                 use_lock.acquire(exclusive=False, blocking=True)  # converts an exclusive lock taken above
-            except FileNotFoundError:  # the lock directory is gone: a new store without one may be at the path
+            except Exception:  # e.g. no lock directory: a new store, without one, may be at the path now
                 _refuse_if_replaced(store, opened_as)
                 raise
-            _refuse_if_replaced(store, opened_as)  # again: a swap between that check and this lock
+            # a calib that listed the lock files before this job made its own swapped meanwhile
+            _refuse_if_replaced(store, opened_as)
             group = zarr.open_group(store=AtomicLocalStore(gpath, durable=durable), mode="r+", zarr_format=3)
         except BaseException:
             use_lock.release()
@@ -720,7 +728,8 @@ def rows_to_compute(store: Path, top, name: str, rows: int, mode: str, shard: tu
         try:
             existing = top[name]
             per_shard = per_shard or int(existing.attrs["views_per_shard"])
-            if mode == "resume" and existing["done"].shape == (rows,):  # else made for other views: open says so
+            # a group of other views is refused by ShardedGroup.open, which says so
+            if mode == "resume" and existing.attrs.get("views_fingerprint") == views_fingerprint(top["views"]):
                 done = np.asarray(existing["done"][...], dtype=bool)
                 for row, _ in missing_shard_files(Path(store) / name, existing):
                     first = row - row % per_shard

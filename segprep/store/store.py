@@ -223,7 +223,7 @@ def _holding_every_group(path: Path):
 def atomic_store(path: str | Path, overwrite: bool):
     """Yield a fresh Zarr v3 group that replaces `path` only if the block completes (swap_directory)."""
     path = Path(path)
-    if path.exists() and not overwrite:
+    if os.path.lexists(path) and not overwrite:  # a dangling link too: the exclusive swap would not replace it
         raise InputError(path, "already exists (use --overwrite to replace it)")
     for hold in hold_every_group(path):  # fail fast, before the new store is built; held again for the swap
         hold.release()

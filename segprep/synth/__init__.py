@@ -70,7 +70,10 @@ def synthesize(format: str, out: str | Path, scans: int = 2, sequences: int = 1,
             write_kitti(tmp, scans=scans, sequences=sequences, seed=seed, image_scale=image_scale,
                         scribbles=format == "scribblekitti")
         _check_target(out, overwrite)  # again: files put there while rendering are somebody's too
-        swap_directory(tmp, out)  # the old dataset's links are unlinked, not followed
+        try:  # the old dataset's links are unlinked, not followed; without overwrite, nothing is replaced
+            swap_directory(tmp, out, exclusive=not overwrite)
+        except FileExistsError:
+            raise InputError(out, "was filled by another process while synth wrote the dataset, and is kept") from None
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
