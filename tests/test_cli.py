@@ -340,10 +340,15 @@ def test_under_torchrun_a_bad_option_is_said_by_each_nodes_first_process(tmp_pat
 
 
 def test_an_unexpected_failure_whose_message_has_several_lines_is_one_line():
-    """An error segprep did not foresee (OpenCV's assertions span lines) is still one line, exit 1."""
+    """An error segprep did not foresee (OpenCV's assertions span lines), or one it tells with a library's message
+    inside, is still one line."""
     from segprep.errors import failure_line
 
     line, code = failure_line(RuntimeError("OpenCV(5.1.0) loadsave.cpp:1313: error: (-215:Assertion failed)\n"
                                            "  !buf.empty() in function 'imdecode_'\n"))
     assert code == 1 and line == ("RuntimeError: OpenCV(5.1.0) loadsave.cpp:1313: error: (-215:Assertion failed) "
                                   "!buf.empty() in function 'imdecode_'")
+    from segprep.errors import InputError
+
+    line, code = failure_line(InputError("s.zarr", "cannot open the store (ValueError: line one\n  line two)"))
+    assert code == 2 and line == "s.zarr: cannot open the store (ValueError: line one line two)"

@@ -200,6 +200,25 @@ def test_bad_inputs_are_input_errors(tmp_path):
     assert select_providers("auto")[-1] == "CPUExecutionProvider"
 
 
+def test_a_model_directory_another_process_made_meanwhile_is_kept(tmp_path, monkeypatch):
+    """Without --overwrite, what another export put at --out while this one built its own is kept (before, the
+    swap replaced it), and this one is refused naming the path."""
+    import segprep.sam.export as export
+
+    out = tmp_path / "model"
+
+    def export_and_be_overtaken(model, variant, model_type, arch, built, *rest):
+        (built / "model.json").write_text("{}")
+        out.mkdir()
+        (out / "model.json").write_text('{"theirs": 1}')
+        return {"checksums": {}}
+
+    monkeypatch.setattr(export, "export_model", export_and_be_overtaken)
+    with pytest.raises(InputError, match=r"model: was filled by another process while this one exported the model"):
+        export.export_sam(out, "sam", tiny=True)
+    assert [p.name for p in tmp_path.iterdir()] == ["model"] and (out / "model.json").read_text() == '{"theirs": 1}'
+
+
 def test_resized_shape_matches_official():
     from segment_anything.utils.transforms import ResizeLongestSide
 

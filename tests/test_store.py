@@ -109,6 +109,38 @@ def test_rerun_is_a_no_op_and_a_different_calibration_is_refused(tmp_path):
     assert open_store(store)["scans"].attrs["count"] == 2
 
 
+@pytest.mark.parametrize("lock", ["masks.use.lock", "rays.create.lock"])
+def test_overwrite_is_refused_while_a_job_uses_a_group_or_opens_it(tmp_path, lock):
+    """A job holds its group's use lock while it runs, and its create lock while it opens the group (where it
+    checks that the store is still the one it read): calib --overwrite is refused under either."""
+    from segprep.file_lock import FileLock
+
+    store = tmp_path / "s.zarr"
+    write_calibration(FakeReader(tmp_path), store, set(), PARAMS)
+    (store / ".segprep" / "locks").mkdir(parents=True)
+    held = FileLock(store / ".segprep" / "locks" / lock)
+    held.acquire(exclusive=lock.endswith("create.lock"), blocking=True)
+    try:
+        with pytest.raises(InputError, match=rf"s.zarr/{lock.split('.')[0]}: is in use by another segprep process"):
+            write_calibration(FakeReader(tmp_path, n_scans=2), store, set(), PARAMS, overwrite=True)
+    finally:
+        held.release()
+    assert open_store(store)["scans"].attrs["count"] == 3  # the old store
+    write_calibration(FakeReader(tmp_path, n_scans=2), store, set(), PARAMS, overwrite=True)
+    assert open_store(store)["scans"].attrs["count"] == 2
+
+
+def test_a_store_path_that_is_a_link_to_nothing_is_refused_before_the_scans_are_read(tmp_path):
+    store = tmp_path / "s.zarr"
+    store.symlink_to(tmp_path / "gone.zarr")
+    reader = FakeReader(tmp_path)
+    reader.verify = None  # reading a scan would fail: the refusal comes first
+    for overwrite in (False, True):
+        with pytest.raises(InputError, match=r"s.zarr: is a symbolic link to nothing \(.*gone.zarr\); remove it"):
+            write_calibration(reader, store, set(), PARAMS, overwrite=overwrite)
+    assert store.is_symlink() and sorted(p.name for p in tmp_path.iterdir()) == ["s.zarr"]
+
+
 def test_a_store_another_calib_made_meanwhile_is_kept(tmp_path, monkeypatch):
     """Two calibs of one new path at once: the one that finishes second is refused, naming the path, and the
     first one's store is kept as it was (before, the second replaced it, whatever its calibration)."""

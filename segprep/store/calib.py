@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import time
 import warnings
 from collections.abc import Callable, Iterable
@@ -52,6 +53,9 @@ def check_store_target(store: Path, root: Path) -> None:
     """Refuse a --store that calib must not create or replace: the dataset root or a folder holding it, and an
     existing path that is neither a segprep store nor an empty folder (its files are somebody's)."""
     s, r = Path(store).resolve(), Path(root).resolve()
+    if os.path.islink(store) and not s.exists():  # refused before every scan is read, not at the end
+        raise InputError(store, f"is a symbolic link to nothing ({os.readlink(store)}); remove it, or give another "
+                                "--store")
     if s == r or s in r.parents:
         raise InputError(store, f"is or holds the dataset root {root}; put the store elsewhere")
     if s.exists() and not is_segprep_store(s) and not (s.is_dir() and not any(s.iterdir())):

@@ -335,7 +335,6 @@ class ShardedGroup:
         reserved = {"done"} & {c.name for c in columns}
         if reserved:
             raise ValueError(f"column names reserved by the writer: {sorted(reserved)}")
-        _refuse_if_replaced(store, opened_as)  # before anything is written into the new store
         root = zarr.open_group(store=AtomicLocalStore(store, durable=durable), mode="r+", zarr_format=3)
         views = root["views"]
         rows = int(views.attrs["count"])
