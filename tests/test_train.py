@@ -539,6 +539,25 @@ def test_model_best_follows_the_best_line_across_resumes(data, tmp_path):
     assert run([], 8, True)["steps_this_run"] == 0 and best_meta() == (8, 60.0)
 
 
+def test_a_resume_rewrites_the_model_of_a_save_cut_between_the_checkpoint_and_the_model(data, tmp_path):
+    """save_checkpoint writes checkpoint.pt, then model.pt: a run killed (or out of disk) between the two on its
+    last save left model.pt a step behind, and a --resume, finding the run done, kept it. It is rewritten from
+    the checkpoint, byte for byte the model the save would have written."""
+    from segprep.train.engine import train
+
+    cfg = tiny(data, max_points=500, rays_per_view=20, max_steps=3, checkpoint_every=2)
+    train(dataclasses.replace(cfg, max_steps=2), tmp_path / "r")
+    older = (tmp_path / "r" / "model.pt").read_bytes()
+    train(cfg, tmp_path / "r", resume=True)
+    final = (tmp_path / "r" / "model.pt").read_bytes()
+    (tmp_path / "r" / "model.pt").write_bytes(older)  # as if killed after checkpoint.pt of step 3
+    s = train(cfg, tmp_path / "r", resume=True)
+    assert s["steps_this_run"] == 0 and (tmp_path / "r" / "model.pt").read_bytes() == final
+    (tmp_path / "r" / "model.pt").unlink()  # killed before the first model.pt of a run
+    train(cfg, tmp_path / "r", resume=True)
+    assert (tmp_path / "r" / "model.pt").read_bytes() == final
+
+
 # ---- a run gone non-finite ------------------------------------------------------------------------
 
 def test_a_non_finite_run_stops_before_anything_of_it_is_saved(data, tmp_path):

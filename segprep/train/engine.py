@@ -613,6 +613,9 @@ class Trainer:
             # lines logged after the checkpoint (a run killed between checkpoints) are dropped: their steps are redone
             for name in (METRICS_NAME, VAL_NAME):
                 _keep_lines_up_to(self.run_dir / name, self.step)
+            if _model_step(self.run_dir / MODEL_NAME) != self.step:  # killed (or disk full) between the two files
+                with deferred_interrupts():
+                    save_inference_model(self.model, self.run_dir / MODEL_NAME, self.model_meta())
             if self._best_val is not None and self._best_val["step"] == self.step and \
                     _model_step(self.run_dir / BEST_MODEL_NAME) != self.step:  # killed before it was written
                 self._save_best_model(self._best_val)
