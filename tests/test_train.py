@@ -558,6 +558,25 @@ def test_a_resume_rewrites_the_model_of_a_save_cut_between_the_checkpoint_and_th
     assert (tmp_path / "r" / "model.pt").read_bytes() == final
 
 
+def test_a_resume_on_other_scans_is_refused(data, tmp_path):
+    """The sampler's state holds store rows only: a --resume naming another --store / --root with as many scans
+    (another dataset of the same size; made here by changing the checkpoint's record of the pools' scan ids)
+    went on silently on other data. Refused, naming the checkpoint; a checkpoint without the record resumes."""
+    from segprep.errors import InputError
+    from segprep.train.engine import train
+
+    cfg = tiny(data, max_points=500, rays_per_view=20, max_steps=1)
+    train(cfg, tmp_path / "r")
+    path = tmp_path / "r" / "checkpoint.pt"
+    state = torch.load(path, weights_only=False)
+    torch.save({**state, "pool_scans": "0" * 64}, path)
+    with pytest.raises(InputError, match=r"checkpoint.pt: was trained on other scans than those of .*: --resume "
+                                         "needs the scans the run was trained on"):
+        train(dataclasses.replace(cfg, max_steps=2), tmp_path / "r", resume=True)
+    torch.save({k: v for k, v in state.items() if k != "pool_scans"}, path)  # a checkpoint of an earlier segprep
+    assert train(dataclasses.replace(cfg, max_steps=2), tmp_path / "r", resume=True)["steps"] == 2
+
+
 # ---- a run gone non-finite ------------------------------------------------------------------------
 
 def test_a_non_finite_run_stops_before_anything_of_it_is_saved(data, tmp_path):

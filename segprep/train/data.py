@@ -553,14 +553,15 @@ class MixedBatchSampler:
                 "world_size": self.world_size, "labeled": self.pools[LABELED], "unlabeled": self.pools[UNLABELED],
                 "batch_labeled": self.batch[LABELED], "batch_unlabeled": self.batch[UNLABELED]}
 
-    def check_state(self, state: dict) -> None:
-        """Refuse to resume with another subset, batch layout or process count (InputError)."""
+    def check_state(self, state: dict, where: Path | None = None) -> None:
+        """Refuse to resume with another subset, batch layout or process count (InputError naming `where`, the
+        checkpoint)."""
         mine = self.state_dict()
         for k in ("seed", "world_size", "labeled", "unlabeled", "batch_labeled", "batch_unlabeled"):
             if state.get(k) != mine[k]:
                 what = {"world_size": "number of processes", "labeled": "labeled subset",
                         "unlabeled": "unlabeled pool"}.get(k, k)
-                raise InputError(None, f"cannot resume exactly: the {what} differs from the checkpoint's "
+                raise InputError(where, f"cannot resume exactly: the {what} differs from the checkpoint's "
                                        f"({state.get(k)!r} there, {mine[k]!r} now)")
 
 

@@ -72,6 +72,7 @@ the last good checkpoint is kept.
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import math
 import os
@@ -491,7 +492,15 @@ class Trainer:
             "elapsed_s": self._elapsed(),
             "config": self.cfg.to_dict(),
             "world_size": self.dist.world_size,
+            "pool_scans": self._pool_scans(),
         }
+
+    def _pool_scans(self) -> str:
+        """sha256 of the labeled and unlabeled pools' scan ids: the sampler's state holds store rows only, and a
+        resume may name another --store / --root (moved data), which must hold the same scans."""
+        labeled = [self.index.scan_ids[i] for i in self.index.labeled]
+        unlabeled = [self.index.scan_ids[i] for i in self.index.unlabeled]
+        return hashlib.sha256("\n".join(["labeled", *labeled, "unlabeled", *unlabeled]).encode()).hexdigest()
 
     def save_checkpoint(self) -> None:
         with failing_together(self.dist):  # rank 0 failing to write (disk full) stops every process
@@ -587,7 +596,11 @@ class Trainer:
             raise InputError(self.run_dir / CONFIG_NAME, f"{k} is {now[k]!r}, but {CHECKPOINT_NAME} was trained with "
                                                          f"{trained[k]!r} (only {', '.join(RESUME_MUTABLE)} may change "
                                                          "on resume)")
-        self.sampler.check_state(state["sampler"])
+        if state.get("pool_scans", self._pool_scans()) != self._pool_scans():  # (not in checkpoints before it was)
+            raise InputError(self.run_dir / CHECKPOINT_NAME, f"was trained on other scans than those of {self.cfg.store}"
+                                                             " (another store, or dataset root?): --resume needs the "
+                                                             "scans the run was trained on")
+        self.sampler.check_state(state["sampler"], self.run_dir / CHECKPOINT_NAME)
         with weights_of(self.run_dir / CHECKPOINT_NAME):
             load_weights(self.model, state["model"])
         self.optimizer.load_state_dict(state["optimizer"])
