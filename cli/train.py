@@ -169,8 +169,8 @@ def eval_(
     from segprep.train.evaluate import evaluate, format_table
 
     r = evaluate(run, dataset.value, root, version=version, split=split.value, device=device, workers=workers,
-                 progress=progress(f"eval {split.value}", "scan"))
-    typer.echo(strict_json.dumps(r, indent=1) if json_out else format_table(r))
+                 progress=progress(f"eval {split.value}", "scan"),
+                 report=lambda r: typer.echo(strict_json.dumps(r, indent=1) if json_out else format_table(r)))
     if not json_out:
         typer.echo(f"wrote {', '.join(r['files'])}")
 

@@ -93,6 +93,21 @@ def test_eval_command(data, run):
     assert res["model"]["mode"] == "sup-only" and res["model"]["step"] == 1
 
 
+def test_eval_prints_its_result_before_a_write_that_fails(data, run, tmp_path):
+    """A run directory eval cannot write (read-only, full; here a folder in place of eval_val.npy): the table is
+    printed first, so a long evaluation is not lost with the files."""
+    import shutil
+
+    mine = tmp_path / "run"
+    shutil.copytree(run, mine)
+    (mine / "eval_val.npy").unlink(missing_ok=True)  # test_eval_command's
+    (mine / "eval_val.npy" / "x").mkdir(parents=True)
+    r = segprep_cli("eval", "--run", mine, "--dataset", "nuscenes", "--root", data["n_root"], "--split", "val")
+    assert r.returncode != 0 and "mIoU" in r.stdout and "driveable_surface" in r.stdout
+    [line] = r.stderr.splitlines()
+    assert line.startswith(f"error: {mine / 'eval_val.npy'}: "), line
+
+
 def test_predict_command_writes_nuscenes_lidarseg_files(data, run, tmp_path):
     from segprep.datasets import open_dataset
     from segprep.train.evaluate import predict_scan

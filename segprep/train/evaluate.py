@@ -139,11 +139,12 @@ def scan_loader(reader, scans, workers: int = 0):
 
 def evaluate(run_dir, dataset: str, root, version: str | None = None, split: str = "val", device: str = "auto",
              workers: int = 0, backend: str = "auto", progress=lambda it: it, write: bool = True,
-             predictor=None) -> dict:
+             predictor=None, report=None) -> dict:
     """Evaluate RUN_DIR's model on a split; writes eval_<split>.json / .npy into the run dir (for a model file
     other than model.pt, eval_<split>_<its stem>.* beside it).
 
-    predictor(scan) -> (N,) class indices replaces the model's predictions (tests, other models)."""
+    predictor(scan) -> (N,) class indices replaces the model's predictions (tests, other models). report(result),
+    before the files are written: a run directory that cannot be written then loses no result."""
     run_dir = Path(run_dir)
     model, meta, dev = inference_setup(run_dir, dataset, device, backend)
     reader, scans = labeled_split(dataset, root, version, split)
@@ -163,6 +164,8 @@ def evaluate(run_dir, dataset: str, root, version: str | None = None, split: str
         "model": {k: meta.get(k) for k in ("dataset", "mode", "step", "epoch", "width")},
         "seconds": time.perf_counter() - t0,
     }
+    if report is not None:
+        report(result)
     if write:
         base = run_dir if run_dir.is_dir() else run_dir.parent
         # model.pt's (or RUN's) results are eval_<split>.*; another model file's carry its name: eval_val_model_best
