@@ -55,7 +55,9 @@ def main() -> None:
         typer.echo(interrupted_line(sys.argv[1:], f"stopped by {e.name}"), err=True)
         _exit(128 + e.signal)
     except TyperException as e:  # bad options or arguments: one line, as for any other bad input
-        if type(e).__name__ != "NoArgsIsHelpError":  # `segprep` or `segprep viz` alone: the help is printed
+        if os.environ.get("LOCAL_RANK", "0") != "0":  # torchrun: every process of the node has the same options
+            time.sleep(PEER_EXIT_DELAY_S)  # the node's first process says it, before torchrun ends the job
+        elif type(e).__name__ != "NoArgsIsHelpError":  # `segprep` or `segprep viz` alone: the help is printed
             typer.echo(usage_error_line(e), err=True)
         _exit(e.exit_code)
     except typer.Abort:  # end of input at a prompt

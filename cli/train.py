@@ -99,6 +99,11 @@ def train(
         # node lacks is told on that node)
         if rank0 or here.local_rank == 0:
             raise
+        import time
+
+        from segprep.cli.main import PEER_EXIT_DELAY_S
+
+        time.sleep(PEER_EXIT_DELAY_S)  # torchrun ends the job at the first exit: the line's printer prints first
         raise SystemExit(2) from None
     bar = None
     if rank0:

@@ -1093,6 +1093,8 @@ def test_ddp_input_errors_are_one_line_and_every_rank_stops(data, tmp_path):
     code, errors = torchrun("--config", str(conf))  # every rank: "already holds a run"
     assert code != 0 and errors == [f"error: {run}: already holds a run that stopped before its first checkpoint "
                                     "(use --resume to start it over, with any settings, or another --out)"], errors
+    code, errors = torchrun("--width", "abc")  # a usage error: said once per node, not by every rank
+    assert code != 0 and len(errors) == 1 and "'--width'" in errors[0], errors
     lock = FileLock(run / LOCK_NAME)
     assert lock.acquire(blocking=False)
     try:
