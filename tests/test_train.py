@@ -577,6 +577,34 @@ def test_a_resume_on_other_scans_is_refused(data, tmp_path):
     assert train(dataclasses.replace(cfg, max_steps=2), tmp_path / "r", resume=True)["steps"] == 2
 
 
+def test_a_stop_signal_during_the_start_up_stops_before_the_first_step_and_resumes_exactly(data, tmp_path,
+                                                                                          monkeypatch):
+    """A scheduler's SIGTERM while the run starts (building the index: ~20 s on nuScenes) killed it with no
+    line. Now it stops before the first step with a checkpoint of step 0, from which --resume trains exactly
+    as a run never stopped."""
+    import signal
+
+    import segprep.train.engine as engine
+
+    cfg = tiny(data, max_points=500, rays_per_view=20, max_steps=1)
+    engine.train(cfg, tmp_path / "straight")
+    build = engine.build_index
+    monkeypatch.setattr(engine, "build_index", lambda c: (os.kill(os.getpid(), signal.SIGTERM), build(c))[1])
+    handler = signal.getsignal(signal.SIGTERM)
+    s = engine.train(cfg, tmp_path / "r", stop_on_signals=True)
+    assert (s["stopped"], s["steps"]) == ("SIGTERM", 0) and signal.getsignal(signal.SIGTERM) is handler
+    monkeypatch.undo()
+    assert torch.load(tmp_path / "r" / "checkpoint.pt", weights_only=False)["step"] == 0
+    assert engine.train(cfg, tmp_path / "r", resume=True)["steps"] == 1
+    a = torch.load(tmp_path / "straight" / "checkpoint.pt", weights_only=False)["model"]
+    b = torch.load(tmp_path / "r" / "checkpoint.pt", weights_only=False)["model"]
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    close = engine.Trainer.close  # and one while a finished run closes: it stays finished, not stopped
+    monkeypatch.setattr(engine.Trainer, "close", lambda tr: (os.kill(os.getpid(), signal.SIGTERM), close(tr))[1])
+    s = engine.train(dataclasses.replace(cfg, max_steps=2), tmp_path / "r", resume=True, stop_on_signals=True)
+    assert (s["stopped"], s["steps"]) == (None, 2) and signal.getsignal(signal.SIGTERM) is handler
+
+
 # ---- a run gone non-finite ------------------------------------------------------------------------
 
 def test_a_non_finite_run_stops_before_anything_of_it_is_saved(data, tmp_path):

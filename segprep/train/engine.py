@@ -810,10 +810,13 @@ class Trainer:
         """Whether any process has received a stop signal (the same answer on every process)."""
         return any_process(request.signal is not None, self.dist)
 
-    def run(self, stop_on_signals: bool = False) -> dict:
+    def run(self, stop_on_signals: bool = False, request: StopRequest | None = None) -> dict:
         """Train until the last epoch or max_steps; checkpoint and model written. Returns a summary. With
         stop_on_signals (the CLI), SIGTERM / SIGUSR1 stop the run after the step in progress, checkpointed
-        (summary["stopped"]); without, they act as they would have (by default: kill the process)."""
+        (summary["stopped"]); without, they act as they would have (by default: kill the process). `request`:
+        the stop requests of a caller that listens for them already (train: from before the start-up)."""
+        if request is not None:
+            return self._run(request)
         with stop_requests(STOP_SIGNALS if stop_on_signals else ()) as request:
             return self._run(request)
 
@@ -834,7 +837,9 @@ class Trainer:
             self.epoch, self.step_in_epoch = self.epoch + 1, 0
             last_saved = None  # that checkpoint says the epoch is still running
         try:
-            stopped = not self._validate(request)  # resumed where a validation was stopped (or newly asked for)
+            stopped = self._stop_before_the_end(request)  # during the start-up: the checkpoint of where it is
+            # resumed where a validation was stopped (or newly asked for)
+            stopped = stopped or not self._validate(request)
             while not self.done() and not stopped:
                 self.sampler.set_epoch(self.epoch, self.step_in_epoch)
                 it = None
@@ -980,15 +985,18 @@ class Trainer:
 
 def train(cfg: TrainConfig, run_dir: str | Path, resume: bool = False, progress=None,
           stop_on_signals: bool = False, on_validation=None) -> dict:
-    """Train (or resume) a run in `run_dir`; returns the summary of `Trainer.run`."""
-    trainer = Trainer(cfg, run_dir, resume=resume, progress=progress, on_validation=on_validation)
-    try:
+    """Train (or resume) a run in `run_dir`; returns the summary of `Trainer.run`. With stop_on_signals, a stop
+    signal during the start-up (nuScenes' index: ~20 s) stops the run before its first step, checkpointed, and
+    one during the close of a finished run leaves it finished."""
+    with stop_requests(STOP_SIGNALS if stop_on_signals else ()) as request:
+        trainer = Trainer(cfg, run_dir, resume=resume, progress=progress, on_validation=on_validation)
         try:
-            return trainer.run(stop_on_signals=stop_on_signals)
-        finally:
-            trainer.close()
-    except RuntimeError as e:  # a worker's death told by torch's SIGCHLD handler, or a peer gone, mid-step
-        lost = trainer.worker_lost(e) or trainer.peer_lost(e)
-        if lost is None:
-            raise
-        raise lost from None
+            try:
+                return trainer.run(request=request)
+            finally:
+                trainer.close()
+        except RuntimeError as e:  # a worker's death told by torch's SIGCHLD handler, or a peer gone, mid-step
+            lost = trainer.worker_lost(e) or trainer.peer_lost(e)
+            if lost is None:
+                raise
+            raise lost from None
