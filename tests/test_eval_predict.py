@@ -222,6 +222,11 @@ def test_eval_and_predict_refuse_bad_input(data, run, tmp_path):
         r = segprep_cli("eval", "--run", run / name, "--dataset", "nuscenes", "--root", data["n_root"])
         assert r.returncode == 2 and r.stderr.count("\n") == 1, r.stderr
         assert r.stderr == f"error: {run / name}: is not an inference model: pass the run directory or its model.pt\n"
+    for content, problem in ((b"garbage" * 10, "UnpicklingError: not a PyTorch file segprep wrote"),
+                             (b"", "EOFError: empty or cut short")):  # not torch's advice to unpickle unsafely
+        (tmp_path / "bad.pt").write_bytes(content)
+        with pytest.raises(InputError, match=rf"bad.pt: cannot read the model \({problem}\)$"):
+            evaluate(tmp_path / "bad.pt", "nuscenes", data["n_root"])
     with pytest.raises(InputError, match="trained on nuscenes"):
         evaluate(run, "semantickitti", data["k_root"], split="train")
     with pytest.raises(InputError, match="no inference model"):

@@ -14,6 +14,7 @@ The inference model file (RUN_DIR/model.pt, `save_inference_model`) holds {"form
 
 from __future__ import annotations
 
+import pickle
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -146,8 +147,11 @@ def load_inference_model(run_dir: str | Path, device: str | torch.device = "cpu"
     except Exception as e:
         if path.name == CHECKPOINT_NAME or path.suffix == ".json":  # a run's other files
             raise InputError(path, f"is not an inference model: pass the run directory or its {MODEL_NAME}") from None
-        first = str(e).strip().splitlines()[0] if str(e).strip() else ""  # torch's advice runs on for lines
-        raise InputError(path, f"cannot read the model ({type(e).__name__}: {first})") from None
+        if isinstance(e, (EOFError, pickle.UnpicklingError)):  # torch's own advice (weights_only=False) is unsafe
+            problem = "empty or cut short" if isinstance(e, EOFError) else "not a PyTorch file segprep wrote"
+        else:
+            problem = str(e).strip().splitlines()[0] if str(e).strip() else ""
+        raise InputError(path, f"cannot read the model ({type(e).__name__}: {problem})") from None
     if not isinstance(doc, dict) or doc.get("format") != MODEL_FORMAT:
         fmt = doc.get("format") if isinstance(doc, dict) else None
         raise InputError(path, f"not a segprep inference model (format {fmt!r})")
