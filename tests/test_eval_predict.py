@@ -324,6 +324,24 @@ def test_a_short_label_file_stops_eval_before_its_first_scan_and_is_no_concern_o
     assert s["scans"] == 4 and s["points"] == sum(p.stat().st_size for p in (tmp_path / "pred").rglob("*.bin"))
 
 
+def test_a_split_whose_scans_are_not_all_labeled_is_evaluated_on_the_labeled_ones_with_a_warning(data, tmp_path):
+    """A KITTI split whose sequences lost some label files: the mIoU is of part of the split, which was said only by
+    the scan count in the table's header. Now a warning line says how many scans have no label file."""
+    import shutil
+
+    from segprep.errors import SegprepWarning
+    from segprep.train.evaluate import labeled_split
+
+    root = tmp_path / "k"
+    shutil.copytree(data["k_root"], root)
+    _, scans = labeled_split("semantickitti", root, None, "all")  # (val: one scan)
+    (root / scans[0].label).unlink()
+    with pytest.warns(SegprepWarning, match=rf"1 of the {len(scans)} scans of split .all. have no label file; "
+                                            rf"evaluating on the other {len(scans) - 1}"):
+        _, left = labeled_split("semantickitti", root, None, "all")
+    assert [s.id for s in left] == [s.id for s in scans[1:]]
+
+
 # ---- LiDAR only ------------------------------------------------------------------------------------
 
 def _without_images(src, dst, pattern: str):

@@ -19,6 +19,7 @@ from __future__ import annotations
 import io
 import math
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -26,7 +27,7 @@ import torch
 
 from segprep import strict_json
 from segprep.atomic_file import atomic_write
-from segprep.errors import InputError
+from segprep.errors import InputError, SegprepWarning
 from segprep.labels import CLASSES, IGNORE
 from segprep.prefetch import Prefetcher
 from segprep.train.run_dir import MODEL_NAME
@@ -89,9 +90,14 @@ def labeled_split(dataset: str, root, version: str | None, split: str, reader=No
 
     if not holds_split(reader, version, split):
         reader = open_dataset(dataset, root, version=version, split=split, cameras=False, scans=scans)
-    scans = [s for s in reader.scans if s.label is not None and (reader.split == split or s.split == split)]
+    of_split = [s for s in reader.scans if reader.split == split or s.split == split]
+    scans = [s for s in of_split if s.label is not None]
     if not scans:
         raise InputError(root, f"split {split!r} has no labeled scans to evaluate on")
+    if len(scans) < len(of_split):  # not silently: the mIoU is of part of the split
+        warnings.warn(SegprepWarning(f"{root}: {len(of_split) - len(scans)} of the {len(of_split)} scans of split "
+                                     f"{split!r} have no label file; evaluating on the other {len(scans)}"),
+                      stacklevel=2)
     for info in scans:  # file sizes only: a short label file is refused before the first scan, not at it
         reader.verify(info)
     return reader, scans
