@@ -787,6 +787,17 @@ def test_sigterm_to_the_process_group_stops_after_the_step_with_a_checkpoint(dat
         f"error: {run}: another segprep train is using this run directory (pid {os.getpid()} on "
         f"{socket.gethostname()})"], r.stderr
     assert {f.name: f.read_bytes() for f in run.iterdir() if not f.name.startswith(".")} == before
+    # ... also without --resume, on a run still starting (config.json, no checkpoint yet): not "it stopped"
+    starting = tmp_path / "starting"
+    starting.mkdir()
+    (starting / "config.json").write_bytes((run / "config.json").read_bytes())
+    held = FileLock(starting / ".segprep-train.lock")
+    assert held.acquire(blocking=False)
+    r = segprep_cli("train", "--out", starting, "--config", starting / "config.json")
+    held.release()
+    assert r.returncode == 2 and r.stderr.splitlines() == [
+        f"error: {starting}: another segprep train is using this run directory (pid {os.getpid()} on "
+        f"{socket.gethostname()})"], r.stderr
     # what a SIGKILL during a save leaves: the resumed run (holding the lock) deletes it
     (run / ".checkpoint.pt.segprep-tmp-123-0a1b2c3d").write_bytes(b"partial")  # segprep.atomic_file's
     (run / ".model.pt.segprep-tmp-456-0a1b2c3d").write_bytes(b"partial")

@@ -422,12 +422,26 @@ class Trainer:
             raise InputError(self.run_dir, "nothing to resume: no checkpoint.pt in this run directory")
         if self.run_dir.exists() and any((self.run_dir / n).exists() for n in (CHECKPOINT_NAME, CONFIG_NAME,
                                                                                  MODEL_NAME, METRICS_NAME)):
+            if self.dist.main:  # a run starting there has no checkpoint yet: not one that stopped before it
+                self._refuse_if_in_use()
             if (self.run_dir / CONFIG_NAME).is_file() and not any((self.run_dir / n).exists()
                                                                   for n in (CHECKPOINT_NAME, MODEL_NAME)):
                 raise InputError(self.run_dir, "already holds a run that stopped before its first checkpoint (use "
                                                "--resume to start it over, with any settings, or another --out)")
             raise InputError(self.run_dir, "already holds a run (use --resume to continue it, or another --out)")
         return False
+
+    def _refuse_if_in_use(self) -> None:
+        """InputError when another train holds the run directory's lock (probed shared: nothing is written)."""
+        probe = FileLock(self.run_dir / LOCK_NAME)
+        try:
+            free = probe.acquire(exclusive=False, blocking=False)
+        except InputError:  # no flock, or the lock file cannot be made: _lock_run_dir tells
+            return
+        finally:
+            probe.release()
+        if not free:
+            raise InputError(self.run_dir, f"another segprep train is using this run directory ({probe.holder()})")
 
     def _prepare_run_dir(self) -> None:
         with failing_together(self.dist):  # rank 0's refusal (the lock) or write error stops every process
