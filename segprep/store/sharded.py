@@ -727,8 +727,9 @@ def rows_to_compute(store: Path, top, name: str, rows: int, mode: str, shard: tu
         try:
             existing = top[name]
             per_shard = per_shard or int(existing.attrs["views_per_shard"])
-            # a group of other views is refused by ShardedGroup.open, which says so
-            if mode == "resume" and existing.attrs.get("views_fingerprint") == views_fingerprint(top["views"]):
+            # a group of other views is refused by ShardedGroup.open, which says so (its done rows of as many
+            # views only steer which inputs are checked first)
+            if mode == "resume" and existing["done"].shape == (rows,):
                 done = np.asarray(existing["done"][...], dtype=bool)
                 for row, _ in missing_shard_files(Path(store) / name, existing):
                     first = row - row % per_shard

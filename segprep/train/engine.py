@@ -610,7 +610,8 @@ class Trainer:
             raise InputError(self.run_dir / CONFIG_NAME, f"{k} is {now[k]!r}, but {CHECKPOINT_NAME} was trained with "
                                                          f"{trained[k]!r} (only {', '.join(RESUME_MUTABLE)} may change "
                                                          "on resume)")
-        if state.get("pool_scans", self._pool_scans()) != self._pool_scans():  # (not in checkpoints before it was)
+        pools = self._pool_scans()
+        if state.get("pool_scans", pools) != pools:  # (not in checkpoints before it was)
             raise InputError(self.run_dir / CHECKPOINT_NAME, f"was trained on other scans than those of {self.cfg.store}"
                                                              " (another store, or dataset root?): --resume needs the "
                                                              "scans the run was trained on")
