@@ -84,19 +84,6 @@ def project(K: np.ndarray, pts_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     return uv, z
 
 
-def pixel_rays(K: np.ndarray, T_frame_cam: np.ndarray, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(N, 2) continuous pixel coords -> ray origins (N, 3) and unit directions (N, 3) in `frame`.
-
-    For a pixel's centre pass uv = (i + 0.5, j + 0.5).
-    """
-    homog = np.concatenate([uv, np.ones((len(uv), 1))], axis=1)
-    d_cam = homog @ np.linalg.inv(K).T
-    d = d_cam @ T_frame_cam[:3, :3].T
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
-    o = np.broadcast_to(T_frame_cam[:3, 3], d.shape).copy()
-    return o, d
-
-
 RIGID_TOL = 1e-5  # |R R^T - I| allowed in dataset calibration: calib and every later read of a store use it
 
 

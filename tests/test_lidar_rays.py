@@ -24,8 +24,8 @@ def test_lidar_rays_aim_from_the_origin_at_the_chosen_points():
     from segprep.train.engine import lidar_rays
 
     pts = np.array([[10, 0, 0, 1], [0, 20, 0, 1], [1, 0, 0, 1], [0, 0, 60, 1]], np.float32)  # 1 m, 60 m: out of range
-    a = Item(0, 0, "a", pts, np.array([3, 4, 5, 6]), lidar_point=np.array([0, 1, 2, 3]), lidar_origin=np.zeros(3))
-    b = Item(0, 1, "b", pts + np.float32([5, 5, 0, 0]), np.array([7, 8, 9, 10]), lidar_point=np.array([1]),
+    a = Item(0, 0, pts, np.array([3, 4, 5, 6]), lidar_point=np.array([0, 1, 2, 3]), lidar_origin=np.zeros(3))
+    b = Item(0, 1, pts + np.float32([5, 5, 0, 0]), np.array([7, 8, 9, 10]), lidar_point=np.array([1]),
              lidar_origin=np.array([5.0, 5.0, 0.0]))
     batch = collate([a, b])
     o, d, rb, lab = lidar_rays(batch, torch.linspace(2.3, 50.0, 458, dtype=torch.float64))

@@ -8,12 +8,12 @@ import pytest
 from segprep.geometry import (
     invert_T,
     make_T,
-    pixel_rays,
     project,
     rot_z,
     transform_points,
 )
 from segprep.labels import SYNTH_MATERIALS
+from segprep.rays.bundle import pixel_directions
 from segprep.synth.raycast import Caster
 from segprep.synth.scene import EGO_D, KERB_D, KERB_H, ROAD_HALF, Road, Scene, _Builder
 from segprep.synth.world import World
@@ -123,7 +123,8 @@ def test_render_agrees_with_cast(world):
     T, K, h, w = _camera(world, yaw=0.6)
     img = world.render(T, K, h, w)
     jj, ii = np.mgrid[0:h, 0:w]
-    o, d = pixel_rays(K, T, np.column_stack([ii.ravel() + 0.5, jj.ravel() + 0.5]))
+    d = pixel_directions(K, T, np.column_stack([ii.ravel() + 0.5, jj.ravel() + 0.5]))
+    o = np.broadcast_to(T[:3, 3], d.shape)
     hits = world.cast(o, d)
     assert np.mean(img["material"].ravel() == hits.material) > 0.995
     assert np.mean(img["instance"].ravel() == hits.instance) > 0.995

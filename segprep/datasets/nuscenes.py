@@ -165,9 +165,7 @@ class NuScenesReader:
         sample_list = [(r["token"], r["scene_token"], _timestamp(r, paths["sample"], "sample")) for r in samples]
         # keyframe sample_data of each sample, by channel
         data_of: dict[str, dict[str, dict]] = {}
-        for r in sample_data:
-            if not r["is_key_frame"]:
-                continue
+        for r in sample_data:  # keyframes only: the sweeps were dropped as they were parsed
             cs = cs_by_token.get(r["calibrated_sensor_token"])
             if cs is None:
                 raise InputError(paths["sample_data"], f"sample_data {r['token']} points to an unknown calibrated_sensor")

@@ -31,7 +31,7 @@ import json
 import math
 import re
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -207,7 +207,6 @@ class SamModel:
     meta: dict
     encoder: object  # onnxruntime.InferenceSession
     decoder: object
-    providers: list[str] = field(default_factory=list)
 
     @property
     def variant(self) -> str:
@@ -338,7 +337,7 @@ def load_model_dir(path: str | Path, provider: str = "auto", threads: int | None
     # the CPU arena keeps the decoder's largest batch allocations (3.3 GB instead of 1.2 GB peak at B = 64)
     encoder, decoder = session("encoder.onnx"), session("decoder.onnx", arena=False)
     check_interface(path, meta, encoder, decoder)
-    return SamModel(path, meta, encoder, decoder, providers)
+    return SamModel(path, meta, encoder, decoder)
 
 
 def check_interface(path: Path, meta: dict, encoder, decoder) -> None:

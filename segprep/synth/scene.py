@@ -246,10 +246,10 @@ def bicycle_parts(rng):
             ("box", (-0.3, 0.0, 0.7), (0.25, 0.12, 0.22), (0.08, 0.08, 0.08))]
 
 
-def add_block(b: _Builder, rng, s0: float, length: float, side: int, big: str) -> None:
+def add_block(b: _Builder, rng, s0: float, side: int, big: str) -> None:
     """One street block on one side (side +1 left, -1 right) starting at arc length s0.
 
-    Parking zone [0, 30) with car / truck-or-bus / car; shoulder [30, length) with cones and a barrier;
+    Parking zone [0, 30) with car / truck-or-bus / car; shoulder [31, 41) with cones and a barrier;
     sidewalk with a street light, a traffic sign, pedestrians and a bicycle; terrain with trees, a hedge
     and a fence. Parked vehicles face the traffic direction of their side.
     """
@@ -333,7 +333,7 @@ def build_scene(seed: int, s_min: float, s_max: float, radius: float) -> Scene:
         s, k, zones = s_min - BLOCK + offset, 0, []
         while s < s_max:
             length = rng.uniform(48.0, 52.0)
-            add_block(b, rng, s, length, side, "bus" if side > 0 and k % 3 == 2 else "truck")
+            add_block(b, rng, s, side, "bus" if side > 0 and k % 3 == 2 else "truck")
             zones.append((s + PARKING[0], s + PARKING[1]))
             s, k = s + length, k + 1
         parking[side] = np.array(zones).reshape(-1, 2)

@@ -268,14 +268,12 @@ ItemKey = tuple  # (kind, store scan row, epoch, slot)
 class Item:
     kind: int
     row: int
-    scan_id: str
     points: np.ndarray  # (N, 4) float32, augmented
     labels: np.ndarray  # (N,) int64, IGNORE where unlabeled
     ray_origin: np.ndarray | None = None  # (R, 3) float64
     ray_direction: np.ndarray | None = None  # (R, 3) float64
     ray_view: np.ndarray | None = None  # (R,) int64 store view row
     ray_segment: np.ndarray | None = None  # (R,) int64
-    ray_uv: np.ndarray | None = None  # (R, 2) float32
     proj_point: np.ndarray | None = None  # (Q,) int64 row into points
     proj_view: np.ndarray | None = None
     proj_segment: np.ndarray | None = None
@@ -326,7 +324,7 @@ class ScanDataset(torch.utils.data.Dataset):
         if cfg.max_points is not None and len(points) > cfg.max_points:
             keep = np.sort(rng.choice(len(points), size=int(cfg.max_points), replace=False))
             points, labels = points[keep], labels[keep]
-        item = Item(kind, row, info.id, points, labels)
+        item = Item(kind, row, points, labels)
         if kind == UNLABELED and cfg.uses_rays:
             self._rays(item, rng)
         if kind == UNLABELED and cfg.mode == "perspective":
@@ -351,7 +349,7 @@ class ScanDataset(torch.utils.data.Dataset):
         if self._ray_arrays is None:  # opened once per process (each open reads the array's metadata)
             rays = self.store["rays"]
             self._ray_arrays = {name: rays[name] for name in RAY_COLUMNS}
-        o, d, v, s, uv = [], [], [], [], []
+        o, d, v, s = [], [], [], []
         views = self.index.views_of[item.row]
         for view, b in zip(views, load_views_rays(self._ray_arrays, views)):
             n = len(b.directions)
@@ -363,12 +361,10 @@ class ScanDataset(torch.utils.data.Dataset):
             d.append(np.asarray(b.directions, dtype=np.float64)[sel])
             v.append(np.full(n, view, dtype=np.int64))
             s.append(np.asarray(b.segment, dtype=np.int64)[sel])
-            uv.append(np.asarray(b.uv, dtype=np.float32)[sel])
         item.ray_origin = np.concatenate(o) if o else np.zeros((0, 3))
         item.ray_direction = np.concatenate(d) if d else np.zeros((0, 3))
         item.ray_view = np.concatenate(v) if v else np.zeros(0, np.int64)
         item.ray_segment = np.concatenate(s) if s else np.zeros(0, np.int64)
-        item.ray_uv = np.concatenate(uv) if uv else np.zeros((0, 2), np.float32)
 
     def _project(self, item: Item) -> None:
         from segprep.masks.store import read_segments
@@ -423,22 +419,18 @@ class Batch:
     # a batch (pools that wrap around at an epoch's end) gives two images, not one image's segments pooled
     ray_image: torch.Tensor
     ray_segment: torch.Tensor  # (R,) int64
-    ray_uv: torch.Tensor  # (R, 2) float32
     proj_point: torch.Tensor  # (Q,) int64 row into points
     proj_image: torch.Tensor  # (Q,) int64 as ray_image
     proj_segment: torch.Tensor
     lidar_point: torch.Tensor  # (L,) int64 row into points (config lidar_rays)
     lidar_origin: torch.Tensor  # (L, 3) float64 origin of each of those rays
-    scan_ids: list[str]
-    keys: list[tuple]
 
-    _TENSORS = ("points", "labels", "ray_origin", "ray_direction", "ray_batch", "ray_image", "ray_segment", "ray_uv",
+    _TENSORS = ("points", "labels", "ray_origin", "ray_direction", "ray_batch", "ray_image", "ray_segment",
                 "proj_point", "proj_image", "proj_segment", "lidar_point", "lidar_origin")
 
     def to(self, device, non_blocking: bool = False) -> Batch:
         kw = {n: getattr(self, n).to(device, non_blocking=non_blocking) for n in self._TENSORS}
-        return Batch(batch_size=self.batch_size, num_labeled=self.num_labeled, scan_ids=self.scan_ids,
-                     keys=self.keys, **kw)
+        return Batch(batch_size=self.batch_size, num_labeled=self.num_labeled, **kw)
 
     def pin_memory(self) -> Batch:
         for n in self._TENSORS:
@@ -452,7 +444,7 @@ class Batch:
 
 def collate(items: list[Item]) -> Batch:
     """Concatenate items (labeled first, as the sampler orders them) with batch indices."""
-    pts, lab, o, d, rb, rv, rs, ruv, qp, qv, qs, lp, lo = ([] for _ in range(13))
+    pts, lab, o, d, rb, rv, rs, qp, qv, qs, lp, lo = ([] for _ in range(12))
     offset = images = 0
     for b, it in enumerate(items):
         n = len(it.points)
@@ -467,7 +459,6 @@ def collate(items: list[Item]) -> Batch:
             rb.append(np.full(r, b, np.int64))
             rv.append(images + np.searchsorted(views, it.ray_view))
             rs.append(it.ray_segment)
-            ruv.append(it.ray_uv)
         if it.proj_point is not None:
             qp.append(it.proj_point + offset)
             qv.append(images + np.searchsorted(views, it.proj_view))
@@ -486,10 +477,9 @@ def collate(items: list[Item]) -> Batch:
         num_labeled=sum(1 for it in items if it.kind == LABELED),
         ray_origin=cat(o, (0, 3), np.float64), ray_direction=cat(d, (0, 3), np.float64),
         ray_batch=cat(rb, (0,), np.int64), ray_image=cat(rv, (0,), np.int64), ray_segment=cat(rs, (0,), np.int64),
-        ray_uv=cat(ruv, (0, 2), np.float32), proj_point=cat(qp, (0,), np.int64), proj_image=cat(qv, (0,), np.int64),
+        proj_point=cat(qp, (0,), np.int64), proj_image=cat(qv, (0,), np.int64),
         proj_segment=cat(qs, (0,), np.int64), lidar_point=cat(lp, (0,), np.int64),
-        lidar_origin=cat(lo, (0, 3), np.float64), scan_ids=[it.scan_id for it in items],
-        keys=[(it.kind, it.row) for it in items])
+        lidar_origin=cat(lo, (0, 3), np.float64))
 
 
 # ---- sampling ---------------------------------------------------------------------------------

@@ -74,7 +74,6 @@ class SegmentationModel(nn.Module):
             r = render_rays(self.nerf, vf, ray_origin, ray_direction, ray_batch, self.t_samples, grid=self.grid,
                             vhash=vhash)
             out["ray_logits"], out["ray_accumulation"] = r.logits, r.accumulation
-            out["ray_nonempty"] = r.num_nonempty
         return out
 
     def inference_state_dict(self) -> dict:
