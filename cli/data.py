@@ -69,11 +69,15 @@ def inspect(
     """Print what a store holds: groups, counts, completeness, parameters."""
     from segprep import strict_json
     from segprep.store import open_store
+    from segprep.store.store import group_problems
     from segprep.store.summary import format_summary, store_summary, verify_store
 
-    root = open_store(store)
-    arrays = verify_store(store, root) if verify else None
-    summary = store_summary(root)
+    root = open_store(store, reads=())  # a group that cannot be used is shown as such, beside the others
+    problems = group_problems(store, root)
+    arrays = verify_store(store, root) if verify and not problems else None
+    summary = store_summary(root, problems)
     typer.echo(strict_json.dumps(summary, indent=1, default=str) if json_out else format_summary(str(store), summary))
+    if problems:  # exit 2 with the first one's line, as every command reading the group says it
+        raise next(iter(problems.values()))
     if arrays is not None and not json_out:
         typer.echo(f"verified  every data file of {arrays} arrays decodes")

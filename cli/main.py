@@ -91,9 +91,10 @@ def main() -> None:
 INTERRUPTED = 130
 PEER_EXIT_DELAY_S = 1.0
 RESUMABLE = {"masks", "rays", "train"}  # finished views / the last epoch's checkpoint are kept: --resume continues
-# a stop signal ends these as Ctrl-C does (their writes are atomic: synth's dataset and export-sam's model, built
-# beside their path, are deleted, not left behind by the signal's default kill); train stops after its step
-STOPPED_AS_INTERRUPTED = {"calib", "masks", "rays", "synth", "export-sam"}
+# a stop signal ends these as Ctrl-C does (their writes are atomic: synth's dataset, export-sam's model, a figure,
+# a prediction file, built beside their path, are deleted, not left behind by the signal's default kill); train
+# stops after its step
+STOPPED_AS_INTERRUPTED = {"calib", "masks", "rays", "synth", "export-sam", "eval", "predict", "parallax", "viz"}
 
 
 def option_value(argv: list[str], option: str) -> str | None:

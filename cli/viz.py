@@ -105,6 +105,5 @@ def all_cmd(dataset: Format = _DATASET, root: Path = _ROOT, store: Path = _STORE
     """Every figure the inputs allow (segprep.viz.write_figures)."""
     from segprep.viz import write_figures
 
-    for p in write_figures(out_dir, dataset=dataset.value, root=root, store=store, runs=list(run or []),
-                           version=version, view=view, scan=scan):
-        _done(p)
+    write_figures(out_dir, dataset=dataset.value, root=root, store=store, runs=list(run or []), version=version,
+                  view=view, scan=scan, report=_done)

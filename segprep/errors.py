@@ -100,8 +100,9 @@ def file_stat(path: str | Path, missing: str) -> os.stat_result:
 
 
 # a location this user cannot write (permission, read-only file system), or one a file or directory is in the
-# way of (EEXIST: the path is a file; ENOTDIR: a parent is; EISDIR: a file's path is a directory): bad input
-NOT_WRITABLE = (errno.EACCES, errno.EPERM, errno.EROFS, errno.EEXIST, errno.ENOTDIR, errno.EISDIR)
+# way of (EEXIST: the path is a file; ENOTDIR: a parent is; EISDIR: a file's path is a directory), or a name too
+# long for the file system: bad input
+NOT_WRITABLE = (errno.EACCES, errno.EPERM, errno.EROFS, errno.EEXIST, errno.ENOTDIR, errno.EISDIR, errno.ENAMETOOLONG)
 
 
 def is_corrupt_chunk(e: BaseException) -> bool:

@@ -7,6 +7,7 @@ A synthetic nuScenes dataset (2 scans x 6 cameras = 12 views) is calibrated, mas
 4 views per Zarr shard (3 shards); each test damages a copy of that store.
 """
 
+import json
 import os
 import shutil
 import time
@@ -130,6 +131,24 @@ def test_a_group_without_its_zarr_json_is_refused_by_its_readers_and_continuers(
     if group == "masks":  # the rays job reads the masks
         assert one_line(rays(store, data["root"], "--overwrite")) == line
     assert tree_digest(store) == before
+
+
+@pytest.mark.parametrize("group", ["masks", "rays"])
+def test_inspect_shows_the_store_beside_a_group_it_cannot_use(data, store, group):
+    """inspect is what one runs to see what is wrong: the other groups are summarised (text and JSON), the unusable
+    one says why, and the exit code and stderr line are those of every command reading it (before: that line only)."""
+    (store / group / "done" / "zarr.json").unlink()
+    line = (f"{store}/{group}/done: is incomplete (its zarr.json is missing); recompute it with "
+            f"`segprep {group} --overwrite`")
+    other = "rays" if group == "masks" else "masks"
+    r = segprep("inspect", store)
+    assert one_line(r) == f"error: {line}"
+    assert f"  {group:<8} unusable: {line}" in r.stdout.splitlines(), r.stdout
+    assert f"  {other:<8}       12 rows  complete 12/12 (100.0 %)" in r.stdout, r.stdout
+    r = segprep("inspect", "--json", store)
+    assert one_line(r) == f"error: {line}"
+    groups = json.loads(r.stdout)["groups"]
+    assert groups[group] == {"problem": line} and groups[other]["done"] == 12 and set(groups) >= {"scans", "views"}
 
 
 @pytest.mark.parametrize("group", ["masks", "rays"])

@@ -45,7 +45,12 @@ def vdata(tmp_path_factory):
         train(cfg, base / mode)
         runs[mode] = base / mode
     (base / "empty_run").mkdir()
-    return {"root": n, "store": s, "bare": base / "bare.zarr", "runs": runs, "base": base}
+    # a store of the same dataset whose scans have no labels (as nuScenes v1.0-test): lidarseg left out
+    nolab = base / "nolab"
+    shutil.copytree(n, nolab, ignore=shutil.ignore_patterns("lidarseg", "lidarseg.json"))
+    _check(segprep_cli("calib", "--dataset", "nuscenes", "--root", nolab, "--store", base / "nolab.zarr"))
+    return {"root": n, "store": s, "bare": base / "bare.zarr", "nolabels": base / "nolab.zarr",
+            "nolabels_root": nolab, "runs": runs, "base": base}
 
 
 def _png(path) -> np.ndarray:
@@ -136,6 +141,36 @@ def test_write_figures_checks_every_input_before_writing_one(vdata, tmp_path):
         with pytest.raises(InputError, match=problem):
             write_figures(tmp_path / "figs", **common, **kw)
         assert not (tmp_path / "figs").exists()
+
+
+def test_write_figures_checks_the_bev_scan_and_the_runs_dataset_before_writing_one(vdata, tmp_path):
+    """A BEV scan without labels, a run of another dataset (only its rendering, or its BEV panel, would find out):
+    refused before the first figure, not after the masks and rays figures are written."""
+    import json
+
+    from segprep.viz import write_figures
+
+    other = tmp_path / "kitti_run"  # the nerf run, said to be trained on KITTI
+    shutil.copytree(vdata["runs"]["nerf"], other)
+    cfg = json.loads((other / "config.json").read_text())
+    (other / "config.json").write_text(json.dumps({**cfg, "dataset": "semantickitti"}))
+    for kw, problem in ((dict(store=vdata["store"], runs=[other]), "the run was trained on semantickitti, the store "
+                                                                   "holds nuscenes"),
+                        (dict(store=vdata["nolabels"], root=vdata["nolabels_root"], runs=[], scan=0),
+                         "scan 0 has no labels")):
+        with pytest.raises(InputError, match=problem):
+            write_figures(tmp_path / "figs", **{"dataset": "nuscenes", "root": vdata["root"], **kw})
+        assert not (tmp_path / "figs").exists()
+
+
+def test_write_figures_leaves_the_bev_out_on_a_store_without_labels_and_reports_each_figure(vdata, tmp_path):
+    from segprep.viz import write_figures
+
+    said = []
+    paths = write_figures(tmp_path / "figs", dataset="nuscenes", root=vdata["nolabels_root"], store=vdata["nolabels"],
+                          runs=[vdata["runs"]["sup-only"]], report=said.append)
+    assert [p.name for p in paths] == ["parallax.png"] and said == paths
+    assert sorted(p.name for p in (tmp_path / "figs").iterdir()) == ["parallax.png"]
 
 
 def test_write_figures_writes_every_kind(vdata, tmp_path):
@@ -253,7 +288,8 @@ def test_a_figure_name_that_is_not_png_is_refused(vdata, tmp_path):
     assert not list(tmp_path.iterdir())
 
 
-@pytest.mark.parametrize("case", ["masks", "rays", "render", "bev", "bev size", "parallax"])
+@pytest.mark.parametrize("case", ["masks", "rays", "render", "bev", "bev size", "parallax", "view and scan",
+                                  "scan and view", "extent inf", "name too long"])
 def test_cli_bad_input_is_one_line_exit_2(vdata, tmp_path, case):
     root, store = str(vdata["root"]), str(vdata["store"])
     out = ["--out", str(tmp_path / "x.png")]
@@ -267,14 +303,45 @@ def test_cli_bad_input_is_one_line_exit_2(vdata, tmp_path, case):
         "bev size": ["viz", "bev", "--dataset", "nuscenes", "--root", root, "--store", store, "--scan", "0",
                      "--size", "100000"],  # a raster of tens of GiB: refused, not a MemoryError
         "parallax": ["viz", "parallax", "--dataset", "nuscenes", "--root", root, "--store", str(tmp_path / "none")],
+        # a figure of another view or scan than the one asked for, before: --scan (--view) was left unread
+        "view and scan": ["viz", "masks", "--dataset", "nuscenes", "--root", root, "--store", store, "--view", "2",
+                          "--scan", "1"],
+        "scan and view": ["viz", "bev", "--dataset", "nuscenes", "--root", root, "--store", store, "--scan", "1",
+                          "--view", "2"],
+        "extent inf": ["viz", "bev", "--dataset", "nuscenes", "--root", root, "--store", store, "--extent", "inf"],
+        "name too long": ["viz", "masks", "--dataset", "nuscenes", "--root", root, "--store", store, "--view", "2"],
     }[case]
     expect = {"masks": "no masks group", "rays": "out of range", "render": "no checkpoint.pt",
-              "bev": "out of range", "bev size": "less than or equal to 8192", "parallax": "no segprep store"}[case]
+              "bev": "out of range", "bev size": "less than or equal to 8192", "parallax": "no segprep store",
+              "view and scan": "not both", "scan and view": "not both", "extent inf": "--extent must be a finite",
+              "name too long": "cannot write the figure (File name too long)"}[case]
+    if case == "name too long":  # the user's to fix (exit 2), not the machine's
+        out = ["--out", str(tmp_path / ("a" * 300 + ".png"))]
     r = segprep_cli(*args, *out, timeout=120)
     assert r.returncode == 2, r.stdout + r.stderr
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: ") and expect in lines[0], r.stderr
     assert "Traceback" not in r.stderr and not (tmp_path / "x.png").exists()
+
+
+def test_a_stop_signal_while_a_figure_is_written_leaves_no_file(vdata, tmp_path):
+    """A scheduler's SIGTERM during the PNG write ends viz as Ctrl-C does: one line, exit 143, and the figure's
+    temporary file deleted (the signal's default kill left it beside --out)."""
+    script = ("import os, signal, time\n"
+              "from PIL import Image\n"
+              "def save(self, fp, *args, **kwargs):\n"
+              "    open(fp, 'wb').write(b'\\x89PNG')\n"
+              "    os.kill(os.getpid(), signal.SIGTERM)\n"
+              "    time.sleep(30)\n"
+              "Image.Image.save = save\n"
+              "from segprep.cli import entry_point\n"
+              "entry_point()\n")
+    out = tmp_path / "figs" / "m.png"
+    r = subprocess.run([sys.executable, "-c", script, "viz", "masks", "--dataset", "nuscenes", "--root",
+                        str(vdata["root"]), "--store", str(vdata["store"]), "--view", "2", "--out", str(out)],
+                       capture_output=True, text=True, timeout=120)
+    assert (r.returncode, r.stdout, r.stderr) == (143, "", "error: stopped by SIGTERM\n")
+    assert list(out.parent.iterdir()) == []
 
 
 def test_a_view_edited_after_calib_is_refused(vdata, tmp_path):

@@ -152,6 +152,12 @@ def _group_problem(path: Path, name: str, group: zarr.Group, views: int,
     return missing_files_error(path / name, name, lost, f"copy it again, or {resume_hint(name)}") if lost else None
 
 
+def group_problems(path: str | Path, group: zarr.Group) -> dict[str, InputError]:
+    """What makes each unusable per-view group of the store opened at `path` unusable (what open_store raises for
+    it where a caller reads it), by group name; the fine groups are left out."""
+    return _check(Path(path), group, None)
+
+
 def child_groups(top: zarr.Group) -> frozenset[str]:
     """Names of the store's child directories that hold a zarr.json, from a listing alone: no metadata is
     parsed, so a group whose metadata is unreadable stops only the commands that read it (open_store's `reads`),

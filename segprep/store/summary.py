@@ -43,13 +43,18 @@ def ray_segment_sources(root: zarr.Group) -> dict:
     return {"store_masks": ours, "other_masks": len(source) - none - ours, "none": none}
 
 
-def store_summary(root: zarr.Group) -> dict:
-    """Root attributes and a `group_summary` per child group, groups in name order."""
+def store_summary(root: zarr.Group, problems: dict[str, InputError] | None = None) -> dict:
+    """Root attributes and a `group_summary` per child group, groups in name order; a group of `problems`
+    (segprep.store.store.group_problems) is `{"problem": its error line}` instead."""
+    problems = problems or {}
     groups = {}
-    for name, g in sorted(root.groups()):
+    for name in sorted(child_groups(root) | set(problems)):
+        if name in problems:
+            groups[name] = {"problem": problems[name].message}
+            continue
         try:
-            groups[name] = group_summary(g)
-            if name == "rays" and "masks_source" in groups[name]["arrays"]:
+            groups[name] = group_summary(root[name])
+            if name == "rays" and "masks_source" in groups[name]["arrays"] and "masks" not in problems:
                 groups[name]["segments"] = ray_segment_sources(root)
         except Exception as e:  # noqa: BLE001 - a corrupt chunk or metadata file: zarr / numcodecs raise assorted types
             where = Path(str(getattr(root.store, "root", "."))) / name
@@ -81,6 +86,9 @@ def format_summary(path: str, summary: dict) -> str:
         lines.append(f"scans     {per_split}; with labels {summary['with_labels']}; labeled subset {summary['labeled']}")
     lines.append("groups")
     for name, g in summary["groups"].items():
+        if "problem" in g:
+            lines.append(f"  {name:<8} unusable: {g['problem']}")
+            continue
         pct = 100.0 * g["done"] / g["count"] if g["count"] else 0.0
         lines.append(f"  {name:<8} {g['count']:>8} rows  complete {g['done']}/{g['count']} ({pct:.1f} %)"
                      f"  arrays: {', '.join(g['arrays'])}")

@@ -15,11 +15,12 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 
-from segprep.errors import write_error
+from segprep.errors import InputError, write_error
 from segprep.store.store import child_groups
 
 __all__ = ["default_view", "write_figures"]
@@ -44,21 +45,23 @@ def default_view(top) -> int:
 
 
 def write_figures(out_dir, *, dataset: str, root, store, runs: list, version: str | None = None,
-                  view: int | None = None, scan: int | None = None) -> list[Path]:
+                  view: int | None = None, scan: int | None = None,
+                  report: Callable[[Path], None] = lambda path: None) -> list[Path]:
     """Write every figure kind the inputs allow into `out_dir` and return their paths, in this order:
 
     masks_view<V>.png (the store has masks for the view), rays_view<V>.png (it has rays for the view),
     render_view<V>.png (of the first run that can render the view: mode no-sam, or nerf where the store has the
     view's masks),
-    bev_scan<S>.png (ground truth and runs[:2]; the scan needs labels), parallax.png (always).
+    bev_scan<S>.png (ground truth and runs[:2]; the scan needs labels: left out when no scan of the store has
+    any), parallax.png (always). `report(path)` is called as each one is written.
 
     view: the views row (default `default_view`); scan: the store scan row of the BEV figure (default: the first
-    labeled val scan). Bad input raises segprep.errors.InputError."""
+    labeled val scan). Bad input raises segprep.errors.InputError, before the first figure is written."""
     from segprep.viz.bev import bev_figure, default_bev_scan
     from segprep.viz.masks import masks_figure
     from segprep.viz.parallax import parallax_figure
     from segprep.viz.rays import rays_figure
-    from segprep.viz.render import checkpoint_path, render_figure, run_mode
+    from segprep.viz.render import check_run_dataset, checkpoint_path, render_figure, run_mode
     from segprep.viz.source import open_viz_store, refuse_inside_inputs, resolve_scan, resolve_view
 
     from segprep.train.model import inference_model_path
@@ -67,29 +70,43 @@ def write_figures(out_dir, *, dataset: str, root, store, runs: list, version: st
     runs = [Path(r) for r in runs]
     refuse_inside_inputs(out_dir, "--out-dir", root=root, store=store)
     top = open_viz_store(store, dataset, reads=None)  # every input checked before the first figure is written
+    ds = top.attrs["segprep"]["dataset"]
     groups = child_groups(top)
     v = default_view(top) if view is None else resolve_view(top, store, view)
-    s = resolve_scan(top, store, scan) if scan is not None else default_bev_scan(top, store)
-    for r in runs[:2]:
-        inference_model_path(r)
+    if scan is not None:
+        s = resolve_scan(top, store, scan)
+        if not bool(top["scans"]["has_labels"][s]):
+            raise InputError(store, f"scan {s} has no labels: the error map needs ground truth (another --scan)")
+    else:
+        s = default_bev_scan(top, store, required=False)
     has_masks = "masks" in groups and bool(top["masks"]["done"][v])
     has_rays = "rays" in groups and bool(top["rays"]["done"][v])
     # the first run that can render the view (nerf casts the view's masks too); its checkpoint checked now
     rendered = next((r for r in runs if (m := run_mode(r)) == "no-sam" or (m == "nerf" and has_masks)), None)
     if rendered is not None:
         checkpoint_path(rendered)
+    for r in runs[:2]:
+        inference_model_path(r)
+    for r in dict.fromkeys([*runs[:2], *([rendered] if rendered is not None else [])]):
+        check_run_dataset(r, ds)
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise write_error(out_dir, e, "cannot create the figures directory") from None
     common = dict(store=store, root=root, dataset=dataset)
-    paths = []
+    figures = []
     if has_masks:
-        paths.append(masks_figure(out_dir / f"masks_view{v}.png", view=v, **common))
+        figures.append(lambda: masks_figure(out_dir / f"masks_view{v}.png", view=v, **common))
     if has_rays:
-        paths.append(rays_figure(out_dir / f"rays_view{v}.png", view=v, **common))
+        figures.append(lambda: rays_figure(out_dir / f"rays_view{v}.png", view=v, **common))
     if rendered is not None:
-        paths.append(render_figure(out_dir / f"render_view{v}.png", rendered, view=v, version=version, **common))
-    paths.append(bev_figure(out_dir / f"bev_scan{s}.png", runs[:2], scan=s, version=version, **common))
-    paths.append(parallax_figure(out_dir / "parallax.png", **common))
+        figures.append(lambda: render_figure(out_dir / f"render_view{v}.png", rendered, view=v, version=version,
+                                             **common))
+    if s is not None:
+        figures.append(lambda: bev_figure(out_dir / f"bev_scan{s}.png", runs[:2], scan=s, version=version, **common))
+    figures.append(lambda: parallax_figure(out_dir / "parallax.png", **common))
+    paths = []
+    for figure in figures:
+        paths.append(figure())
+        report(paths[-1])
     return paths

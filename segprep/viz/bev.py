@@ -103,6 +103,10 @@ def bev_figure(out: str | Path, runs: list, *, store: str | Path, root: str | Pa
     runs = list(runs)
     if len(runs) > 2:
         raise InputError(None, f"the BEV figure compares at most two runs, got {len(runs)}")
+    if scan is not None and view is not None:
+        raise InputError(None, "give either --scan SCAN or --view INDEX (its scan), not both")
+    if not 1.0 <= extent < float("inf"):  # also NaN
+        raise InputError(None, f"--extent must be a finite half-width of at least 1 m, got {extent}")
     refuse_inside_inputs(out, root=root, store=store)
     top = open_viz_store(store, dataset)
     ds = top.attrs["segprep"]["dataset"]
@@ -153,12 +157,15 @@ def bev_figure(out: str | Path, runs: list, *, store: str | Path, root: str | Pa
         plt.close(fig)
 
 
-def default_bev_scan(top, store) -> int:
-    """The first labeled val scan of the store, else its first scan with labels."""
+def default_bev_scan(top, store, required: bool = True) -> int | None:
+    """The first labeled val scan of the store, else its first scan with labels; when none has labels, an
+    InputError (`required`) or None."""
     scans = top["scans"]
     has = np.asarray(scans["has_labels"][...], dtype=bool)
     split = np.array([str(x) for x in scans["split"][...].tolist()])
     for cand in (np.flatnonzero(has & (split == "val")), np.flatnonzero(has)):
         if len(cand):
             return int(cand[0])
+    if not required:
+        return None
     raise InputError(store, "no scan of this store has labels: the error map needs ground truth")

@@ -26,7 +26,8 @@ from segprep.viz.image import blend, boundaries, caption, legend_strip, save_png
 from segprep.store.store import child_groups
 from segprep.viz.source import load_scan, open_viz_store, refuse_inside_inputs, resolve_view, view_info
 
-__all__ = ["checkpoint_path", "grid_rays", "load_run_model", "render_figure", "render_panels", "render_view", "run_mode"]
+__all__ = ["check_run_dataset", "checkpoint_path", "grid_rays", "load_run_model", "render_figure", "render_panels",
+           "render_view", "run_mode"]
 
 
 def checkpoint_path(run_dir: str | Path) -> Path:
@@ -41,15 +42,28 @@ def checkpoint_path(run_dir: str | Path) -> Path:
     return path
 
 
-def run_mode(run_dir: str | Path) -> str | None:
-    """The training mode of RUN_DIR from its config.json (None when there is none); no torch needed."""
+def _run_setting(run_dir: str | Path, name: str):
+    """Setting `name` of RUN_DIR's config.json (None when there is none, or no such file); no torch needed."""
     import json
 
-    p = Path(run_dir) / CONFIG_NAME
     try:
-        return json.loads(p.read_text()).get("mode")
+        saved = json.loads((Path(run_dir) / CONFIG_NAME).read_text())
     except (OSError, ValueError):
         return None
+    return saved.get(name) if isinstance(saved, dict) else None
+
+
+def run_mode(run_dir: str | Path) -> str | None:
+    """The training mode of RUN_DIR from its config.json (None when there is none); no torch needed."""
+    return _run_setting(run_dir, "mode")
+
+
+def check_run_dataset(run_dir: str | Path, dataset: str) -> None:
+    """InputError when RUN_DIR's config.json says it was trained on another dataset than `dataset` (the store's);
+    a run without one is checked when its model is loaded."""
+    trained = _run_setting(run_dir, "dataset")
+    if trained is not None and trained != dataset:
+        raise InputError(run_dir, f"the run was trained on {trained}, the store holds {dataset}")
 
 
 def load_run_model(run_dir: str | Path, device="cpu"):

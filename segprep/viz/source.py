@@ -69,7 +69,7 @@ def resolve_view(top, store: str | Path, view: int | None = None, camera: str | 
     """The views row of `view` (an index), or of the (camera, scan) pair. InputError when out of range or absent."""
     n = _num_views(top)
     if view is not None:
-        if camera is not None:
+        if camera is not None or scan is not None:
             raise InputError(None, "give either --view INDEX or --camera NAME --scan SCAN, not both")
         if not 0 <= int(view) < n:
             raise InputError(store, f"view index {view} is out of range (the store has {n} views: 0..{n - 1})")
