@@ -50,7 +50,7 @@ def main() -> None:
     try:
         with stops as stop:
             code = app(standalone_mode=False)
-        exit_on_stop(code if isinstance(code, int) else 0)
+            exit_on_stop(code if isinstance(code, int) else 0)  # set before `stops` ends: no default kill between
     except Stopped as e:  # a stop signal to a STOPPED_AS_INTERRUPTED command: as Ctrl-C, with the signal's exit code
         typer.echo(interrupted_line(sys.argv[1:], f"stopped by {e.name}"), err=True)
         _exit(128 + e.signal)

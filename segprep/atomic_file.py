@@ -7,6 +7,7 @@ import errno
 import os
 import re
 import shutil
+import socket
 import uuid
 from collections.abc import Callable
 from contextlib import contextmanager, nullcontext, suppress
@@ -100,6 +101,55 @@ def moved_aside(target: Path) -> list[Path]:
         return sorted(p for p in target.parent.iterdir() if name.fullmatch(p.name))
     except OSError:
         return []
+
+
+BUILD_MARK = ".build-"  # `.NAME.build-HOST-PID-8HEX`: a directory built beside NAME (build_directory)
+
+
+def _build_prefix(name: str) -> str:
+    """`.NAME.build-`, NAME's bytes cut short so that the whole name fits NAME_MAX with any PID (temporary_name)."""
+    tail = f"{BUILD_MARK}{socket.gethostname()}-{'9' * 20}-{'f' * 8}"
+    room = NAME_MAX - 1 - len(os.fsencode(tail))
+    return f".{os.fsdecode(os.fsencode(name)[:room])}{BUILD_MARK}"
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:  # EPERM: another user's process
+        return True
+    return True
+
+
+def dead_builds(target: Path) -> list[Path]:
+    """The build directories of `target` (build_directory) whose process was killed on this host (SIGKILL, the
+    out-of-memory killer): their PID runs nothing now. Another host's, or a running process's, are not listed:
+    they may still be building (two hosts, or two containers, that share a host name and a file system, but not
+    their processes, are not told apart)."""
+    prefix = _build_prefix(target.name)
+    own = re.compile(rf"{re.escape(socket.gethostname())}-(\d+)-[0-9a-f]{{8}}")
+    try:
+        names = [p.name for p in target.parent.iterdir() if p.name.startswith(prefix)]
+    except OSError:
+        return []
+    found = [(name, own.fullmatch(name[len(prefix):])) for name in names]
+    return sorted(target.parent / name for name, m in found
+                  if m and int(m[1]) != os.getpid() and not _alive(int(m[1])))
+
+
+def build_directory(target: Path) -> Path:
+    """A new empty directory beside `target` to build its replacement in, for swap_directory: named
+    `.NAME.build-HOST-PID-8HEX`, after deleting the builds killed processes left there (dead_builds: a calib or
+    synth SIGKILLed mid-build would otherwise leave a hidden copy of a store or dataset for good). The parent
+    must exist; OSError as os.mkdir raises it."""
+    for stale in dead_builds(target):
+        _remove(stale)
+    path = target.with_name(f"{_build_prefix(target.name)}{socket.gethostname()}-{os.getpid()}-"
+                            f"{uuid.uuid4().hex[:8]}")
+    path.mkdir()
+    return path
 
 
 def _remove(path: Path) -> None:

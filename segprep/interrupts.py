@@ -81,8 +81,7 @@ def stop_requests(signums: tuple[int, ...] = STOP_SIGNALS) -> Iterator[StopReque
     try:
         yield request
     finally:
-        for s, handler in previous.items():
-            signal.signal(s, handler if handler is not None else signal.SIG_DFL)
+        _restore(previous, record)
 
 
 class Stopped(BaseException):
@@ -120,5 +119,13 @@ def stops_raise(signums: tuple[int, ...] = STOP_SIGNALS) -> Iterator[StopRequest
     try:
         yield request
     finally:
-        for s, handler in previous.items():
+        _restore(previous, stop)
+
+
+def _restore(previous: dict, ours) -> None:
+    """Put the `previous` handlers back where `ours` is still set; one set inside the block is kept (the CLI's
+    exit_on_stop once the command is done: restoring the default in between would let a stop signal kill the
+    process silently)."""
+    for s, handler in previous.items():
+        if signal.getsignal(s) is ours:
             signal.signal(s, handler if handler is not None else signal.SIG_DFL)

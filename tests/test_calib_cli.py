@@ -259,7 +259,7 @@ def test_synth_overwrite_replaces_only_a_dataset_it_wrote(tmp_path):
         r = segprep(*KITTI_1, "--out", out, "--overwrite")
         assert r.returncode == 2 and r.stderr.count("\n") == 1, r.stderr
         assert r.stderr.startswith(f"error: {out}: {problem}"), r.stderr
-    assert files() == before and not list(tmp_path.glob(".*.tmp-*"))
+    assert files() == before and not list(tmp_path.glob(".*.build-*"))
 
     # a dataset synth wrote, holding links out of it (at the top and deeper): replaced, the links' targets kept
     fresh, ours = tmp_path / "fresh", tmp_path / "ours"

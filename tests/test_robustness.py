@@ -171,7 +171,7 @@ def leftovers(*paths: Path) -> list[Path]:
     found = []
     for base in map(Path, paths):
         if base.exists():
-            found += [p for p in base.rglob("*") if re.search(r"\.segprep-tmp-|\.tmp-\d|^\.tmp-|\.partial$", p.name)
+            found += [p for p in base.rglob("*") if re.search(r"\.segprep-tmp-|\.tmp-\d|^\.tmp-|\.build-|\.partial$", p.name)
                       or (p.parent.name == "tmp" and p.parent.parent.name == ".segprep")]
     return found
 

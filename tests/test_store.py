@@ -230,6 +230,34 @@ def test_a_store_a_killed_swap_moved_aside_is_named_then_deleted_by_the_next_cal
         open_store(tmp_path / "t.zarr")
 
 
+def test_the_build_a_killed_calib_left_is_deleted_by_the_next_one_and_only_that(tmp_path):
+    """A calib (synth, export-sam) SIGKILLed while it built the new store left `.NAME.build-HOST-PID-...` for good
+    (a hidden copy of a store, or of a whole dataset for synth). The next build at that path deletes it when its
+    process is gone from this host; a running process's, another host's or another path's are kept."""
+    import os
+    import socket
+    import subprocess
+
+    from segprep.atomic_file import build_directory, dead_builds
+
+    store = tmp_path / "s.zarr"
+    gone = subprocess.Popen(["true"])
+    gone.wait()  # its PID runs nothing now
+    host = socket.gethostname()
+    dead = tmp_path / f".s.zarr.build-{host}-{gone.pid}-0a1b2c3d"
+    kept = [tmp_path / f".s.zarr.build-{host}-1-0a1b2c3d",  # PID 1 runs
+            tmp_path / f".s.zarr.build-{host}x-{gone.pid}-0a1b2c3d",  # another host: its PIDs are not ours to test
+            tmp_path / f".t.zarr.build-{host}-{gone.pid}-0a1b2c3d"]  # another store's
+    for d in [dead, *kept]:
+        (d / "scans").mkdir(parents=True)
+    assert dead_builds(store) == [dead]
+    write_calibration(FakeReader(tmp_path), store, set(), PARAMS)
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name != "samples") == sorted(
+        [store.name] + [p.name for p in kept])
+    built = build_directory(tmp_path / ("n" * 255))  # any name that fits gets a build directory
+    assert built.is_dir() and len(os.fsencode(built.name)) <= 255 and dead_builds(tmp_path / ("n" * 255)) == []
+
+
 def test_swap_directory_replaces_whole_and_a_second_rename_that_fails_puts_the_old_back(tmp_path, monkeypatch):
     import os
 

@@ -903,6 +903,25 @@ def test_stops_raise_the_first_signal_as_stopped_then_ignore_the_rest():
     assert {s: signal.getsignal(s) for s in before} == before
 
 
+def test_a_handler_set_inside_a_stop_block_outlives_it():
+    """The CLI sets its exit-with-the-command's-code handler (exit_on_stop) before `stops_raise` ends: restoring the
+    default there would leave a window where a scheduler's SIGTERM kills the finished command without a line."""
+    import signal
+
+    from segprep.interrupts import stop_requests, stops_raise
+
+    before = signal.getsignal(signal.SIGTERM)
+    mine = lambda signum, frame: None  # noqa: E731
+    try:
+        for block in (stops_raise, stop_requests):
+            with block():
+                signal.signal(signal.SIGTERM, mine)
+            assert signal.getsignal(signal.SIGTERM) is mine, block
+            signal.signal(signal.SIGTERM, before)
+    finally:
+        signal.signal(signal.SIGTERM, before)
+
+
 def test_deferred_interrupts_finish_the_block_then_raise():
     import signal
 

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import importlib
 import json
-import os
 import shutil
 import tempfile
 import warnings
@@ -26,7 +25,7 @@ import torch
 from torch import nn
 
 import segprep
-from segprep.atomic_file import swap_directory
+from segprep.atomic_file import build_directory, swap_directory
 from segprep.errors import InputError
 from segprep.sam.model_dir import (
     FORMAT,
@@ -396,12 +395,9 @@ def export_sam(out: str | Path, variant: str, model_type: str | None = None, che
 
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+        tmp = build_directory(out)
     except OSError as e:
         raise write_error(out, e, "cannot create the model directory") from None
-    umask = os.umask(0)
-    os.umask(umask)
-    tmp.chmod(0o777 & ~umask)  # mkdtemp makes it private
     try:
         if tiny:
             model, arch = build_tiny_model(variant, seed)

@@ -18,7 +18,7 @@ import numpy as np
 import zarr
 
 from segprep import __version__
-from segprep.atomic_file import moved_aside, swap_directory
+from segprep.atomic_file import build_directory, moved_aside, swap_directory
 from segprep.errors import InputError, write_error
 from segprep.store.integrity import (
     CHUNK_COMPRESSORS, EVERY_CHUNK_STORED, STORE_EVERY_CHUNK, arrays_without_metadata, missing_files_error,
@@ -235,8 +235,7 @@ def atomic_store(path: str | Path, overwrite: bool):
         hold.release()
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-        shutil.rmtree(tmp, ignore_errors=True)
+        tmp = build_directory(path)
         group = zarr.open_group(str(tmp), mode="w", zarr_format=3)
     except OSError as e:
         raise write_error(path, e, "cannot write the store") from None

@@ -10,7 +10,7 @@ import os
 import shutil
 from pathlib import Path
 
-from segprep.atomic_file import swap_directory
+from segprep.atomic_file import build_directory, swap_directory
 from segprep.datasets import DATASETS
 from segprep.errors import InputError
 
@@ -53,10 +53,9 @@ def synthesize(format: str, out: str | Path, scans: int = 2, sequences: int = 1,
     if format not in FORMATS:
         raise InputError(None, f"unknown format {format!r} (expected one of {', '.join(FORMATS)})")
     _check_target(out, overwrite)
-    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
     try:
-        shutil.rmtree(tmp, ignore_errors=True)
-        tmp.mkdir(parents=True)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        tmp = build_directory(out)
     except OSError as e:
         raise InputError(out, f"cannot create the output directory ({e.strerror})") from None
     try:
