@@ -577,6 +577,30 @@ def test_a_resume_on_other_scans_is_refused(data, tmp_path):
     assert train(dataclasses.replace(cfg, max_steps=2), tmp_path / "r", resume=True)["steps"] == 2
 
 
+def test_a_resume_with_another_thread_count_is_told_it_will_not_continue_exactly(data, tmp_path):
+    """On the CPU torch's reductions (BatchNorm's batch statistics) sum in an order that depends on the thread
+    count: a resume with another one (a requeue onto a node with other --cpus-per-task) gives other weights in
+    their last bits. The run goes on, with a warning saying how to continue exactly."""
+    from segprep.errors import SegprepWarning
+    from segprep.train.engine import train
+
+    import warnings
+
+    cfg = tiny(data, max_points=500, rays_per_view=20, max_steps=1, threads=1)
+    before = torch.get_num_threads()
+    try:
+        train(cfg, tmp_path / "r")
+        assert torch.load(tmp_path / "r" / "checkpoint.pt", weights_only=False)["torch_threads"] == 1
+        with pytest.warns(SegprepWarning, match=r"checkpoint.pt: its last steps ran with 1 torch thread\(s\), this "
+                                                r"resume with 2: .* --threads 1 continues exactly"):
+            train(dataclasses.replace(cfg, max_steps=2, threads=2), tmp_path / "r", resume=True)
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", SegprepWarning)  # the same count: nothing to say
+            train(dataclasses.replace(cfg, max_steps=3, threads=2), tmp_path / "r", resume=True)
+    finally:
+        torch.set_num_threads(before)
+
+
 def test_a_stop_signal_during_the_start_up_stops_before_the_first_step_and_resumes_exactly(data, tmp_path,
                                                                                           monkeypatch):
     """A scheduler's SIGTERM while the run starts (building the index: ~20 s on nuScenes) killed it with no

@@ -507,6 +507,7 @@ class Trainer:
             "config": self.cfg.to_dict(),
             "world_size": self.dist.world_size,
             "pool_scans": self._pool_scans(),
+            "torch_threads": torch.get_num_threads(),  # the CPU's sums (BatchNorm's statistics) depend on it
         }
 
     def _pool_scans(self) -> str:
@@ -616,6 +617,14 @@ class Trainer:
                                                              " (another store, or dataset root?): --resume needs the "
                                                              "scans the run was trained on")
         self.sampler.check_state(state["sampler"], self.run_dir / CHECKPOINT_NAME)
+        threads = state.get("torch_threads")  # (not in checkpoints before it was)
+        if self.device.type == "cpu" and threads not in (None, torch.get_num_threads()) and self.dist.main:
+            warnings.warn(SegprepWarning(
+                f"{self.run_dir / CHECKPOINT_NAME}: its last steps ran with {threads} torch thread(s), this resume "
+                f"with {torch.get_num_threads()}: on the CPU the weights will differ in their last bits from an "
+                f"uninterrupted run's (torch's CPU reductions, BatchNorm's statistics among them, sum in another "
+                f"order); --threads {threads} continues "
+                "exactly"), stacklevel=2)
         with weights_of(self.run_dir / CHECKPOINT_NAME):
             load_weights(self.model, state["model"])
         self.optimizer.load_state_dict(state["optimizer"])
