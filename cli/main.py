@@ -50,7 +50,7 @@ def main() -> None:
     try:
         with stops as stop:
             code = app(standalone_mode=False)
-            exit_on_stop(code if isinstance(code, int) else 0)  # set before `stops` ends: no default kill between
+            ignore_stops()  # set before `stops` ends: no default kill in between
     except Stopped as e:  # a stop signal to a STOPPED_AS_INTERRUPTED command: as Ctrl-C, with the signal's exit code
         typer.echo(interrupted_line(sys.argv[1:], f"stopped by {e.name}"), err=True)
         _exit(128 + e.signal)
@@ -166,12 +166,14 @@ def _command_words(argv: list[str]) -> list[str]:
     return words
 
 
-def exit_on_stop(code: int) -> None:
-    """From now on a stop signal finds the command done (SLURM's SIGTERM as a job ends): exit with its code at
-    once, instead of being killed during the interpreter's shutdown, exit 143 without a line, which a scheduler
-    takes for a failure and requeues."""
+def ignore_stops() -> None:
+    """From now on a stop signal finds the command done (SLURM's SIGTERM as a job ends): it is ignored, and the
+    process exits with the command's code, instead of being killed during the interpreter's shutdown, exit 143
+    without a line, which a scheduler takes for a failure and requeues. (An exit-at-once handler would not do:
+    Python resets its own handlers to the default before it tears its modules down, which takes a second with
+    torch loaded; an ignored signal stays ignored.)"""
     for s in STOP_SIGNALS:
-        signal.signal(s, lambda signum, frame: _exit(code))
+        signal.signal(s, signal.SIG_IGN)
 
 
 def _exit(code: int) -> None:
@@ -181,7 +183,7 @@ def _exit(code: int) -> None:
     writes, finally blocks, locks released with their files), so the shutdown is skipped. Child processes
     (DataLoader workers) would outlive a skipped shutdown by seconds, holding stderr open: stopped first."""
     for stream in (sys.stdout, sys.stderr):
-        with contextlib.suppress(Exception):  # a closed pipe; a write the signal of exit_on_stop interrupted
+        with contextlib.suppress(Exception):  # a closed pipe
             stream.flush()
     mp = sys.modules.get("multiprocessing")
     if mp is not None:

@@ -124,7 +124,7 @@ def stops_raise(signums: tuple[int, ...] = STOP_SIGNALS) -> Iterator[StopRequest
 
 def _restore(previous: dict, ours) -> None:
     """Put the `previous` handlers back where `ours` is still set; one set inside the block is kept (the CLI's
-    exit_on_stop once the command is done: restoring the default in between would let a stop signal kill the
+    ignore_stops once the command is done: restoring the default in between would let a stop signal kill the
     process silently)."""
     for s, handler in previous.items():
         if signal.getsignal(s) is ours:

@@ -105,14 +105,18 @@ def test_a_stop_signal_that_turned_into_another_error_is_still_the_stop_line(sig
     assert (r.returncode, r.stdout, r.stderr) == (code, "", f"error: stopped by {signame}\n")
 
 
+@pytest.mark.parametrize("when", ["atexit", "module teardown"])
 @pytest.mark.parametrize("args", [("--version",), ("synth", "--format", "semantickitti", "--scans", "1",
                                                  "--image-scale", "0.05")])
-def test_a_stop_signal_after_the_command_finished_is_its_exit_code(args, tmp_path):
+def test_a_stop_signal_after_the_command_finished_is_its_exit_code(args, when, tmp_path):
     """SLURM's SIGTERM as a job ends can come while the interpreter shuts down, after the summary: the work is
     done, so the exit code is the command's, not 143 without a line (a scheduler would requeue it). The signal
-    comes from an atexit handler here, which runs during that shutdown."""
-    script = ("import atexit, os, signal, time\n"
-              "atexit.register(lambda: (os.kill(os.getpid(), signal.SIGTERM), time.sleep(30)))\n"
+    comes from an atexit handler here, or from a finalizer as the modules are torn down, after Python has reset
+    its own signal handlers to the default (an exit-at-once handler was killed there: 143, no line)."""
+    send = "os.kill(os.getpid(), signal.SIGTERM), time.sleep(1)"
+    late = (f"atexit.register(lambda: ({send}))\n" if when == "atexit" else
+            f"class Late:\n    def __del__(self):\n        {send}\nlate = Late()\n")
+    script = ("import atexit, os, signal, time\n" + late +
               "from segprep.cli import entry_point\n"
               "entry_point()\n")
     extra = ("--out", str(tmp_path / "d")) if args[0] == "synth" else ()

@@ -928,7 +928,7 @@ def test_stops_raise_the_first_signal_as_stopped_then_ignore_the_rest():
 
 
 def test_a_handler_set_inside_a_stop_block_outlives_it():
-    """The CLI sets its exit-with-the-command's-code handler (exit_on_stop) before `stops_raise` ends: restoring the
+    """The CLI ignores stop signals once the command is done (ignore_stops), before `stops_raise` ends: restoring the
     default there would leave a window where a scheduler's SIGTERM kills the finished command without a line."""
     import signal
 
