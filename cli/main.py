@@ -49,8 +49,10 @@ def main() -> None:
     stops = stops_raise() if stoppable else contextlib.nullcontext(StopRequest())
     try:
         with stops as stop:
-            code = app(standalone_mode=False)
-            ignore_stops()  # set before `stops` ends: no default kill in between
+            try:
+                code = app(standalone_mode=False)
+            finally:  # done, or failed: the exit code is the command's (set before `stops` ends: no default between)
+                ignore_stops()
     except Stopped as e:  # a stop signal to a STOPPED_AS_INTERRUPTED command: as Ctrl-C, with the signal's exit code
         typer.echo(interrupted_line(sys.argv[1:], f"stopped by {e.name}"), err=True)
         _exit(128 + e.signal)
@@ -171,7 +173,8 @@ def ignore_stops() -> None:
     process exits with the command's code, instead of being killed during the interpreter's shutdown, exit 143
     without a line, which a scheduler takes for a failure and requeues. (An exit-at-once handler would not do:
     Python resets its own handlers to the default before it tears its modules down, which takes a second with
-    torch loaded; an ignored signal stays ignored.)"""
+    torch loaded; an ignored signal stays ignored. A shutdown that hangs, on a thread stuck in I/O, then ends by the
+    scheduler's SIGKILL.)"""
     for s in STOP_SIGNALS:
         signal.signal(s, signal.SIG_IGN)
 

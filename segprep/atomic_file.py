@@ -103,12 +103,22 @@ def moved_aside(target: Path) -> list[Path]:
         return []
 
 
-BUILD_MARK = ".build-"  # `.NAME.build-HOST-PID-8HEX`: a directory built beside NAME (build_directory)
+BUILD_MARK = ".build-"  # `.NAME.build-HOST-PIDNS-PID-8HEX`: a directory built beside NAME (build_directory)
+_BUILT_HERE: set[Path] = set()  # the build directories this process made
+
+
+def _pid_namespace() -> int:
+    """The inode of this process's PID namespace (a container has its own: its PIDs mean nothing outside); 0 where
+    there is no /proc."""
+    try:
+        return os.stat("/proc/self/ns/pid").st_ino
+    except OSError:
+        return 0
 
 
 def _build_prefix(name: str) -> str:
     """`.NAME.build-`, NAME's bytes cut short so that the whole name fits NAME_MAX with any PID (temporary_name)."""
-    tail = f"{BUILD_MARK}{socket.gethostname()}-{'9' * 20}-{'f' * 8}"
+    tail = f"{BUILD_MARK}{socket.gethostname()}-{'9' * 20}-{'9' * 20}-{'f' * 8}"
     room = NAME_MAX - 1 - len(os.fsencode(tail))
     return f".{os.fsdecode(os.fsencode(name)[:room])}{BUILD_MARK}"
 
@@ -118,36 +128,37 @@ def _alive(pid: int) -> bool:
         os.kill(pid, 0)
     except ProcessLookupError:
         return False
-    except OSError:  # EPERM: another user's process
+    except (OSError, OverflowError):  # EPERM: another user's process; no PID that large: not a name we gave
         return True
     return True
 
 
 def dead_builds(target: Path) -> list[Path]:
-    """The build directories of `target` (build_directory) whose process was killed on this host (SIGKILL, the
-    out-of-memory killer): their PID runs nothing now. Another host's, or a running process's, are not listed:
-    they may still be building (two hosts, or two containers, that share a host name and a file system, but not
-    their processes, are not told apart)."""
+    """The build directories of `target` (build_directory) whose process was killed (SIGKILL, the out-of-memory
+    killer): made on this host in this PID namespace, by a PID that runs nothing now. Another host's or another
+    namespace's (a container, also one since restarted) are not listed: their PIDs cannot be checked from here."""
     prefix = _build_prefix(target.name)
-    own = re.compile(rf"{re.escape(socket.gethostname())}-(\d+)-[0-9a-f]{{8}}")
+    here = re.compile(rf"{re.escape(socket.gethostname())}-{_pid_namespace()}-(\d+)-[0-9a-f]{{8}}")
     try:
         names = [p.name for p in target.parent.iterdir() if p.name.startswith(prefix)]
     except OSError:
         return []
-    found = [(name, own.fullmatch(name[len(prefix):])) for name in names]
-    return sorted(target.parent / name for name, m in found
-                  if m and int(m[1]) != os.getpid() and not _alive(int(m[1])))
+    found = [(target.parent / name, here.fullmatch(name[len(prefix):])) for name in names]
+    # this PID's own, not made by this process: a former one's (a container's PID 1 after a restart of its process)
+    return sorted(path for path, m in found if m and path not in _BUILT_HERE
+                  and (int(m[1]) == os.getpid() or not _alive(int(m[1]))))
 
 
 def build_directory(target: Path) -> Path:
-    """A new empty directory beside `target` to build its replacement in, for swap_directory: named
-    `.NAME.build-HOST-PID-8HEX`, after deleting the builds killed processes left there (dead_builds: a calib or
-    synth SIGKILLed mid-build would otherwise leave a hidden copy of a store or dataset for good). The parent
-    must exist; OSError as os.mkdir raises it."""
+    """A new empty directory beside `target` to build its replacement in, for swap_directory, after deleting the
+    builds killed processes left there (dead_builds: a calib, synth or export-sam SIGKILLed mid-build would
+    otherwise leave a hidden copy of a store, dataset or model for good). The parent must exist; OSError as
+    os.mkdir raises it."""
     for stale in dead_builds(target):
         _remove(stale)
-    path = target.with_name(f"{_build_prefix(target.name)}{socket.gethostname()}-{os.getpid()}-"
+    path = target.with_name(f"{_build_prefix(target.name)}{socket.gethostname()}-{_pid_namespace()}-{os.getpid()}-"
                             f"{uuid.uuid4().hex[:8]}")
+    _BUILT_HERE.add(path)  # before it exists: another thread's dead_builds never takes it for a former process's
     path.mkdir()
     return path
 

@@ -231,31 +231,36 @@ def test_a_store_a_killed_swap_moved_aside_is_named_then_deleted_by_the_next_cal
 
 
 def test_the_build_a_killed_calib_left_is_deleted_by_the_next_one_and_only_that(tmp_path):
-    """A calib (synth, export-sam) SIGKILLed while it built the new store left `.NAME.build-HOST-PID-...` for good
-    (a hidden copy of a store, or of a whole dataset for synth). The next build at that path deletes it when its
-    process is gone from this host; a running process's, another host's or another path's are kept."""
+    """A calib (synth, export-sam) SIGKILLed while it built the new store left `.NAME.build-HOST-PIDNS-PID-...` for
+    good (a hidden copy of a store, or of a whole dataset for synth). The next build at that path deletes it when
+    its process is gone: made on this host in this PID namespace by a PID that runs nothing now, or by this PID
+    in a former process. A running process's, another host's or namespace's, or another path's are kept."""
     import os
     import socket
     import subprocess
 
-    from segprep.atomic_file import build_directory, dead_builds
+    from segprep.atomic_file import _pid_namespace, build_directory, dead_builds
 
     store = tmp_path / "s.zarr"
     gone = subprocess.Popen(["true"])
     gone.wait()  # its PID runs nothing now
-    host = socket.gethostname()
-    dead = tmp_path / f".s.zarr.build-{host}-{gone.pid}-0a1b2c3d"
-    kept = [tmp_path / f".s.zarr.build-{host}-1-0a1b2c3d",  # PID 1 runs
-            tmp_path / f".s.zarr.build-{host}x-{gone.pid}-0a1b2c3d",  # another host: its PIDs are not ours to test
-            tmp_path / f".t.zarr.build-{host}-{gone.pid}-0a1b2c3d"]  # another store's
-    for d in [dead, *kept]:
+    here = f"{socket.gethostname()}-{_pid_namespace()}"
+    dead = [tmp_path / f".s.zarr.build-{here}-{gone.pid}-0a1b2c3d",
+            tmp_path / f".s.zarr.build-{here}-{os.getpid()}-0a1b2c3d"]  # this PID's, made by no build of this process
+    kept = [tmp_path / f".s.zarr.build-{here}-1-0a1b2c3d",  # PID 1 runs
+            tmp_path / f".s.zarr.build-{socket.gethostname()}x-{_pid_namespace()}-{gone.pid}-0a1b2c3d",  # other host
+            tmp_path / f".s.zarr.build-{socket.gethostname()}-{_pid_namespace() + 1}-{gone.pid}-0a1b2c3d",  # container
+            tmp_path / f".s.zarr.build-{here}-{2**70}-0a1b2c3d",  # no PID is that large: not a name segprep gave
+            tmp_path / f".t.zarr.build-{here}-{gone.pid}-0a1b2c3d"]  # another store's
+    for d in [*dead, *kept]:
         (d / "scans").mkdir(parents=True)
-    assert dead_builds(store) == [dead]
+    assert dead_builds(store) == sorted(dead)
     write_calibration(FakeReader(tmp_path), store, set(), PARAMS)
     assert sorted(p.name for p in tmp_path.iterdir() if p.name != "samples") == sorted(
         [store.name] + [p.name for p in kept])
     built = build_directory(tmp_path / ("n" * 255))  # any name that fits gets a build directory
-    assert built.is_dir() and len(os.fsencode(built.name)) <= 255 and dead_builds(tmp_path / ("n" * 255)) == []
+    assert built.is_dir() and len(os.fsencode(built.name)) <= 255
+    assert dead_builds(tmp_path / ("n" * 255)) == []  # this process's own is not taken for a former one's
 
 
 def test_swap_directory_replaces_whole_and_a_second_rename_that_fails_puts_the_old_back(tmp_path, monkeypatch):

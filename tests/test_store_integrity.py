@@ -137,6 +137,9 @@ def test_a_group_without_its_zarr_json_is_refused_by_its_readers_and_continuers(
 def test_inspect_shows_the_store_beside_a_group_it_cannot_use(data, store, group):
     """inspect is what one runs to see what is wrong: the other groups are summarised (text and JSON), the unusable
     one says why, and the exit code and stderr line are those of every command reading it (before: that line only)."""
+    zarr.open_group(str(store), mode="r+").create_array("extra", shape=(2,), dtype="int8")  # not a group: left out
+    assert json.loads(ok(segprep("inspect", "--json", store)).stdout)["groups"].keys() == {"masks", "rays", "scans",
+                                                                                         "views"}
     (store / group / "done" / "zarr.json").unlink()
     line = (f"{store}/{group}/done: is incomplete (its zarr.json is missing); recompute it with "
             f"`segprep {group} --overwrite`")

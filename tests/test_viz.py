@@ -49,6 +49,7 @@ def vdata(tmp_path_factory):
     nolab = base / "nolab"
     shutil.copytree(n, nolab, ignore=shutil.ignore_patterns("lidarseg", "lidarseg.json"))
     _check(segprep_cli("calib", "--dataset", "nuscenes", "--root", nolab, "--store", base / "nolab.zarr"))
+    shutil.copytree(s / "masks", base / "nolab.zarr" / "masks")  # the same views: the masks figure is due first
     return {"root": n, "store": s, "bare": base / "bare.zarr", "nolabels": base / "nolab.zarr",
             "nolabels_root": nolab, "runs": runs, "base": base}
 
@@ -169,8 +170,24 @@ def test_write_figures_leaves_the_bev_out_on_a_store_without_labels_and_reports_
     said = []
     paths = write_figures(tmp_path / "figs", dataset="nuscenes", root=vdata["nolabels_root"], store=vdata["nolabels"],
                           runs=[vdata["runs"]["sup-only"]], report=said.append)
-    assert [p.name for p in paths] == ["parallax.png"] and said == paths
-    assert sorted(p.name for p in (tmp_path / "figs").iterdir()) == ["parallax.png"]
+    v = int(paths[0].name[len("masks_view"):-4])
+    assert [p.name for p in paths] == [f"masks_view{v}.png", "parallax.png"] and said == paths
+    assert sorted(p.name for p in (tmp_path / "figs").iterdir()) == sorted(p.name for p in paths)
+
+
+def test_the_bev_takes_a_run_of_other_datasets_with_the_same_classes_and_the_render_only_its_own(tmp_path):
+    """ScribbleKITTI and SemanticKITTI share their 19 classes: a run of one predicts for a store of the other (as
+    `viz bev` and `eval` accept); its NeRF head renders only for its own dataset's store."""
+    import json
+
+    from segprep.viz.render import check_run_dataset
+
+    (tmp_path / "config.json").write_text(json.dumps({"dataset": "scribblekitti"}))
+    check_run_dataset(tmp_path, "semantickitti", classes_only=True)
+    check_run_dataset(tmp_path, "scribblekitti")
+    for kw in ({}, {"classes_only": True}):
+        with pytest.raises(InputError, match="the run was trained on scribblekitti, the store holds "):
+            check_run_dataset(tmp_path, "nuscenes" if kw else "semantickitti", **kw)
 
 
 def test_write_figures_writes_every_kind(vdata, tmp_path):

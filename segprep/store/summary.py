@@ -53,7 +53,10 @@ def store_summary(root: zarr.Group, problems: dict[str, InputError] | None = Non
             groups[name] = {"problem": problems[name].message}
             continue
         try:
-            groups[name] = group_summary(root[name])
+            child = root[name]
+            if not isinstance(child, zarr.Group):  # an array beside the groups: not segprep's, and not a group
+                continue
+            groups[name] = group_summary(child)
             if name == "rays" and "masks_source" in groups[name]["arrays"] and "masks" not in problems:
                 groups[name]["segments"] = ray_segment_sources(root)
         except Exception as e:  # noqa: BLE001 - a corrupt chunk or metadata file: zarr / numcodecs raise assorted types

@@ -249,7 +249,7 @@ def bicycle_parts(rng):
 def add_block(b: _Builder, rng, s0: float, side: int, big: str) -> None:
     """One street block on one side (side +1 left, -1 right) starting at arc length s0.
 
-    Parking zone [0, 30) with car / truck-or-bus / car; shoulder [31, 41) with cones and a barrier;
+    Parking zone [0, 30) with car / truck-or-bus / car; shoulder from 31 with cones and a barrier;
     sidewalk with a street light, a traffic sign, pedestrians and a bicycle; terrain with trees, a hedge
     and a fence. Parked vehicles face the traffic direction of their side.
     """

@@ -507,7 +507,8 @@ class Trainer:
             "config": self.cfg.to_dict(),
             "world_size": self.dist.world_size,
             "pool_scans": self._pool_scans(),
-            "torch_threads": torch.get_num_threads(),  # the CPU's sums (BatchNorm's statistics) depend on it
+            # the CPU's sums (BatchNorm's statistics) depend on it; on CUDA a resume on the CPU is no continuation
+            "torch_threads": torch.get_num_threads() if self.device.type == "cpu" else None,
         }
 
     def _pool_scans(self) -> str:

@@ -56,13 +56,15 @@ def write_figures(out_dir, *, dataset: str, root, store, runs: list, version: st
     any), parallax.png (always). `report(path)` is called as each one is written.
 
     view: the views row (default `default_view`); scan: the store scan row of the BEV figure (default: the first
-    labeled val scan). Bad input raises segprep.errors.InputError, before the first figure is written."""
+    labeled val scan). Bad input raises segprep.errors.InputError; before the first figure is written for the
+    store, the view and scan, the BEV scan's files and labels, and each run's files and dataset (what a model or
+    checkpoint holds, and the image and LiDAR files of the other figures, are read as each figure is drawn)."""
     from segprep.viz.bev import bev_figure, default_bev_scan
     from segprep.viz.masks import masks_figure
     from segprep.viz.parallax import parallax_figure
     from segprep.viz.rays import rays_figure
     from segprep.viz.render import check_run_dataset, checkpoint_path, render_figure, run_mode
-    from segprep.viz.source import open_viz_store, refuse_inside_inputs, resolve_scan, resolve_view
+    from segprep.viz.source import load_scan, open_viz_store, refuse_inside_inputs, resolve_scan, resolve_view
 
     from segprep.train.model import inference_model_path
 
@@ -85,28 +87,31 @@ def write_figures(out_dir, *, dataset: str, root, store, runs: list, version: st
     rendered = next((r for r in runs if (m := run_mode(r)) == "no-sam" or (m == "nerf" and has_masks)), None)
     if rendered is not None:
         checkpoint_path(rendered)
-    for r in runs[:2]:
+    if rendered is not None:
+        check_run_dataset(rendered, ds)
+    for r in runs[:2] if s is not None else []:  # the BEV's (LiDAR-only predictions)
         inference_model_path(r)
-    for r in dict.fromkeys([*runs[:2], *([rendered] if rendered is not None else [])]):
-        check_run_dataset(r, ds)
+        check_run_dataset(r, ds, classes_only=True)
+    if s is not None:  # the root holds the scan (its files, the --version): its read is that of the BEV figure
+        load_scan(top, root, s, ds, version)
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise write_error(out_dir, e, "cannot create the figures directory") from None
     common = dict(store=store, root=root, dataset=dataset)
-    figures = []
-    if has_masks:
-        figures.append(lambda: masks_figure(out_dir / f"masks_view{v}.png", view=v, **common))
-    if has_rays:
-        figures.append(lambda: rays_figure(out_dir / f"rays_view{v}.png", view=v, **common))
-    if rendered is not None:
-        figures.append(lambda: render_figure(out_dir / f"render_view{v}.png", rendered, view=v, version=version,
-                                             **common))
-    if s is not None:
-        figures.append(lambda: bev_figure(out_dir / f"bev_scan{s}.png", runs[:2], scan=s, version=version, **common))
-    figures.append(lambda: parallax_figure(out_dir / "parallax.png", **common))
     paths = []
-    for figure in figures:
-        paths.append(figure())
-        report(paths[-1])
+
+    def wrote(path: Path) -> None:
+        paths.append(path)
+        report(path)
+
+    if has_masks:
+        wrote(masks_figure(out_dir / f"masks_view{v}.png", view=v, **common))
+    if has_rays:
+        wrote(rays_figure(out_dir / f"rays_view{v}.png", view=v, **common))
+    if rendered is not None:
+        wrote(render_figure(out_dir / f"render_view{v}.png", rendered, view=v, version=version, **common))
+    if s is not None:
+        wrote(bev_figure(out_dir / f"bev_scan{s}.png", runs[:2], scan=s, version=version, **common))
+    wrote(parallax_figure(out_dir / "parallax.png", **common))
     return paths

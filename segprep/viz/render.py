@@ -58,12 +58,14 @@ def run_mode(run_dir: str | Path) -> str | None:
     return _run_setting(run_dir, "mode")
 
 
-def check_run_dataset(run_dir: str | Path, dataset: str) -> None:
-    """InputError when RUN_DIR's config.json says it was trained on another dataset than `dataset` (the store's);
-    a run without one is checked when its model is loaded."""
+def check_run_dataset(run_dir: str | Path, dataset: str, classes_only: bool = False) -> None:
+    """InputError when RUN_DIR's config.json says it was trained on another dataset than `dataset` (the store's),
+    or, `classes_only` (predictions: semantickitti and scribblekitti share theirs), on other classes; a run
+    without one is checked when its model is loaded."""
     trained = _run_setting(run_dir, "dataset")
-    if trained is not None and trained != dataset:
-        raise InputError(run_dir, f"the run was trained on {trained}, the store holds {dataset}")
+    if trained is None or trained == dataset or (classes_only and CLASSES.get(trained) == CLASSES[dataset]):
+        return
+    raise InputError(run_dir, f"the run was trained on {trained}, the store holds {dataset}")
 
 
 def load_run_model(run_dir: str | Path, device="cpu"):
