@@ -209,6 +209,39 @@ def test_predict_writes_kitti_labels(data, tmp_path):
         assert set(np.unique(got).tolist()) <= inv  # learning_map_inv values, instance bits 0
 
 
+def test_scribblekitti_is_scored_on_its_full_labels_and_predicted_without_scribbles(tmp_path):
+    """The scribbles are training's annotation: eval (and validation) of any split scores the full labels/, as for
+    SemanticKITTI (before: a train split was scored on its ~8 % scribbled points, told nowhere); predict reads no
+    label and needs no scribbles/ folder (before: refused without one)."""
+    import shutil
+
+    from segprep.datasets import open_dataset
+    from segprep.synth.kitti import write_kitti
+    from segprep.train.evaluate import evaluate
+    from segprep.train.model import SegmentationModel, save_inference_model
+    from segprep.train.predict import predict_run
+    from segprep.voxel_grid import VoxelGrid
+
+    root = tmp_path / "sk"
+    write_kitti(root, scans=2, sequences=1, image_scale=0.1, scribbles=True)  # sequence 00: train, scribbled
+    torch.manual_seed(0)
+    run = tmp_path / "run"
+    run.mkdir()
+    save_inference_model(SegmentationModel(19, width=4, backend="torch", nerf=False), run / "model.pt",
+                         {"dataset": "scribblekitti", "num_classes": 19, "classes": CLASSES["scribblekitti"],
+                          "grid": VoxelGrid.preset("scribblekitti").to_json()})
+    full = open_dataset("semantickitti", root, split="train", cameras=False)
+    labeled = sum(int(np.count_nonzero(full.load(i).labels != IGNORE)) for i in full.scans)
+    scribbled = open_dataset("scribblekitti", root, split="train", cameras=False)
+    assert sum(int(np.count_nonzero(scribbled.load(i).labels != IGNORE)) for i in scribbled.scans) < labeled / 5
+    r = evaluate(run, "scribblekitti", root, split="train", write=False,
+                 predictor=lambda scan: np.where(scan.labels == IGNORE, 0, scan.labels))
+    assert r["points_evaluated"] == labeled and r["miou"] == 100.0
+    shutil.rmtree(root / "sequences" / "00" / "scribbles")
+    s = predict_run(run, "scribblekitti", root, tmp_path / "out", split="train", device="cpu")
+    assert s["scans"] == 2 and len(list((tmp_path / "out" / "sequences" / "00" / "predictions").iterdir())) == 2
+
+
 # ---- bad input ------------------------------------------------------------------------------------
 
 def test_eval_and_predict_refuse_bad_input(data, run, tmp_path):

@@ -79,6 +79,13 @@ def holds_split(reader, version: str | None, split: str) -> bool:
         reader.split == split or (reader.split == "all" and split in ("train", "val", "test")))
 
 
+def inference_dataset(dataset: str) -> str:
+    """The reader LiDAR-only inference (eval, validation, predict) reads `dataset` with: ScribbleKITTI is
+    SemanticKITTI's scans, and its full labels/ are the ground truth of every split; the scribbles are training's
+    annotation only (REFERENCE §2), and predict needs no scribbles/."""
+    return "semantickitti" if dataset == "scribblekitti" else dataset
+
+
 def labeled_split(dataset: str, root, version: str | None, split: str, reader=None, scans=None):
     """(reader, the split's scans with labels) for LiDAR-only inference; InputError when there are none or
     a scan's LiDAR or label file has the wrong size.
@@ -88,7 +95,8 @@ def labeled_split(dataset: str, root, version: str | None, split: str, reader=No
     found them) when given, else on the dataset's index."""
     from segprep.datasets import open_dataset
 
-    if not holds_split(reader, version, split):
+    dataset = inference_dataset(dataset)
+    if not holds_split(reader, version, split) or reader.name != dataset:  # (training's ScribbleKITTI reader)
         reader = open_dataset(dataset, root, version=version, split=split, cameras=False, scans=scans)
     of_split = [s for s in reader.scans if reader.split == split or s.split == split]
     scans = [s for s in of_split if s.label is not None]

@@ -105,10 +105,10 @@ def predict_run(run_dir, dataset: str, root, out, version: str | None = None, sp
         raise InputError(None, "the challenge layout is per evaluation set: pass --split train, val, test, "
                                "mini_train or mini_val, not all")
     from segprep.datasets import open_dataset
-    from segprep.train.evaluate import inference_setup, predict_scan, scan_loader
+    from segprep.train.evaluate import inference_dataset, inference_setup, predict_scan, scan_loader
 
     model, meta, dev = inference_setup(run_dir, dataset, device, backend)
-    reader = open_dataset(dataset, root, version=version, split=split, cameras=False)  # LiDAR-only inference
+    reader = open_dataset(inference_dataset(dataset), root, version=version, split=split, cameras=False)  # LiDAR only
     if dataset == "nuscenes" and layout == "challenge" and reader.version == "v1.0-mini" and split not in ("mini_train", "mini_val"):
         raise InputError(None, f"the challenge layout of v1.0-mini is per mini split: the devkit's {split} set "
                                "names scenes v1.0-mini lacks (pass --split mini_val or mini_train)")
