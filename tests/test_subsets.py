@@ -50,6 +50,26 @@ def test_kitti_list_of_scan_paths(tmp_path):
     assert labeled_ids(_scans(kitti=True), list_file=f) == {"00/000002", "00/000011"}
 
 
+def test_a_kitti_path_names_its_sequence_folder_whole(tmp_path):
+    """sequences/100/... is no scan of sequence 00 (the pattern matched the folder's last two digits)."""
+    f = tmp_path / "l.txt"
+    f.write_text("sequences/100/velodyne/000002.bin\n")
+    with pytest.raises(InputError, match=r"l.txt: 1 entries are not train scans .*'sequences/100/velodyne/000002.bin'"):
+        labeled_ids(_scans(kitti=True), list_file=f)
+    f.write_text("00/000002\n")
+    assert labeled_ids(_scans(kitti=True), list_file=f) == {"00/000002"}
+
+
+def test_entries_naming_a_scan_twice_are_told(tmp_path):
+    from segprep.errors import SegprepWarning
+
+    f = tmp_path / "l.txt"
+    f.write_text("sequences/00/velodyne/000002.bin\n00/000002\n00/000003\n")
+    with pytest.warns(SegprepWarning, match="l.txt: 1 entries name a scan listed before; the labeled subset has 2 "
+                                            "scans, not 3"):
+        assert labeled_ids(_scans(kitti=True), list_file=f) == {"00/000002", "00/000003"}
+
+
 def test_list_naming_a_val_scan_is_refused(tmp_path):
     f = tmp_path / "bad.txt"
     f.write_text("sample0003\nsample0022\n")

@@ -9,14 +9,15 @@ from __future__ import annotations
 
 import math
 import re
+import warnings
 from pathlib import Path
 
 import numpy as np
 
 from segprep.datasets.records import ScanInfo
-from segprep.errors import InputError, read_text
+from segprep.errors import InputError, SegprepWarning, read_text
 
-_KITTI_ENTRY = re.compile(r"(\d{2})/(?:velodyne/)?(\d{6})(?:\.bin)?$")
+_KITTI_ENTRY = re.compile(r"(?:^|/)(\d{2})/(?:velodyne/)?(\d{6})(?:\.bin)?$")  # a whole folder name: not 100/
 
 
 def draw_labeled(train_ids: list[str], fraction: float, seed: int) -> set[str]:
@@ -44,7 +45,11 @@ def read_labeled_list(path: Path, train_scans: list[ScanInfo]) -> set[str]:
     unknown = [e for e in entries if _entry_key(e) not in by_key]
     if unknown:
         raise InputError(path, f"{len(unknown)} entries are not train scans of this dataset (first: {unknown[0]!r})")
-    return {by_key[_entry_key(e)] for e in entries}
+    ids = {by_key[_entry_key(e)] for e in entries}
+    if len(ids) < len(entries):  # two lists concatenated, say: fewer labeled scans than lines, not silently
+        warnings.warn(SegprepWarning(f"{path}: {len(entries) - len(ids)} entries name a scan listed before; the "
+                                     f"labeled subset has {len(ids)} scans, not {len(entries)}"), stacklevel=2)
+    return ids
 
 
 def labeled_ids(
