@@ -1494,7 +1494,8 @@ def test_bad_input_is_one_line_exit_2(data, tmp_path):
     src[::2] = 0  # (not all: a shard of fill values only is not written)
     refused(r"\d+ views' rays carry no mask segment ids \(run `segprep rays --segments-only`\)", store=str(stale))
     (tmp_path / "empty.txt").write_text("")
-    refused("labeled subset is empty", labeled_list=str(tmp_path / "empty.txt"))
+    refused(f"{re.escape(str(tmp_path / 'empty.txt'))}: the labeled subset is empty: the list names no train scan "
+            "with labels", labeled_list=str(tmp_path / "empty.txt"))  # (it blamed the store)
     refused(r"labeled subset is empty: --labeled-fraction 0.01 of the \d+ train scans with labels is floor\(0.01 x "
             r"\d+\) = 0 scans \(give a larger fraction\)", labeled_fraction=0.01)
     refused("needs unlabeled train scans", labeled_fraction=1.0)

@@ -150,6 +150,8 @@ def build_index(cfg: TrainConfig) -> DataIndex:
         raise InputError(store_path, f"the labeled subset is empty: --labeled-fraction {cfg.labeled_fraction:g} of "
                                      f"the {n} train scans with labels is floor({cfg.labeled_fraction:g} x {n}) = 0 "
                                      "scans (give a larger fraction)")
+    if not labeled and cfg.labeled_list is not None:
+        raise InputError(cfg.labeled_list, "the labeled subset is empty: the list names no train scan with labels")
     if not labeled:
         raise InputError(store_path, "the labeled subset is empty: no train scan of the store is labeled "
                                      "(calib --labeled-fraction / --labeled-list, or train --labeled-fraction)")

@@ -615,8 +615,8 @@ class Trainer:
         pools = self._pool_scans()
         if state.get("pool_scans", pools) != pools:  # (not in checkpoints before it was)
             raise InputError(self.run_dir / CHECKPOINT_NAME, f"was trained on other scans than those of {self.cfg.store}"
-                                                             " (another store, or dataset root?): --resume needs the "
-                                                             "scans the run was trained on")
+                                                             " (another store or dataset root, or the labeled list "
+                                                             "edited?): --resume needs the scans the run was trained on")
         self.sampler.check_state(state["sampler"], self.run_dir / CHECKPOINT_NAME)
         threads = state.get("torch_threads")  # (not in checkpoints before it was)
         if self.device.type == "cpu" and threads not in (None, torch.get_num_threads()) and self.dist.main:
