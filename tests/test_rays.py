@@ -417,6 +417,21 @@ def test_segment_ids_are_the_mask_map(reference):
     assert nonzero > 0
 
 
+def test_training_reads_the_rays_without_their_pixels(reference):
+    """uv is no training input: load_views_rays(uv=False) never reads that column (a third of the read; here from
+    arrays without it, as the training dataset opens them) and gives the same directions and segments."""
+    from segprep.rays.store import RAY_COLUMNS, load_views_rays
+
+    rays = open_store(reference["masked"])["rays"]
+    without_uv = {name: rays[name] for name in RAY_COLUMNS if name != "uv"}
+    views = [0, 1, 2]
+    for full, lean in zip(load_views_rays(rays, views), load_views_rays(without_uv, views, uv=False)):
+        assert lean.uv is None and len(lean) == len(full) > 0
+        np.testing.assert_array_equal(lean.directions, full.directions)
+        np.testing.assert_array_equal(lean.segment, full.segment)
+        np.testing.assert_array_equal(lean.origin, full.origin)
+
+
 def test_no_masks_then_segments_only_is_byte_identical(reference, nus, store):
     root = nus[0]
     r = rays_cli(store, root)

@@ -123,7 +123,8 @@ def segment_ids(segments: np.ndarray, uv: np.ndarray) -> np.ndarray:
 class RayBundle:
     """The rays of one view, as stored.
 
-    uv          (R, 2) float32 continuous pixel coordinates (u right, v down), inside [0, W) x [0, H)
+    uv          (R, 2) float32 continuous pixel coordinates (u right, v down), inside [0, W) x [0, H); None when
+                not read (segprep.rays.store.load_views_rays, uv=False)
     origin      (3,) float64 camera centre in the LiDAR frame (capture time)
     directions  (R, 3) float32 unit directions in the LiDAR frame
     segment     (R,) uint16 mask segment id under each ray, 0 = none (or not filled yet)
@@ -131,7 +132,7 @@ class RayBundle:
     covered     number of them traversed by at least one ray
     """
 
-    uv: np.ndarray
+    uv: np.ndarray | None
     origin: np.ndarray
     directions: np.ndarray
     segment: np.ndarray
@@ -139,7 +140,7 @@ class RayBundle:
     covered: int = 0
 
     def __len__(self) -> int:
-        return len(self.uv)
+        return len(self.directions)
 
     def samples(self, near: float = DEFAULT_NEAR, far: float = DEFAULT_FAR, samples: int = DEFAULT_SAMPLES) -> np.ndarray:
         return sample_points(self.origin, self.directions, near, far, samples)

@@ -130,11 +130,11 @@ def load_view_rays(rays, i: int) -> RayBundle:
     return load_views_rays(rays, [i])[0]
 
 
-def load_views_rays(rays, views: list[int]) -> list[RayBundle]:
+def load_views_rays(rays, views: list[int], uv: bool = True) -> list[RayBundle]:
     """The RayBundles of `views` (store rows; a scan's views are consecutive rows) from a rays group, or from a
     mapping of its RAY_COLUMNS arrays opened once (each `rays[name]` of a group reads the array's metadata).
     One read per column covers the rows min(views) .. max(views): a view per read costs a Zarr round trip
-    each, most of a training item's time."""
+    each, most of a training item's time. Without `uv` the bundles' uv are None (training's: a third less read)."""
     if not views:
         return []
     lo, hi = min(views), max(views) + 1
@@ -145,7 +145,8 @@ def load_views_rays(rays, views: list[int]) -> list[RayBundle]:
             if not bool(head["done"][i - lo]):
                 raise InputError(None, f"rays of view {i} have not been computed")
         width = int(head["count"][[i - lo for i in views]].max())
-        rows = {name: np.asarray(rays[name][lo:hi, :width]) for name in ("uv", "direction", "segment")}
+        per_ray = ("uv", "direction", "segment") if uv else ("direction", "segment")
+        rows = {name: np.asarray(rays[name][lo:hi, :width]) for name in per_ray}
     except (ValueError, RuntimeError) as e:  # a chunk that fails its checksum or codec
         where = Path(getattr(rays["done"].store, "root", "")) / "rays"
         which = f"view {lo}" if hi - lo == 1 else f"views {lo}..{hi - 1}"
@@ -154,7 +155,7 @@ def load_views_rays(rays, views: list[int]) -> list[RayBundle]:
     out = []
     for i in views:
         r, n = i - lo, int(head["count"][i - lo])
-        out.append(RayBundle(uv=rows["uv"][r, :n], origin=head["origin"][r], directions=rows["direction"][r, :n],
-                             segment=rows["segment"][r, :n], visible=int(head["visible_voxels"][r]),
-                             covered=int(head["covered_voxels"][r])))
+        out.append(RayBundle(uv=rows["uv"][r, :n] if uv else None, origin=head["origin"][r],
+                             directions=rows["direction"][r, :n], segment=rows["segment"][r, :n],
+                             visible=int(head["visible_voxels"][r]), covered=int(head["covered_voxels"][r])))
     return out

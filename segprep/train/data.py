@@ -350,10 +350,10 @@ class ScanDataset(torch.utils.data.Dataset):
 
         if self._ray_arrays is None:  # opened once per process (each open reads the array's metadata)
             rays = self.store["rays"]
-            self._ray_arrays = {name: rays[name] for name in RAY_COLUMNS}
+            self._ray_arrays = {name: rays[name] for name in RAY_COLUMNS if name != "uv"}  # pixels: no training input
         o, d, v, s = [], [], [], []
         views = self.index.views_of[item.row]
-        for view, b in zip(views, load_views_rays(self._ray_arrays, views)):
+        for view, b in zip(views, load_views_rays(self._ray_arrays, views, uv=False)):
             n = len(b.directions)
             sel = slice(None)
             if self.cfg.rays_per_view is not None and n > self.cfg.rays_per_view:
