@@ -74,8 +74,12 @@ def temporary_name(name: str, suffix: str = "") -> str:
     system gave) are cut short where the whole would pass NAME_MAX, so any file name that fits can be written
     atomically."""
     tail = f"{TMP_MARK}{os.getpid()}-{uuid.uuid4().hex[:8]}{suffix}"
-    room = NAME_MAX - 1 - len(os.fsencode(tail))
-    return f".{os.fsdecode(os.fsencode(name)[:room])}{tail}"
+    return f".{_cut(name, tail)}{tail}"
+
+
+def _cut(name: str, tail: str) -> str:
+    """NAME's bytes cut short so that `.NAME` + `tail` fits NAME_MAX."""
+    return os.fsdecode(os.fsencode(name)[:NAME_MAX - 1 - len(os.fsencode(tail))])
 
 
 def fsync_dir(path: Path) -> None:
@@ -116,11 +120,15 @@ def _pid_namespace() -> int:
         return 0
 
 
+def _builder() -> str:
+    """`HOST-PIDNS` of this process: where its PIDs can be checked."""
+    return f"{socket.gethostname()}-{_pid_namespace()}"
+
+
 def _build_prefix(name: str) -> str:
-    """`.NAME.build-`, NAME's bytes cut short so that the whole name fits NAME_MAX with any PID (temporary_name)."""
-    tail = f"{BUILD_MARK}{socket.gethostname()}-{'9' * 20}-{'9' * 20}-{'f' * 8}"
-    room = NAME_MAX - 1 - len(os.fsencode(tail))
-    return f".{os.fsdecode(os.fsencode(name)[:room])}{BUILD_MARK}"
+    """`.NAME.build-`, NAME cut short so that the whole name fits NAME_MAX with any PID (temporary_name)."""
+    longest = f"{BUILD_MARK}{socket.gethostname()}-{'9' * 20}-{'9' * 20}-{'f' * 8}"  # 20 digits: any PID, PIDNS
+    return f".{_cut(name, longest)}{BUILD_MARK}"
 
 
 def _alive(pid: int) -> bool:
@@ -138,7 +146,7 @@ def dead_builds(target: Path) -> list[Path]:
     killer): made on this host in this PID namespace, by a PID that runs nothing now. Another host's or another
     namespace's (a container, also one since restarted) are not listed: their PIDs cannot be checked from here."""
     prefix = _build_prefix(target.name)
-    here = re.compile(rf"{re.escape(socket.gethostname())}-{_pid_namespace()}-(\d+)-[0-9a-f]{{8}}")
+    here = re.compile(rf"{re.escape(_builder())}-(\d+)-[0-9a-f]{{8}}")
     try:
         names = [p.name for p in target.parent.iterdir() if p.name.startswith(prefix)]
     except OSError:
@@ -156,8 +164,7 @@ def build_directory(target: Path) -> Path:
     os.mkdir raises it."""
     for stale in dead_builds(target):
         _remove(stale)
-    path = target.with_name(f"{_build_prefix(target.name)}{socket.gethostname()}-{_pid_namespace()}-{os.getpid()}-"
-                            f"{uuid.uuid4().hex[:8]}")
+    path = target.with_name(f"{_build_prefix(target.name)}{_builder()}-{os.getpid()}-{uuid.uuid4().hex[:8]}")
     _BUILT_HERE.add(path)  # before it exists: another thread's dead_builds never takes it for a former process's
     path.mkdir()
     return path
