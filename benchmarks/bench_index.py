@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import statistics
 import subprocess
 import sys
@@ -140,10 +141,17 @@ def main() -> None:
     a = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         where = a.dir or Path(tmp)
-        root, store = where / "nuscenes", where / "store.zarr"
-        if not store.exists():
+        root, store, made = where / "nuscenes", where / "store.zarr", where / "scale.json"
+        if made.exists():  # written last: the tables and the store are complete
+            if json.loads(made.read_text()) != a.scale:
+                raise SystemExit(f"{where}: holds tables of --scale {made.read_text().strip()}, not {a.scale}; "
+                                 "use another --dir")
+        else:
+            for p in (root, store):  # a build cut short
+                shutil.rmtree(p, ignore_errors=True)
             write_tables(root, a.scale)
             write_store(root, store)
+            made.write_text(json.dumps(a.scale))
         n = len(json.loads((root / "v1.0-trainval" / "sample.json").read_text()))
         size = sum(p.stat().st_size for p in (root / "v1.0-trainval").iterdir())
         rows = []

@@ -21,13 +21,14 @@ import sys
 import tempfile
 from pathlib import Path
 
-from machine import machine_line  # benchmarks/machine.py
+from machine import ONE_THREAD, machine_line  # benchmarks/machine.py
 
 H, W = 900, 1600
 HERE = Path(__file__).resolve().parents[1]
 
 
 def child(model_dir: str, min_area: int, repeats: int, pass_fraction: float) -> None:
+    import cv2
     import numpy as np
 
     import segprep
@@ -46,6 +47,7 @@ def child(model_dir: str, min_area: int, repeats: int, pass_fraction: float) -> 
         iou = np.where(rng.random((len(coords), 3)) < pass_fraction, 0.95, 0.5).astype(np.float32)
         return [logits, iou]
 
+    cv2.setNumThreads(1)  # resize and connected components at 1600x900 would otherwise use every core
     gen = SamMaskGenerator(model_dir, provider="cpu", threads=1, backend="numpy", min_mask_region_area=min_area)
     gen.model.encode = lambda x: [np.zeros((1, 256, 64, 64), np.float32)]
     gen.model.decode = stand_in_decoder
@@ -84,7 +86,7 @@ def main() -> None:
                 for tree in trees:
                     out = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--child", str(Path(tmp) / "model"),
                                           str(area), str(args.repeats), str(args.pass_fraction)],
-                                         cwd=tree, env={**os.environ, "PYTHONPATH": str(tree)}, check=True,
+                                         cwd=tree, env={**os.environ, **ONE_THREAD, "PYTHONPATH": str(tree)}, check=True,
                                          capture_output=True, text=True)
                     res = json.loads(out.stdout.splitlines()[-1])
                     if Path(res["segprep"]) != tree:

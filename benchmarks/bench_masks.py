@@ -72,7 +72,7 @@ def make(method: str, model_dir: Path, params: dict, threads: int):
     return gen, lambda img: len(gen.generate(img))
 
 
-def vm_hwm_mb() -> float:
+def vm_hwm_mib() -> float:
     """This process's peak resident memory (VmHWM). Not getrusage's ru_maxrss: on Linux that survives
     fork + exec, so a child would report its parent's peak."""
     line = next(ln for ln in open("/proc/self/status") if ln.startswith("VmHWM:"))
@@ -86,9 +86,9 @@ def child(method: str, model_dir: Path, params: dict, threads: int, image: Path)
     set_threads(threads)
     img = np.load(image)  # rendering the street scene takes more memory than either generator
     _, run = make(method, model_dir, params, threads)
-    before = vm_hwm_mb()
+    before = vm_hwm_mib()
     n = run(img)
-    print(json.dumps({"masks": n, "rss_before_mb": before, "rss_peak_mb": vm_hwm_mb()}))
+    print(json.dumps({"masks": n, "rss_before_mib": before, "rss_peak_mib": vm_hwm_mib()}))
 
 
 def main() -> None:
@@ -138,10 +138,10 @@ def main() -> None:
     print(f"machine: {machine_line(f'{args.threads} threads per method')}")
     print(f"model: tiny {args.variant} (random weights, real decoder); image {W}x{H}; "
           f"points_per_side {args.points_per_side} ({args.points_per_side ** 2} prompts), other parameters default")
-    print(f"{'method':<10} {'median s':>9} {'min s':>7} {'peak RSS MB':>12} {'after load MB':>14} {'masks':>6}")
+    print(f"{'method':<10} {'median s':>9} {'min s':>7} {'peak RSS MiB':>12} {'after load MiB':>14} {'masks':>6}")
     for m in gens:
-        print(f"{m:<10} {statistics.median(times[m]):>9.2f} {min(times[m]):>7.2f} {memory[m]['rss_peak_mb']:>12.0f} "
-              f"{memory[m]['rss_before_mb']:>14.0f} {counts[m]:>6}")
+        print(f"{m:<10} {statistics.median(times[m]):>9.2f} {min(times[m]):>7.2f} {memory[m]['rss_peak_mib']:>12.0f} "
+              f"{memory[m]['rss_before_mib']:>14.0f} {counts[m]:>6}")
     ratio = statistics.median(times["official"]) / statistics.median(times["segprep"])
     print(f"speed-up (official / segprep, medians): {ratio:.2f}x  target >= 2x: {'yes' if ratio >= 2 else 'NO'}")
     parts = {k: statistics.median(t[k] for t in split) for k in split[0]}

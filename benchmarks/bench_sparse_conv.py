@@ -88,8 +88,7 @@ def main() -> None:
     ap.add_argument("--widths", default="8,32")
     args = ap.parse_args()
     points = scan()
-    wait = os.environ.get("OMP_WAIT_POLICY", "default")
-    print(f"machine: {machine_line(f'torch {torch.__version__}', f'OMP_WAIT_POLICY {wait}')}")
+    print(f"machine: {machine_line(f'torch {torch.__version__}')}")
     print(f"{'case':<60} {'threads':>7} {'fwd ms (min)':>15} {'fwd+bwd ms (min)':>17}")
 
     def row(name, n, f, fb):

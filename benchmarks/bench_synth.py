@@ -8,6 +8,7 @@ Each run is a fresh process with one thread per library, so the figures are one-
 from __future__ import annotations
 
 import argparse
+import importlib.metadata
 import os
 import statistics
 import subprocess
@@ -33,7 +34,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--repeats", type=int, default=3)
     args = ap.parse_args()
-    print(f"machine: {machine_line()}")
+    print(f"machine: {machine_line('numpy ' + importlib.metadata.version('numpy'))}")
     print(f"{'format':<14} {'scale':>5} {'median s':>9} {'min s':>7} {'target s':>9}  ok")
     for fmt, scale, target in CASES:
         runs = [time_synth(fmt, scale) for _ in range(args.repeats)]

@@ -31,28 +31,14 @@ from __future__ import annotations
 import argparse
 import shutil
 import statistics
-import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import torch
 from machine import machine_line, status_kib  # benchmarks/machine.py
+from training_data import training_data
 
-
-
-def build(base: Path) -> None:
-    def cli(*args):
-        r = subprocess.run([sys.executable, "-m", "segprep", *map(str, args)], capture_output=True, text=True)
-        if r.returncode:
-            raise SystemExit(r.stderr)
-
-    n = base / "nuscenes"
-    cli("synth", "--format", "nuscenes", "--out", n, "--scans", 4, "--sequences", 2, "--image-scale", 0.25)
-    cli("calib", "--dataset", "nuscenes", "--root", n, "--store", base / "n.zarr", "--labeled-fraction", 0.5)
-    cli("masks", "--dataset", "nuscenes", "--root", n, "--store", base / "n.zarr", "--generator", "slic")
-    cli("rays", "--dataset", "nuscenes", "--root", n, "--store", base / "n.zarr", "--min-cover")
 
 
 def reset_peak(device: str) -> float:
@@ -127,10 +113,8 @@ def main() -> None:
     if base is None:
         tmp = tempfile.TemporaryDirectory(prefix="bench_train_")
         base = Path(tmp.name)
-    base.mkdir(parents=True, exist_ok=True)
-    if not (base / "n.zarr").exists():
-        t = time.perf_counter()
-        build(base)
+    t = time.perf_counter()
+    if training_data(base, scans=4, sequences=2, labeled_fraction=0.5):
         print(f"built the synthetic data in {time.perf_counter() - t:.1f} s")
     results = []
     for mode in a.modes.split(","):

@@ -36,9 +36,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=3, help="runs per case (each render case cycles 6 cameras)")
     args = ap.parse_args()
-    t0 = time.perf_counter()
+    build = timings(lambda: World(seed=0, duration_s=20.0), args.runs)
     world = World(seed=0, duration_s=20.0)
-    build = time.perf_counter() - t0
     ego = world.ego_pose(5.0)
     cams = [ego @ make_T(rot_z(y) @ R_EGO_CAM, [1.5 if abs(y) < 2 else 0.0, 0.0, 1.55]) for y in CAMERA_YAWS]
 
@@ -52,7 +51,7 @@ def main() -> None:
     kitti = (ego @ make_T(np.eye(3), [0.8, 0.0, 1.73]), np.linspace(-25.0, 3.0, 64), 2000, 120.0)
     n_nusc, n_kitti = len(world.lidar_scan(*nusc)["points"]), len(world.lidar_scan(*kitti)["points"])
     rows = [
-        ("world build (20 s drive)", (build, build), f"{len(world.instances)} instances"),
+        ("world build (20 s drive)", build, f"{len(world.instances)} instances"),
         ("render 1600x900 (per camera)", timings(renders(1.0), args.runs, 6), "6 camera headings per run"),
         ("render 400x225 (per camera)", timings(renders(0.25), args.runs, 6), "6 camera headings per run"),
         ("lidar 32-beam x 1090", timings(lambda: world.lidar_scan(*nusc), args.runs), f"{n_nusc} points"),

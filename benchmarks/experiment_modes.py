@@ -6,8 +6,9 @@ and 28 in val), `calib --labeled-fraction 0.1` (floor(0.1 x 42) = 4 labeled scan
 `--generator slic` (a randomly initialised SAM gives near-whole-image masks, so SLIC stands in for
 SAM here), `rays --min-cover`. Every mode trains for the same number of optimizer steps with one
 labeled scan per step (plus one unlabeled scan in the modes that use them), the same width, learning
-rate and one-cycle schedule; the epoch count is chosen per mode so that the schedule spans exactly
-the budget. Seeds vary the initialisation and the sampling; the labeled split is fixed (split seed 0),
+rate and one-cycle schedule; the epoch count is ceil(budget / steps per epoch), so the schedule spans
+the budget exactly when the mode's steps per epoch divide it (the unlabeled scans' count in the three
+semi-supervised modes, the labeled scans' in sup-only) and is cut there otherwise (printed per run). Seeds vary the initialisation and the sampling; the labeled split is fixed (split seed 0),
 as the published LaserMix splits are. Each finished run is kept (RUN/eval_val.json), so a rerun
 continues where it stopped.
 
@@ -23,8 +24,6 @@ import json
 import math
 import os
 import statistics
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -32,25 +31,13 @@ import numpy as np
 import torch
 import zarr
 from machine import machine_line  # run from benchmarks/, or as python benchmarks/experiment_modes.py
+from training_data import training_data
 
 MODES = ("sup-only", "nerf", "no-sam", "perspective")
 
 
-def build(base: Path) -> None:
-    def cli(*args):
-        r = subprocess.run([sys.executable, "-m", "segprep", *map(str, args)], capture_output=True, text=True)
-        if r.returncode:
-            raise SystemExit(r.stderr)
-
-    n, s = base / "nuscenes", base / "n.zarr"
-    cli("synth", "--format", "nuscenes", "--out", n, "--scans", 7, "--sequences", 10, "--image-scale", 0.25)
-    cli("calib", "--dataset", "nuscenes", "--root", n, "--store", s, "--labeled-fraction", 0.1)
-    cli("masks", "--dataset", "nuscenes", "--root", n, "--store", s, "--generator", "slic")
-    cli("rays", "--dataset", "nuscenes", "--root", n, "--store", s, "--min-cover")
-
-
 def run_one(base: Path, mode: str, seed: int, a) -> dict:
-    from segprep.train.config import TrainConfig
+    from segprep.train.config import TrainConfig, fixed_setting_changes
     from segprep.train.data import MixedBatchSampler, build_index
     from segprep.train.engine import Trainer
     from segprep.train.evaluate import evaluate
@@ -58,8 +45,6 @@ def run_one(base: Path, mode: str, seed: int, a) -> dict:
     tag = "".join(f"-{k}={v}" for k, v in a.set)
     run = base / "runs" / f"{mode}-w{a.width}-s{a.steps}{tag}-seed{seed}"
     done = run / "eval_val.json"
-    if done.exists():
-        return json.loads(done.read_text())
     common = dict(dataset="nuscenes", root=str(base / "nuscenes"), store=str(base / "n.zarr"), mode=mode,
                   width=a.width, seed=seed, threads=a.threads, max_points=a.max_points,
                   rays_per_view=a.rays_per_view, lr=a.lr, batch_unlabeled=0 if mode == "sup-only" else 1,
@@ -70,6 +55,13 @@ def run_one(base: Path, mode: str, seed: int, a) -> dict:
                                   seed, 0, 1).steps_per_epoch
     epochs = math.ceil(a.steps / per_epoch)
     cfg = TrainConfig(**common, epochs=epochs, max_steps=a.steps).validate()
+    if done.exists():  # a finished run is kept only for the settings it was trained with
+        saved, wanted = json.loads((run / "config.json").read_text()), json.loads(json.dumps(cfg.to_dict()))
+        changed = fixed_setting_changes(saved, wanted) + [k for k in ("max_steps", "threads") if saved[k] != wanted[k]]
+        if changed:
+            raise SystemExit(f"{run}: finished with other settings ({', '.join(f'{k} {saved[k]!r}' for k in changed)}"
+                             f"); move it away to retrain")
+        return json.loads(done.read_text())
     t0 = time.perf_counter()
     tr = Trainer(cfg, run, resume=(run / "config.json").exists())
     tr.run()
@@ -99,9 +91,7 @@ def main() -> None:
     a = ap.parse_args()
     a.set = [tuple(kv.split("=", 1)) for kv in a.set]
     torch.set_num_threads(a.threads)
-    a.data.mkdir(parents=True, exist_ok=True)
-    if not (a.data / "n.zarr").exists():
-        build(a.data)
+    training_data(a.data, scans=7, sequences=10, labeled_fraction=0.1)
     seeds = [int(s) for s in a.seeds.split(",")]
     modes = a.modes.split(",")
     results: dict[str, list[dict]] = {m: [] for m in modes}
@@ -110,7 +100,8 @@ def main() -> None:
             r = run_one(a.data, mode, seed, a)
             results[mode].append(r)
             print(f"  {mode:<11} seed {seed}: mIoU {r['miou']:.2f} %, accuracy {r['accuracy']:.2f} %, "
-                  f"train {r['train_seconds']:.0f} s", flush=True)
+                  f"train {r['train_seconds']:.0f} s, one-cycle schedule over {r['epochs'] * r['steps_per_epoch']} "
+                  f"steps ({r['epochs']} epochs of {r['steps_per_epoch']})", flush=True)
     print()
     print(f"Machine: {machine_line(f'torch {torch.__version__}', f'{a.threads} torch thread(s) per run')}")
     r0 = results[modes[0]][0]

@@ -1,5 +1,6 @@
 """The machine line every benchmark prints beside its table: CPU, cores, Python, the benchmark's own
-details (library versions, threads, memory), and the load average when it is printed; and what the
+details (library versions, threads, memory), OpenMP's wait policy (its default spin-waiting slows torch's
+CPU kernels several-fold on cores shared with other jobs), and the load average when it is printed; and what the
 benchmarks share to measure with (one thread per library, this process's memory)."""
 
 from __future__ import annotations
@@ -27,8 +28,9 @@ def cpu_model() -> str:
 
 
 def machine_line(*details: str) -> str:
-    """`CPU; N cores visible, M usable; Python X; details...; load average a, b, c`."""
+    """`CPU; N cores visible, M usable; Python X; details...; OMP_WAIT_POLICY p; load average a, b, c`."""
     usable = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
     return "; ".join([cpu_model(), f"{os.cpu_count()} cores visible, {usable} usable",
-                      f"Python {platform.python_version()}", *details, f"load average {load}"])
+                      f"Python {platform.python_version()}", *details,
+                      f"OMP_WAIT_POLICY {os.environ.get('OMP_WAIT_POLICY', 'default')}", f"load average {load}"])

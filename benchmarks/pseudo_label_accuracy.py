@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import torch
 import zarr
+from machine import machine_line  # run from benchmarks/, or as python benchmarks/pseudo_label_accuracy.py
 
 from segprep.labels import IGNORE, raw_to_train
 from segprep.synth.groundtruth import NO_SURFACE, read_image_gt
@@ -28,7 +29,7 @@ def main() -> None:
     ap.add_argument("--data", type=Path, required=True, help="experiment_modes.py's --data directory")
     ap.add_argument("--scans", type=int, default=3)
     ap.add_argument("--stride", type=int, default=4)
-    ap.add_argument("runs", nargs="+")
+    ap.add_argument("runs", nargs="+", metavar="RUN_NAME", help="run names under DATA/runs (experiment_modes.py's)")
     a = ap.parse_args()
     torch.set_num_threads(1)
     store, root = a.data / "n.zarr", a.data / "nuscenes"
@@ -57,6 +58,7 @@ def main() -> None:
             pseudo_right += (pl[has] == gt[has]).sum()
         accuracy = f"{100 * pseudo_right / covered:.1f} %" if covered else "– (none)"
         print(f"| {run} | {100 * right / total:.1f} % | {100 * covered / total:.1f} % | {accuracy} |", flush=True)
+    print(f"machine: {machine_line(f'torch {torch.__version__}', '1 torch thread')}")
 
 
 if __name__ == "__main__":
