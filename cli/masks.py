@@ -57,8 +57,9 @@ def masks(
     overwrite: bool = typer.Option(False, "--overwrite", help="Recompute: replace the masks group (with --shard "
                                                               "K/N, N > 1: this process's views if the group has "
                                                               "these parameters, else the whole group)."),
-    views_per_shard: Optional[int] = typer.Option(None, min=1, hidden=True,
-                                                  help="Views per Zarr shard file (default: the group's, or 16)."),
+    views_per_shard: Optional[int] = typer.Option(None, min=1,
+                                                  help="Views per Zarr shard file of a new group (default: 16, or "
+                                                       "96 above 65,536 views); a group keeps its own."),
     prefetch: int = typer.Option(4, min=1, hidden=True, help="Images read ahead in background threads."),
 ) -> None:
     """Precompute segment maps of every camera image into group `masks` of the store (restartable, shardable)."""

@@ -37,8 +37,9 @@ def rays(
                                                               "these parameters, else the whole group)."),
     segments_only: bool = typer.Option(False, "--segments-only", help="Only (re)fill the mask segment ids of "
                                                                       "finished rays from group masks."),
-    views_per_shard: Optional[int] = typer.Option(None, min=1, hidden=True,
-                                                  help="Views per Zarr shard file (default: the group's, or 16)."),
+    views_per_shard: Optional[int] = typer.Option(None, min=1,
+                                                  help="Views per Zarr shard file of a new group (default: 16, or "
+                                                       "96 above 65,536 views); a group keeps its own."),
 ) -> None:
     """Precompute the camera ray bundle of every image into group `rays` (restartable, shardable)."""
     k_n = shard_option(shard)

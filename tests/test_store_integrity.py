@@ -194,6 +194,36 @@ def test_sharded_group_open_replaces_a_broken_group_only_on_overwrite(store):
     assert "demo" in open_store(store)
 
 
+def test_a_new_group_of_many_views_gets_96_views_per_shard_and_a_group_keeps_its_own(store, monkeypatch):
+    """Above 65,536 views (nuScenes trainval: 204k) a new group gets 96 views per shard, not 16: every per-view
+    column is a file per shard, which each job start and `inspect` reads. An existing group keeps its own."""
+    from segprep.store import sharded
+
+    assert sharded.default_views_per_shard(65_536) == 16 and sharded.default_views_per_shard(65_537) == 96
+    demo_group(store)  # 5 views per shard
+    monkeypatch.setattr(sharded, "LARGE_GROUP_VIEWS", 10)  # the store's 12 views count as many
+    with ShardedGroup.open(store, "demo", COLUMNS, {}, mode="resume") as g:
+        assert g.views_per_shard == 5 and g.pending() == ({}, 12)
+    with ShardedGroup.open(store, "other", COLUMNS, {}) as g:
+        assert g.views_per_shard == 96 and g.n_shards == 1
+        assert g.group["value"].shards == (96, 3)
+
+
+def test_a_process_reads_the_done_flags_of_its_own_shards_only(store):
+    """`pending` (every job start) and the end-of-job check of shards left to others read only the shards
+    concerned: a column is a file per shard, and 1/N of them is what each of N processes needs."""
+    from segprep.store.sharded import warn_if_left_undone
+
+    demo_group(store)  # 3 shards of 5, 5 and 2 views
+    with ShardedGroup.open(store, "demo", COLUMNS, {}, mode="resume", shard=(1, 3)) as g:
+        reads, get = [], g._get
+        g._get = lambda name, rows=slice(None): reads.append((name, rows)) or get(name, rows)
+        assert g.pending() == ({}, 5)
+        warn_if_left_undone(g, [])
+        warn_if_left_undone(g, [2])  # done: no warning
+        assert reads == [("done", slice(5, 10)), ("done", slice(10, 12))]
+
+
 def test_a_recompute_killed_mid_shard_leaves_that_shard_to_do(store):
     """--overwrite --shard K/N (N > 1, the group's parameters) rewrites finished shards in place. Its done flags
     are cleared before the first column is rewritten, so a process killed before the new flags leaves the shard

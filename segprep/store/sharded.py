@@ -83,6 +83,15 @@ from segprep.store.integrity import (
 
 WORK_DIR = ".segprep"  # under the store root: locks/ and tmp/ (staging and trash of whole groups)
 DEFAULT_VIEWS_PER_SHARD = 16
+LARGE_GROUP_VIEWS, LARGE_VIEWS_PER_SHARD = 65_536, 96
+
+
+def default_views_per_shard(rows: int) -> int:
+    """Views per shard of a new group of `rows` views: 16, or 96 above 65,536 views (nuScenes trainval: 204k).
+    Reading a per-view scalar column (done, count, ...) costs ~0.7 ms per shard file, which every job start,
+    resume and `inspect` pays (8 s a column at 16 views per shard on trainval), and a store holds ~32 inodes per
+    shard; 96, a multiple of nuScenes' 6 cameras, also keeps each scan's 6 views in one shard (no scan read twice)."""
+    return LARGE_VIEWS_PER_SHARD if rows > LARGE_GROUP_VIEWS else DEFAULT_VIEWS_PER_SHARD
 MODES = ("create", "resume", "overwrite")
 
 
@@ -148,11 +157,9 @@ def left_to_others(held: list[int], error: ShardHeld) -> None:
 def warn_if_left_undone(group: ShardedGroup, held: list[int]) -> None:
     """At the end of a job: warn when shards it left to other processes are not done and no longer held (those
     processes stopped); a shard still held is still being written."""
-    done = group.done(as_stored=True)
-    free = [j for j in held if not done[group.shard_rows(j)].all() and not group.shard_in_use(j)]
-    if free:  # read again after the locks: a holder that finished meanwhile wrote its done flags before letting go
-        done = group.done(as_stored=True)
-    undone = [j for j in free if not done[group.shard_rows(j)].all()]
+    free = [j for j in held if not group.shard_done(j, as_stored=True).all() and not group.shard_in_use(j)]
+    # read again after the locks: a holder that finished meanwhile wrote its done flags before letting go
+    undone = [j for j in free if not group.shard_done(j, as_stored=True).all()]
     if undone:
         warnings.warn(SegprepWarning(
             f"{group.path}: {len(undone)} of the shards left to another process (first: {undone[0]}) are still not "
@@ -317,7 +324,7 @@ class ShardedGroup:
              opened_as: tuple[int, int] | None = None) -> ShardedGroup:
         """Create, join, resume or replace group `name` of the store at `store` (already checked).
 
-        `views_per_shard` None: the existing group's, or DEFAULT_VIEWS_PER_SHARD for a new one.
+        `views_per_shard` None: the existing group's, or default_views_per_shard(V) for a new one.
         `recompute_lost` False: a "resume" that does not compute shards refuses lost files as "create" does.
         `opened_as`: the store_identity the caller saw before it read the store (its views, images, scans): a
         store replaced since, before this group's lock keeps a `calib --overwrite` off, is refused (InputError).
@@ -362,7 +369,7 @@ class ShardedGroup:
             if exists and mode != "overwrite" and (headless := arrays_without_metadata(gpath)):
                 raise incomplete_error(gpath / headless[0], name)
             if views_per_shard is None:
-                views_per_shard = DEFAULT_VIEWS_PER_SHARD
+                views_per_shard = default_views_per_shard(rows)
                 if exists and (mode != "overwrite" or n > 1):  # N > 1: the siblings' group
                     views_per_shard = int(root[name].attrs.get("views_per_shard", views_per_shard))
             wanted = _normal({"count": rows, "views_per_shard": int(views_per_shard),
@@ -535,16 +542,16 @@ class ShardedGroup:
     def pending(self) -> tuple[dict[int, list[int]], int]:
         """({owned shard: its views still to compute, in order}, shards with none left omitted; the number of
         this process's views already done)."""
-        done = self.done()
-        owned = self.owned_shards()
-        plan = {j: [i for i in self.shard_rows(j) if not done[i]] for j in owned}
+        owned = self.owned_shards()  # their done flags only: 1/N of the files of a column of N processes' group
+        plan = {j: [i for i, d in zip(self.shard_rows(j), self.shard_done(j)) if not d] for j in owned}
         plan = {j: rows for j, rows in plan.items() if rows}
         return plan, sum(len(self.shard_rows(j)) for j in owned) - sum(map(len, plan.values()))
 
-    def shard_done(self, j: int) -> np.ndarray:
+    def shard_done(self, j: int, as_stored: bool = False) -> np.ndarray:
+        """The done flags of shard j's views; all False when this process recomputes them, unless `as_stored`."""
         r = self.shard_rows(j)
         done = np.asarray(self._get("done", slice(r.start, r.stop)), dtype=bool)
-        return np.zeros_like(done) if self.recompute else done
+        return np.zeros_like(done) if self.recompute and not as_stored else done
 
     def read(self, j: int) -> dict[str, np.ndarray]:
         """Every column of shard j, as stored."""
@@ -730,13 +737,15 @@ def rows_to_compute(store: Path, top, name: str, rows: int, mode: str, shard: tu
             # a group of other views is refused by ShardedGroup.open, which says so (its done rows of as many
             # views only steer which inputs are checked first)
             if mode == "resume" and existing["done"].shape == (rows,):
-                done = np.asarray(existing["done"][...], dtype=bool)
+                for j in _owned(rows, per_shard, shard):  # only the shards this process computes
+                    r = _rows(rows, per_shard, j)
+                    done[r.start:r.stop] = np.asarray(existing["done"][r.start:r.stop], dtype=bool)
                 for row, _ in missing_shard_files(Path(store) / name, existing):
                     first = row - row % per_shard
                     done[first:first + per_shard] = False
         except Exception:  # noqa: BLE001 - opening the group explains what is wrong with it
             pass
-    per_shard = per_shard or DEFAULT_VIEWS_PER_SHARD
+    per_shard = per_shard or default_views_per_shard(rows)
     todo = np.zeros(rows, dtype=bool)
     for j in _owned(rows, per_shard, shard):
         todo[j * per_shard:(j + 1) * per_shard] = True

@@ -20,11 +20,11 @@ def group_summary(group: zarr.Group) -> dict:
     """
     count = int(group.attrs.get("count", 0))
     arrays = {name: (a.shape, str(a.dtype)) for name, a in sorted(group.arrays())}
-    done = int(np.count_nonzero(group["done"][...])) if "done" in arrays else count
+    finished = np.asarray(group["done"][...], dtype=bool) if "done" in arrays else None
+    done = count if finished is None else int(np.count_nonzero(finished))
     params = {k: v for k, v in group.attrs.items() if k not in ("count", EVERY_CHUNK_STORED)}  # what, not how
     out = {"count": count, "done": done, "arrays": arrays, "attributes": params}
-    if "visible_voxels" in arrays and "covered_voxels" in arrays:  # rays: coverage over the finished views
-        finished = group["done"][...]
+    if finished is not None and "visible_voxels" in arrays and "covered_voxels" in arrays:  # rays: over finished views
         out["visible_voxels"] = int(group["visible_voxels"][...][finished].sum())
         out["covered_voxels"] = int(group["covered_voxels"][...][finished].sum())
     return out
