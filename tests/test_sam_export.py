@@ -356,3 +356,63 @@ def test_masks_refuses_a_bad_model_json_in_one_line_writing_nothing(models, tmp_
         assert r.stderr.strip().splitlines() == [r.stderr.strip()], r.stderr
         assert r.stderr.startswith(f"error: m2/model.json: {problem}"), r.stderr
         assert not (tmp_path / "s.zarr" / "masks").exists()
+
+
+def test_an_hq_checkpoint_is_refused_for_a_plain_sam(models):
+    """Plain SAM loads every weight of an HQ-SAM checkpoint but the HQ decoder's own: `--variant sam` on one
+    used to export plain SAM silently (exit 0; HQ's official loader is not strict either). SAM's official
+    loader refuses such a file; segprep says which variant it is."""
+    import torch
+
+    from segprep.sam.export import build_model, load_checkpoint
+
+    arch = json.loads((models / "hq" / "model.json").read_text())["architecture"]
+    hq_file = models / "hq" / "tiny_state_dict.pt"
+    with pytest.raises(InputError, match=r"tiny_state_dict.pt: is an HQ-SAM checkpoint \(25 HQ decoder weights, "
+                                         r"e\.g\. mask_decoder\.hf_token\.weight\): use --variant hq$"):
+        load_checkpoint(build_model("sam", arch), hq_file)
+    assert load_checkpoint(build_model("hq", arch), hq_file) == []
+    sam = build_model("sam", arch).state_dict()
+    assert load_checkpoint(build_model("sam", arch), models / "sam" / "tiny_state_dict.pt") == []
+    assert set(torch.load(hq_file, weights_only=True)) > set(sam)
+
+
+def test_checkpoint_errors_say_what_is_wrong(models, tmp_path):
+    """A directory given as --checkpoint is named as one (it was "missing"); a truncated file carries torch's
+    reason (it was only "(RuntimeError)")."""
+    from segprep.sam.export import export_sam
+
+    (tmp_path / "dir.pth").mkdir()
+    with pytest.raises(InputError, match=r"dir.pth: is a directory, not a file$"):
+        export_sam(tmp_path / "x", "hq", model_type="vit_b", checkpoint=tmp_path / "dir.pth")
+    cut = tmp_path / "cut.pth"
+    cut.write_bytes((models / "hq" / "tiny_state_dict.pt").read_bytes()[:100_000])
+    with pytest.raises(InputError, match=r"cut.pth: not a PyTorch state dict \(RuntimeError: .*central directory"):
+        export_sam(tmp_path / "x", "hq", model_type="vit_b", checkpoint=cut)
+    assert not (tmp_path / "x").exists()
+
+
+def test_external_data_is_readable_as_the_onnx_file_is(models):
+    """onnx writes the external-data file 0600 whatever the umask: another account could read encoder.onnx of a
+    shared ViT-H directory but not its weights."""
+    d = models / "sam_ext"
+    assert (d / "encoder.onnx.data").stat().st_mode & 0o777 == (d / "encoder.onnx").stat().st_mode & 0o777
+
+
+def test_sessions_keep_no_cpu_memory_arena(models):
+    """onnxruntime's CPU arena keeps a run's largest allocations and, with memory patterns, doubles them from the
+    second image on (an HQ ViT-B encoder: 6.7 GiB resident instead of 1.0): neither session has one."""
+    model = load_model_dir(models / "hq", provider="cpu")
+    for sess in (model.encoder, model.decoder):
+        assert sess.get_session_options().enable_cpu_mem_arena is False
+
+
+def test_masks_of_an_image_without_any_mask(models):
+    """`SamMaskGenerator.masks` (the un-painted masks) of an image where no mask passes the filters: an empty
+    set, not a reshape error."""
+    from segprep.masks.sam_generator import SamMaskGenerator
+
+    gen = SamMaskGenerator(models / "sam", provider="cpu", points_per_side=2, pred_iou_thresh=1.0,
+                           stability_score_thresh=1.0)
+    found = gen.masks(np.zeros((90, 160, 3), np.uint8))
+    assert found.masks.shape == (0, 90, 160) and found.area.shape == (0,) and len(found.iou) == 0

@@ -176,7 +176,7 @@ class SamMaskGenerator:
             masks[k, y0:y1 + 1, x0:x1 + 1] = to_numpy(m)
         return MaskSet(masks=masks, iou=to_numpy(found.iou).astype(np.float32),
                        stability=to_numpy(found.stability).astype(np.float32),
-                       area=masks.reshape(len(masks), -1).sum(1).astype(np.int64), box=boxes.astype(np.int64),
+                       area=masks.reshape(len(masks), h * w).sum(1).astype(np.int64), box=boxes.astype(np.int64),
                        point=found.points, crop_box=found.crop_boxes, timings=timings)
 
     # ---------------------------------------------------------------------------------- pipeline

@@ -26,7 +26,7 @@ from torch import nn
 
 import segprep
 from segprep.atomic_file import build_directory, swap_directory
-from segprep.errors import InputError
+from segprep.errors import InputError, file_stat
 from segprep.sam.model_dir import (
     FORMAT,
     FORMAT_VERSION,
@@ -135,14 +135,19 @@ def _shape_random_decoder(model: nn.Module, logit_gain: float = 20.0) -> None:
     d.iou_prediction_head.layers[-1].bias.fill_(0.9)
 
 
+HQ_ONLY_WEIGHTS = tuple(f"mask_decoder.{m}." for m in ("hf_token", "hf_mlp", "compress_vit_feat", "embedding_encoder",
+                                                          "embedding_maskfeature"))
+
+
 def load_checkpoint(model: nn.Module, path: Path) -> list[str]:
     """Load an official .pth state dict; a wrong variant or model type is an InputError. Returns unused keys."""
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except FileNotFoundError:
         raise InputError(path, "missing") from None
-    except Exception as e:
-        raise InputError(path, f"not a PyTorch state dict ({type(e).__name__})") from None
+    except Exception as e:  # a truncated file: "... failed finding central directory"
+        detail = next(iter(str(e).strip().splitlines()), "")[:160]
+        raise InputError(path, f"not a PyTorch state dict ({type(e).__name__}{': ' * bool(detail)}{detail})") from None
     if isinstance(state, dict) and isinstance(state.get("model"), dict):
         state = state["model"]
     if not isinstance(state, dict):
@@ -155,6 +160,10 @@ def load_checkpoint(model: nn.Module, path: Path) -> list[str]:
     if result.missing_keys:
         raise InputError(path, f"does not fit this --variant/--model-type: {len(result.missing_keys)} weights missing "
                                f"(e.g. {result.missing_keys[0]})")
+    # the HQ decoder's own weights, unused by a plain SAM: loading them into one would drop HQ silently
+    hq = [k for k in result.unexpected_keys if k.startswith(HQ_ONLY_WEIGHTS)]
+    if hq:
+        raise InputError(path, f"is an HQ-SAM checkpoint ({len(hq)} HQ decoder weights, e.g. {hq[0]}): use --variant hq")
     return list(result.unexpected_keys)
 
 
@@ -260,6 +269,7 @@ def _export_onnx(module: nn.Module, args: tuple, path: Path, input_names, output
         if external_data:
             onnx.save_model(proto, str(path), save_as_external_data=True, all_tensors_to_one_file=True,
                             location=path.name + ".data", size_threshold=1024)
+            shutil.copymode(path, path.with_name(path.name + ".data"))  # onnx writes it 0600: others could not load it
             return [path.name, path.name + ".data"]
         onnx.save_model(proto, str(path))
         return [path.name]
@@ -412,8 +422,7 @@ def export_sam(out: str | Path, variant: str, model_type: str | None = None, che
             if model_type is None:
                 raise InputError(None, "--model-type is required with --checkpoint")
             checkpoint = Path(checkpoint)
-            if not checkpoint.is_file():
-                raise InputError(checkpoint, "missing")
+            file_stat(checkpoint, "missing")
             arch = architecture(model_type)
             model = build_model(variant, arch)
             unused = load_checkpoint(model, checkpoint)
@@ -451,8 +460,7 @@ def build_official_model(model_dir: str | Path, checkpoint: str | Path | None = 
         model.load_state_dict(torch.load(model_dir / src["file"], map_location="cpu", weights_only=True))
         return model.eval()
     path = Path(checkpoint or src["path"])
-    if not path.is_file():
-        raise InputError(path, "missing")
+    file_stat(path, "missing")
     if sha256_file(path) != src["sha256"]:
         raise InputError(path, f"checksum mismatch (model.json says {src['sha256'][:12]}...)")
     load_checkpoint(model, path)

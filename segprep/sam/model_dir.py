@@ -313,10 +313,10 @@ def load_model_dir(path: str | Path, provider: str = "auto", threads: int | None
         verify_files(path, meta)
     providers = select_providers(provider)
 
-    def session(name, arena=True):
+    def session(name):
         opts = ort.SessionOptions()
         opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        opts.enable_cpu_mem_arena = arena
+        opts.enable_cpu_mem_arena = False
         if threads:
             opts.intra_op_num_threads, opts.inter_op_num_threads = int(threads), 1
         try:
@@ -334,8 +334,10 @@ def load_model_dir(path: str | Path, provider: str = "auto", threads: int | None
             warnings.warn(SegprepWarning(f"{path / name}: {what}; running there"), stacklevel=3)
         return sess
 
-    # the CPU arena keeps the decoder's largest batch allocations (3.3 GB instead of 1.2 GB peak at B = 64)
-    encoder, decoder = session("encoder.onnx"), session("decoder.onnx", arena=False)
+    # no CPU arena: it keeps a run's largest allocations for good, and with memory patterns doubles them from the
+    # second run on (decoder, B = 64: 3.3 GB instead of 1.2 GB peak; an HQ ViT-B encoder: 6.7 GiB resident
+    # after the second image instead of 1.0, an HQ ViT-H 11.2 instead of 3.3)
+    encoder, decoder = session("encoder.onnx"), session("decoder.onnx")
     check_interface(path, meta, encoder, decoder)
     return SamModel(path, meta, encoder, decoder)
 
