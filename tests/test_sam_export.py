@@ -416,3 +416,22 @@ def test_masks_of_an_image_without_any_mask(models):
                            stability_score_thresh=1.0)
     found = gen.masks(np.zeros((90, 160, 3), np.uint8))
     assert found.masks.shape == (0, 90, 160) and found.area.shape == (0,) and len(found.iou) == 0
+
+
+def test_a_checkpoint_of_another_model_type_names_the_one_it_is(models, tmp_path):
+    """A ViT-B checkpoint given as --model-type vit_l (or the tiny model's type) does not fit; the line says which
+    type its image encoder's width is (768 / 1024 / 1280: vit_b / vit_l / vit_h)."""
+    import torch
+
+    from segprep.sam.export import build_model, load_checkpoint
+
+    arch = json.loads((models / "sam" / "model.json").read_text())["architecture"]
+    torch.save(build_model("sam", {**arch, "encoder_embed_dim": 768, "encoder_num_heads": 12}).state_dict(),
+               tmp_path / "wide.pth")
+    with pytest.raises(InputError, match=r"wide.pth: does not fit this --variant/--model-type \(size mismatch for "
+                                         r".*\); its image encoder is a vit_b: use --model-type vit_b$"):
+        load_checkpoint(build_model("sam", arch), tmp_path / "wide.pth")
+    with pytest.raises(InputError, match=r"tiny_state_dict.pt: does not fit this --variant/--model-type "
+                                         r"\(size mismatch for [^;]*\)$"):  # a width of no official type
+        load_checkpoint(build_model("sam", {**arch, "encoder_embed_dim": 768, "encoder_num_heads": 12}),
+                        models / "sam" / "tiny_state_dict.pt")

@@ -156,7 +156,10 @@ def load_checkpoint(model: nn.Module, path: Path) -> list[str]:
         result = model.load_state_dict(state, strict=False)
     except RuntimeError as e:
         detail = next((ln.strip() for ln in str(e).splitlines()[1:] if ln.strip()), str(e))
-        raise InputError(path, f"does not fit this --variant/--model-type ({detail})") from None
+        width = getattr(state.get("image_encoder.pos_embed"), "shape", (0,))[-1]
+        fits = next((f"; its image encoder is a {t}: use --model-type {t}" for t in ("vit_b", "vit_l", "vit_h")
+                     if ENCODERS[t]["encoder_embed_dim"] == width), "")
+        raise InputError(path, f"does not fit this --variant/--model-type ({detail}){fits}") from None
     if result.missing_keys:
         raise InputError(path, f"does not fit this --variant/--model-type: {len(result.missing_keys)} weights missing "
                                f"(e.g. {result.missing_keys[0]})")

@@ -82,6 +82,7 @@ from segprep.store.integrity import (
     missing_shard_files, nonempty_file, unreadable_metadata)
 
 WORK_DIR = ".segprep"  # under the store root: locks/ and tmp/ (staging and trash of whole groups)
+MODES = ("create", "resume", "overwrite")
 DEFAULT_VIEWS_PER_SHARD = 16
 LARGE_GROUP_VIEWS, LARGE_VIEWS_PER_SHARD = 65_536, 96
 
@@ -92,7 +93,6 @@ def default_views_per_shard(rows: int) -> int:
     resume and `inspect` pays (8 s a column at 16 views per shard on trainval), and a store holds ~32 inodes per
     shard; 96, a multiple of nuScenes' 6 cameras, also keeps each scan's 6 views in one shard (no scan read twice)."""
     return LARGE_VIEWS_PER_SHARD if rows > LARGE_GROUP_VIEWS else DEFAULT_VIEWS_PER_SHARD
-MODES = ("create", "resume", "overwrite")
 
 
 class AtomicLocalStore(LocalStore):
