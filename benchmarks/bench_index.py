@@ -141,17 +141,23 @@ def main() -> None:
     a = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         where = a.dir or Path(tmp)
-        root, store, made = where / "nuscenes", where / "store.zarr", where / "scale.json"
-        if made.exists():  # written last: the tables and the store are complete
+        root, store = where / "nuscenes", where / "store.zarr"
+        made, building = where / "scale.json", where / "building.json"  # written last / first: complete / begun here
+        if made.exists():
             if json.loads(made.read_text()) != a.scale:
                 raise SystemExit(f"{where}: holds tables of --scale {made.read_text().strip()}, not {a.scale}; "
                                  "use another --dir")
         else:
-            for p in (root, store):  # a build cut short
+            if (root.exists() or store.exists()) and not building.exists():  # not ours to delete
+                raise SystemExit(f"{where}: holds {root.name} or {store.name} this script did not write; "
+                                 "use another --dir")
+            building.write_text(json.dumps(a.scale))
+            for p in (root, store):  # a build of ours cut short
                 shutil.rmtree(p, ignore_errors=True)
             write_tables(root, a.scale)
             write_store(root, store)
             made.write_text(json.dumps(a.scale))
+            building.unlink()
         n = len(json.loads((root / "v1.0-trainval" / "sample.json").read_text()))
         size = sum(p.stat().st_size for p in (root / "v1.0-trainval").iterdir())
         rows = []

@@ -10,7 +10,7 @@ rate and one-cycle schedule; the epoch count is ceil(budget / steps per epoch), 
 the budget exactly when the mode's steps per epoch divide it (the unlabeled scans' count in the three
 semi-supervised modes, the labeled scans' in sup-only) and is cut there otherwise (printed per run). Seeds vary the initialisation and the sampling; the labeled split is fixed (split seed 0),
 as the published LaserMix splits are. Each finished run is kept (RUN/eval_val.json), so a rerun
-continues where it stopped.
+continues where it stopped; a finished run of other settings (its config.json) is refused.
 
     python benchmarks/experiment_modes.py --data DIR [--steps 228] [--seeds 0,1,2] [--width 8]
         [--modes sup-only,nerf,no-sam,perspective] [--max-points N] [--rays-per-view N] [--threads 1]
@@ -57,10 +57,11 @@ def run_one(base: Path, mode: str, seed: int, a) -> dict:
     cfg = TrainConfig(**common, epochs=epochs, max_steps=a.steps).validate()
     if done.exists():  # a finished run is kept only for the settings it was trained with
         saved, wanted = json.loads((run / "config.json").read_text()), json.loads(json.dumps(cfg.to_dict()))
-        changed = fixed_setting_changes(saved, wanted) + [k for k in ("max_steps", "threads") if saved[k] != wanted[k]]
+        changed = fixed_setting_changes(saved, wanted) + [k for k in ("max_steps", "threads")
+                                                          if saved.get(k) != wanted[k]]
         if changed:
-            raise SystemExit(f"{run}: finished with other settings ({', '.join(f'{k} {saved[k]!r}' for k in changed)}"
-                             f"); move it away to retrain")
+            what = ", ".join(f"{k} {saved.get(k, 'default')!r} -> {wanted[k]!r}" for k in changed)
+            raise SystemExit(f"{run}: finished with other settings ({what}); move it away to retrain")
         return json.loads(done.read_text())
     t0 = time.perf_counter()
     tr = Trainer(cfg, run, resume=(run / "config.json").exists())

@@ -12,17 +12,21 @@ from pathlib import Path
 
 def training_data(base: Path, scans: int, sequences: int, labeled_fraction: float) -> bool:
     """Make sure `base` holds `base/nuscenes` and `base/n.zarr` of this recipe (image scale 0.25); True when
-    they had to be built. A directory of another recipe is refused; one whose build was cut short is rebuilt."""
+    they had to be built. A directory of another recipe, or with data this function did not build, is refused; one
+    whose build it began and did not finish is rebuilt."""
     recipe = {"scans": scans, "sequences": sequences, "labeled_fraction": labeled_fraction}
-    done = base / "recipe.json"  # written last: the data are complete
+    done, building = base / "recipe.json", base / "building.json"  # written last / first: complete / begun here
     if done.exists():
         if json.loads(done.read_text()) != recipe:
             raise SystemExit(f"{base}: holds data of another recipe ({done.read_text().strip()}); use another folder")
         return False
     n, store = base / "nuscenes", base / "n.zarr"
-    for p in (n, store):
-        shutil.rmtree(p, ignore_errors=True)
+    if (n.exists() or store.exists()) and not building.exists():  # not ours to delete
+        raise SystemExit(f"{base}: holds {n.name} or {store.name} this script did not build; use another folder")
     base.mkdir(parents=True, exist_ok=True)
+    building.write_text(json.dumps(recipe) + "\n")
+    for p in (n, store):  # a build of ours cut short
+        shutil.rmtree(p, ignore_errors=True)
     for args in (("synth", "--format", "nuscenes", "--out", n, "--scans", scans, "--sequences", sequences,
                   "--image-scale", 0.25),
                  ("calib", "--dataset", "nuscenes", "--root", n, "--store", store, "--labeled-fraction", labeled_fraction),
@@ -32,4 +36,5 @@ def training_data(base: Path, scans: int, sequences: int, labeled_fraction: floa
         if r.returncode:
             raise SystemExit(r.stderr)
     done.write_text(json.dumps(recipe) + "\n")
+    building.unlink()
     return True

@@ -59,7 +59,8 @@ def masks(
                                                               "these parameters, else the whole group)."),
     views_per_shard: Optional[int] = typer.Option(None, min=1,
                                                   help="Views per Zarr shard file of a new group (default: 16, or "
-                                                       "96 above 65,536 views); a group keeps its own."),
+                                                       "96 above 65,536 views); an existing group keeps its "
+                                                       "own (another value is refused)."),
     prefetch: int = typer.Option(4, min=1, hidden=True, help="Images read ahead in background threads."),
 ) -> None:
     """Precompute segment maps of every camera image into group `masks` of the store (restartable, shardable)."""

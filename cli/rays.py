@@ -39,7 +39,8 @@ def rays(
                                                                       "finished rays from group masks."),
     views_per_shard: Optional[int] = typer.Option(None, min=1,
                                                   help="Views per Zarr shard file of a new group (default: 16, or "
-                                                       "96 above 65,536 views); a group keeps its own."),
+                                                       "96 above 65,536 views); an existing group keeps its "
+                                                       "own (another value is refused)."),
 ) -> None:
     """Precompute the camera ray bundle of every image into group `rays` (restartable, shardable)."""
     k_n = shard_option(shard)

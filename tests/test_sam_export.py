@@ -372,6 +372,9 @@ def test_an_hq_checkpoint_is_refused_for_a_plain_sam(models):
                                          r"e\.g\. mask_decoder\.hf_token\.weight\): use --variant hq$"):
         load_checkpoint(build_model("sam", arch), hq_file)
     assert load_checkpoint(build_model("hq", arch), hq_file) == []
+    with pytest.raises(InputError, match=r"sam/tiny_state_dict.pt: is a plain SAM checkpoint \(25 HQ decoder weights "
+                                         r"missing, e\.g\. mask_decoder\.hf_token\.weight\): use --variant sam$"):
+        load_checkpoint(build_model("hq", arch), models / "sam" / "tiny_state_dict.pt")
     sam = build_model("sam", arch).state_dict()
     assert load_checkpoint(build_model("sam", arch), models / "sam" / "tiny_state_dict.pt") == []
     assert set(torch.load(hq_file, weights_only=True)) > set(sam)
@@ -392,11 +395,23 @@ def test_checkpoint_errors_say_what_is_wrong(models, tmp_path):
     assert not (tmp_path / "x").exists()
 
 
-def test_external_data_is_readable_as_the_onnx_file_is(models):
+def test_external_data_is_readable_as_the_onnx_file_is(tmp_path):
     """onnx writes the external-data file 0600 whatever the umask: another account could read encoder.onnx of a
     shared ViT-H directory but not its weights."""
-    d = models / "sam_ext"
-    assert (d / "encoder.onnx.data").stat().st_mode & 0o777 == (d / "encoder.onnx").stat().st_mode & 0o777
+    import os
+
+    import torch
+
+    from segprep.sam.export import _export_onnx
+
+    umask = os.umask(0o022)
+    try:
+        files = _export_onnx(torch.nn.Linear(40, 40), (torch.zeros(1, 40),), tmp_path / "m.onnx", ["x"], ["y"], None,
+                             17, external_data=True)
+    finally:
+        os.umask(umask)
+    assert files == ["m.onnx", "m.onnx.data"]
+    assert (tmp_path / "m.onnx.data").stat().st_mode & 0o777 == 0o644 == (tmp_path / "m.onnx").stat().st_mode & 0o777
 
 
 def test_sessions_keep_no_cpu_memory_arena(models):
@@ -431,6 +446,12 @@ def test_a_checkpoint_of_another_model_type_names_the_one_it_is(models, tmp_path
     with pytest.raises(InputError, match=r"wide.pth: does not fit this --variant/--model-type \(size mismatch for "
                                          r".*\); its image encoder is a vit_b: use --model-type vit_b$"):
         load_checkpoint(build_model("sam", arch), tmp_path / "wide.pth")
+    wide = torch.load(tmp_path / "wide.pth", weights_only=True)
+    wide["image_encoder.pos_embed"] = torch.zeros(1, 32, 32, 768)  # the model's own width, another image size
+    with pytest.raises(InputError, match=r"wide.pth: does not fit this --variant/--model-type \(size mismatch for "
+                                         r"[^;]*\)$"):  # no hint to pass the type it was given
+        load_checkpoint(build_model("sam", {**arch, "encoder_embed_dim": 768, "encoder_num_heads": 12}),
+                        tmp_path / "wide.pth", wide)
     with pytest.raises(InputError, match=r"tiny_state_dict.pt: does not fit this --variant/--model-type "
                                          r"\(size mismatch for [^;]*\)$"):  # a width of no official type
         load_checkpoint(build_model("sam", {**arch, "encoder_embed_dim": 768, "encoder_num_heads": 12}),

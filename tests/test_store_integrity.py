@@ -198,6 +198,7 @@ def test_a_new_group_of_many_views_gets_96_views_per_shard_and_a_group_keeps_its
     """Above 65,536 views (nuScenes trainval: 204k) a new group gets 96 views per shard, not 16: every per-view
     column is a file per shard, which each job start and `inspect` reads. An existing group keeps its own."""
     from segprep.store import sharded
+    from segprep.store.sharded import rows_to_compute
 
     assert sharded.default_views_per_shard(65_536) == 16 and sharded.default_views_per_shard(65_537) == 96
     demo_group(store)  # 5 views per shard
@@ -207,6 +208,12 @@ def test_a_new_group_of_many_views_gets_96_views_per_shard_and_a_group_keeps_its
     with ShardedGroup.open(store, "other", COLUMNS, {}) as g:
         assert g.views_per_shard == 96 and g.n_shards == 1
         assert g.group["value"].shards == (96, 3)
+    # what a job plans before the group exists (its inputs are checked first) uses the same default
+    monkeypatch.setattr(sharded, "LARGE_VIEWS_PER_SHARD", 8)  # 2 shards: views 0-7, 8-11
+    todo = rows_to_compute(store, open_store(store), "third", 12, "create", (1, 2), None)
+    assert todo.tolist() == [False] * 8 + [True] * 4
+    with ShardedGroup.open(store, "third", COLUMNS, {}, shard=(1, 2)) as g:
+        assert g.views_per_shard == 8 and g.owned_shards() == [1]
 
 
 def test_a_process_reads_the_done_flags_of_its_own_shards_only(store):
@@ -222,6 +229,11 @@ def test_a_process_reads_the_done_flags_of_its_own_shards_only(store):
         warn_if_left_undone(g, [])
         warn_if_left_undone(g, [2])  # done: no warning
         assert reads == [("done", slice(5, 10)), ("done", slice(10, 12))]
+    with ShardedGroup.open(store, "demo", COLUMNS, {}, mode="resume") as g:  # one process: the column in one read
+        reads, get = [], g._get
+        g._get = lambda name, rows=slice(None): reads.append((name, rows)) or get(name, rows)
+        assert g.pending() == ({}, 12)
+        assert reads == [("done", slice(None))]
 
 
 def test_a_recompute_killed_mid_shard_leaves_that_shard_to_do(store):

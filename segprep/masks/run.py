@@ -60,7 +60,7 @@ def run_masks(
 
     `root` is the dataset root the views' image paths are relative to. `mode` is "create",
     "resume" or "overwrite" (see segprep.store.sharded). `views_per_shard` None: the existing
-    group's, or 16 for a new one. Bad input raises InputError before that
+    group's, or segprep.store.sharded.default_views_per_shard for a new one. Bad input raises InputError before that
     view's shard is written; shards finished before stay written and done.
     """
     store, root = Path(store), Path(root)

@@ -139,30 +139,42 @@ HQ_ONLY_WEIGHTS = tuple(f"mask_decoder.{m}." for m in ("hf_token", "hf_mlp", "co
                                                           "embedding_maskfeature"))
 
 
-def load_checkpoint(model: nn.Module, path: Path) -> list[str]:
-    """Load an official .pth state dict; a wrong variant or model type is an InputError. Returns unused keys."""
+def read_state_dict(path: Path) -> dict:
+    """An official .pth file's state dict (a {"model": ...} wrapper unwrapped); anything else is an InputError."""
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except FileNotFoundError:
         raise InputError(path, "missing") from None
     except Exception as e:  # a truncated file: "... failed finding central directory"
         detail = next(iter(str(e).strip().splitlines()), "")[:160]
-        raise InputError(path, f"not a PyTorch state dict ({type(e).__name__}{': ' * bool(detail)}{detail})") from None
+        raise InputError(path, f"not a PyTorch state dict ({type(e).__name__}{': ' + detail if detail else ''})") \
+            from None
     if isinstance(state, dict) and isinstance(state.get("model"), dict):
         state = state["model"]
     if not isinstance(state, dict):
         raise InputError(path, "not a PyTorch state dict")
+    return state
+
+
+def load_checkpoint(model: nn.Module, path: Path, state: dict | None = None) -> list[str]:
+    """Load an official .pth state dict (`state`: read_state_dict(path) already); a wrong variant or model type is
+    an InputError. Returns unused keys."""
+    state = read_state_dict(path) if state is None else state
     try:
         result = model.load_state_dict(state, strict=False)
     except RuntimeError as e:
         detail = next((ln.strip() for ln in str(e).splitlines()[1:] if ln.strip()), str(e))
         width = getattr(state.get("image_encoder.pos_embed"), "shape", (0,))[-1]
         fits = next((f"; its image encoder is a {t}: use --model-type {t}" for t in ("vit_b", "vit_l", "vit_h")
-                     if ENCODERS[t]["encoder_embed_dim"] == width), "")
+                     if ENCODERS[t]["encoder_embed_dim"] == width != model.image_encoder.pos_embed.shape[-1]), "")
         raise InputError(path, f"does not fit this --variant/--model-type ({detail}){fits}") from None
-    if result.missing_keys:
-        raise InputError(path, f"does not fit this --variant/--model-type: {len(result.missing_keys)} weights missing "
-                               f"(e.g. {result.missing_keys[0]})")
+    missing = result.missing_keys
+    if missing and all(k.startswith(HQ_ONLY_WEIGHTS) for k in missing):
+        raise InputError(path, f"is a plain SAM checkpoint ({len(missing)} HQ decoder weights missing, e.g. "
+                               f"{missing[0]}): use --variant sam")
+    if missing:
+        raise InputError(path, f"does not fit this --variant/--model-type: {len(missing)} weights missing "
+                               f"(e.g. {missing[0]})")
     # the HQ decoder's own weights, unused by a plain SAM: loading them into one would drop HQ silently
     hq = [k for k in result.unexpected_keys if k.startswith(HQ_ONLY_WEIGHTS)]
     if hq:
@@ -427,8 +439,9 @@ def export_sam(out: str | Path, variant: str, model_type: str | None = None, che
             checkpoint = Path(checkpoint)
             file_stat(checkpoint, "missing")
             arch = architecture(model_type)
+            state = read_state_dict(checkpoint)  # before the model: a bad file is told at once, not after GBs
             model = build_model(variant, arch)
-            unused = load_checkpoint(model, checkpoint)
+            unused = load_checkpoint(model, checkpoint, state)
             source = {"kind": "checkpoint", "file": checkpoint.name, "path": str(checkpoint.resolve()),
                       "sha256": sha256_file(checkpoint), "unused_keys": len(unused)}
         meta = export_model(model, variant, model_type, arch, tmp, source, opset, external_data)

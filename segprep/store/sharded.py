@@ -91,7 +91,9 @@ def default_views_per_shard(rows: int) -> int:
     """Views per shard of a new group of `rows` views: 16, or 96 above 65,536 views (nuScenes trainval: 204k).
     Reading a per-view scalar column (done, count, ...) costs ~0.7 ms per shard file, which every job start,
     resume and `inspect` pays (8 s a column at 16 views per shard on trainval), and a store holds ~32 inodes per
-    shard; 96, a multiple of nuScenes' 6 cameras, also keeps each scan's 6 views in one shard (no scan read twice)."""
+    shard; 96, a multiple of nuScenes' 6 cameras, also keeps each scan's 6 views in one shard (views are stored scan
+    by scan, 6 each): `rays` reads no scan twice. The cost: a masks job holds a shard (~0.3 GB at 1600x900) and
+    writes the one before in the background, and a killed job redoes up to 96 views."""
     return LARGE_VIEWS_PER_SHARD if rows > LARGE_GROUP_VIEWS else DEFAULT_VIEWS_PER_SHARD
 
 
@@ -542,8 +544,13 @@ class ShardedGroup:
     def pending(self) -> tuple[dict[int, list[int]], int]:
         """({owned shard: its views still to compute, in order}, shards with none left omitted; the number of
         this process's views already done)."""
-        owned = self.owned_shards()  # their done flags only: 1/N of the files of a column of N processes' group
-        plan = {j: [i for i, d in zip(self.shard_rows(j), self.shard_done(j)) if not d] for j in owned}
+        owned = self.owned_shards()
+        done = self.done() if self.shard[1] == 1 else None  # N = 1: one read of the column, fetched concurrently
+        plan = {}
+        for j in owned:
+            r = self.shard_rows(j)
+            flags = self.shard_done(j) if done is None else done[r.start:r.stop]  # N > 1: 1/N of its files
+            plan[j] = [i for i, d in zip(r, flags) if not d]
         plan = {j: rows for j, rows in plan.items() if rows}
         return plan, sum(len(self.shard_rows(j)) for j in owned) - sum(map(len, plan.values()))
 
@@ -737,9 +744,12 @@ def rows_to_compute(store: Path, top, name: str, rows: int, mode: str, shard: tu
             # a group of other views is refused by ShardedGroup.open, which says so (its done rows of as many
             # views only steer which inputs are checked first)
             if mode == "resume" and existing["done"].shape == (rows,):
-                for j in _owned(rows, per_shard, shard):  # only the shards this process computes
-                    r = _rows(rows, per_shard, j)
-                    done[r.start:r.stop] = np.asarray(existing["done"][r.start:r.stop], dtype=bool)
+                if shard[1] == 1:  # every shard: one read of the column, fetched concurrently
+                    done = np.asarray(existing["done"][...], dtype=bool)
+                else:  # this process's shards only: 1/N of the column's files
+                    for j in _owned(rows, per_shard, shard):
+                        r = _rows(rows, per_shard, j)
+                        done[r.start:r.stop] = np.asarray(existing["done"][r.start:r.stop], dtype=bool)
                 for row, _ in missing_shard_files(Path(store) / name, existing):
                     first = row - row % per_shard
                     done[first:first + per_shard] = False
