@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import shutil
 import statistics
 import subprocess
 import sys
@@ -21,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from data_dirs import build_once
 from machine import machine_line  # benchmarks/machine.py
 
 SAMPLES_PER_SCENE = 40
@@ -142,22 +142,12 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         where = a.dir or Path(tmp)
         root, store = where / "nuscenes", where / "store.zarr"
-        made, building = where / "scale.json", where / "building.json"  # written last / first: complete / begun here
-        if made.exists():
-            if json.loads(made.read_text()) != a.scale:
-                raise SystemExit(f"{where}: holds tables of --scale {made.read_text().strip()}, not {a.scale}; "
-                                 "use another --dir")
-        else:
-            if (root.exists() or store.exists()) and not building.exists():  # not ours to delete
-                raise SystemExit(f"{where}: holds {root.name} or {store.name} this script did not write; "
-                                 "use another --dir")
-            building.write_text(json.dumps(a.scale))
-            for p in (root, store):  # a build of ours cut short
-                shutil.rmtree(p, ignore_errors=True)
+
+        def build() -> None:
             write_tables(root, a.scale)
             write_store(root, store)
-            made.write_text(json.dumps(a.scale))
-            building.unlink()
+
+        build_once(where, [root, store], {"scale": a.scale}, build)
         n = len(json.loads((root / "v1.0-trainval" / "sample.json").read_text()))
         size = sum(p.stat().st_size for p in (root / "v1.0-trainval").iterdir())
         rows = []

@@ -37,7 +37,7 @@ from pathlib import Path
 
 import torch
 from machine import machine_line, status_kib  # benchmarks/machine.py
-from training_data import training_data
+from data_dirs import training_data
 
 
 

@@ -31,7 +31,7 @@ import numpy as np
 import torch
 import zarr
 from machine import machine_line  # run from benchmarks/, or as python benchmarks/experiment_modes.py
-from training_data import training_data
+from data_dirs import training_data
 
 MODES = ("sup-only", "nerf", "no-sam", "perspective")
 

@@ -68,7 +68,7 @@ import warnings
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import zarr
@@ -545,12 +545,10 @@ class ShardedGroup:
         """({owned shard: its views still to compute, in order}, shards with none left omitted; the number of
         this process's views already done)."""
         owned = self.owned_shards()
-        done = self.done() if self.shard[1] == 1 else None  # N = 1: one read of the column, fetched concurrently
-        plan = {}
-        for j in owned:
-            r = self.shard_rows(j)
-            flags = self.shard_done(j) if done is None else done[r.start:r.stop]  # N > 1: 1/N of its files
-            plan[j] = [i for i, d in zip(r, flags) if not d]
+        done = owned_done(lambda rows: self._get("done", rows), self.rows, self.views_per_shard, self.shard)
+        if self.recompute:
+            done[:] = False
+        plan = {j: [i for i in self.shard_rows(j) if not done[i]] for j in owned}
         plan = {j: rows for j, rows in plan.items() if rows}
         return plan, sum(len(self.shard_rows(j)) for j in owned) - sum(map(len, plan.values()))
 
@@ -744,12 +742,7 @@ def rows_to_compute(store: Path, top, name: str, rows: int, mode: str, shard: tu
             # a group of other views is refused by ShardedGroup.open, which says so (its done rows of as many
             # views only steer which inputs are checked first)
             if mode == "resume" and existing["done"].shape == (rows,):
-                if shard[1] == 1:  # every shard: one read of the column, fetched concurrently
-                    done = np.asarray(existing["done"][...], dtype=bool)
-                else:  # this process's shards only: 1/N of the column's files
-                    for j in _owned(rows, per_shard, shard):
-                        r = _rows(rows, per_shard, j)
-                        done[r.start:r.stop] = np.asarray(existing["done"][r.start:r.stop], dtype=bool)
+                done = owned_done(existing["done"].__getitem__, rows, per_shard, shard)
                 for row, _ in missing_shard_files(Path(store) / name, existing):
                     first = row - row % per_shard
                     done[first:first + per_shard] = False
@@ -760,6 +753,19 @@ def rows_to_compute(store: Path, top, name: str, rows: int, mode: str, shard: tu
     for j in _owned(rows, per_shard, shard):
         todo[j * per_shard:(j + 1) * per_shard] = True
     return todo & ~done
+
+
+def owned_done(read: Callable[[slice], np.ndarray], rows: int, per_shard: int, shard: tuple[int, int]) -> np.ndarray:
+    """(rows,) bool: the done flags of the shards `shard` owns, False elsewhere; `read(rows slice)` reads the done
+    column. N = 1: one read of the column, which zarr fetches concurrently; N > 1: 1/N of its files, shard by
+    shard (each file costs ~0.7 ms, whatever its size)."""
+    if shard[1] == 1:
+        return np.asarray(read(slice(None)), dtype=bool)
+    done = np.zeros(rows, dtype=bool)
+    for j in _owned(rows, per_shard, shard):
+        r = _rows(rows, per_shard, j)
+        done[r.start:r.stop] = np.asarray(read(slice(r.start, r.stop)), dtype=bool)
+    return done
 
 
 def _owned(rows: int, per_shard: int, shard: tuple[int, int]) -> list[int]:
