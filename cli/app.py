@@ -66,7 +66,7 @@ def shard_option(value: str) -> tuple[int, int]:
         raise typer.BadParameter(str(e)) from None
 
 
-def left_to_others(summary: dict) -> str:
+def left_to_others_note(summary: dict) -> str:
     """The masks / rays summary's note of shards another process was writing (and this one left to it)."""
     n = summary.get("shards_left_to_others", 0)
     return f" ({n} left to another process writing them)" if n else ""

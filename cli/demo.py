@@ -53,9 +53,10 @@ def demo(
     set_: Optional[List[str]] = typer.Option(None, "--set", hidden=True, help="KEY=VALUE: override a demo setting "
                                                                               "(segprep.demo.DemoSettings; tests)."),
 ) -> None:
-    """The main job on built-in synthetic data, nothing to download: synth -> calib -> tiny SAM export -> SAM and
-    SLIC masks -> rays -> short nerf and sup-only trainings -> eval -> figures. Prints each step, its time and its
-    outputs, then a summary. Rerun on an interrupted demo to continue it."""
+    """The main job on built-in synthetic data, nothing to download.
+
+    synth -> calib -> tiny SAM export -> SAM and SLIC masks -> rays -> short nerf and sup-only trainings -> eval ->
+    figures. Prints each step, its time and its outputs, then a summary. Rerun on an interrupted demo to continue it."""
     from segprep.demo import DemoSettings, run_demo
 
     given = {"format": format.value, **({"sam_model": str(sam_model)} if sam_model else {})}

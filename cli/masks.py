@@ -7,7 +7,7 @@ from pathlib import Path
 from typing import Optional
 
 import typer
-from segprep.cli.app import Format, app, left_to_others, progress, shard_option
+from segprep.cli.app import Format, app, left_to_others_note, progress, shard_option
 
 
 class Generator(str, Enum):
@@ -43,7 +43,8 @@ def masks(
     box_nms_thresh: float = typer.Option(0.7, help="SAM: box NMS IoU threshold within a crop."),
     crop_n_layers: int = typer.Option(0, min=0, help="SAM: crop layers (0 = the full image only)."),
     crop_nms_thresh: float = typer.Option(0.7, help="SAM: box NMS IoU threshold across crops."),
-    crop_overlap_ratio: float = typer.Option(512 / 1500, help="SAM: overlap of neighbouring crops."),
+    crop_overlap_ratio: float = typer.Option(512 / 1500, show_default="512/1500, as SAM",
+                                             help="SAM: overlap of neighbouring crops."),
     crop_n_points_downscale_factor: int = typer.Option(1, min=1, help="SAM: grid downscale per crop layer."),
     min_mask_region_area: int = typer.Option(0, min=0, help="SAM: remove holes / islands smaller than this (px)."),
     slic_n_segments: int = typer.Option(150, min=1, help="SLIC: approximate number of superpixels."),
@@ -108,7 +109,7 @@ def format_masks_summary(store: str, s: dict) -> str:
     rate = s["processed"] / s["wall"] if s["wall"] > 0 else 0.0
     lines = [
         (f"masks {s['shard']} of {store}: {s['processed']} images processed, {s['skipped']} skipped (done before), "
-         f"{s['shards_written']} shards written{left_to_others(s)}; store {s['done_in_store']}/{s['views']} views "
+         f"{s['shards_written']} shards written{left_to_others_note(s)}; store {s['done_in_store']}/{s['views']} views "
          "done"),
         f"  masks per image: mean {s['masks_mean']:.1f}, median {s['masks_median']:.0f}",
         (f"  time: encoder {t['encoder']:.1f} s, decoder {t['decoder']:.1f} s, post {t['post']:.1f} s "

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import dataclasses
+import math
 from pathlib import Path
 from typing import Optional
 
 import typer
-from segprep.cli.app import Format, app, left_to_others, png_path, progress, shard_option
+from segprep.cli.app import Format, app, left_to_others_note, png_path, progress, shard_option
 from segprep.rays.bundle import DEFAULT_FAR, DEFAULT_NEAR, DEFAULT_SAMPLES
 
 
@@ -61,9 +63,8 @@ def rays(
     if root is None:
         raise typer.BadParameter("--root is required (the scans' points are read from the dataset)")
     from segprep.rays.run import run_rays
-    from segprep.voxel_grid import VoxelGrid
 
-    voxel_grid = VoxelGrid.from_options(dataset.value, grid, range_)
+    voxel_grid = grid_option(dataset.value, grid, range_)
     mode = "resume" if resume else "overwrite" if overwrite else "create"
     s = run_rays(store, root, dataset=dataset.value, method="stride" if stride is not None else "min-cover",
                  stride=stride, near=DEFAULT_NEAR if near is None else near, far=DEFAULT_FAR if far is None else far,
@@ -72,12 +73,43 @@ def rays(
     typer.echo(format_rays_summary(s))
 
 
+def grid_option(dataset: str, grid: str | None, range_: str | None):
+    """The dataset's preset VoxelGrid with the `--grid n_rho,n_phi,n_z` and `--range rho0,phi0,z0,rho1,phi1,z1`
+    overrides."""
+    from segprep.voxel_grid import VoxelGrid
+
+    preset = VoxelGrid.preset(dataset)
+    size = numbers_option(grid, 3, "--grid", int) if grid is not None else preset.size
+    bounds = numbers_option(range_, 6, "--range", float) if range_ is not None else (*preset.lo, *preset.hi)
+    return dataclasses.replace(preset, size=tuple(size), lo=tuple(bounds[:3]), hi=tuple(bounds[3:]))
+
+
+def numbers_option(text: str, n: int, option: str, kind) -> list:
+    """`text` as n comma-separated ints or floats; a float may be pi or -pi, as the presets' phi range is written."""
+    def number(part: str):
+        if kind is float and part.lower() in ("pi", "+pi", "-pi"):
+            return -math.pi if part.startswith("-") else math.pi
+        return kind(part)
+
+    what = "integers" if kind is int else "numbers (or pi, -pi)"
+    values = []
+    for part in text.replace(" ", "").split(","):
+        try:
+            values.append(number(part))
+        except ValueError:
+            raise typer.BadParameter(f"{option}: expected {n} comma-separated {what}, {part!r} is not one "
+                                     f"(got {text!r})") from None
+    if len(values) != n:
+        raise typer.BadParameter(f"{option}: expected {n} comma-separated numbers, got {len(values)} in {text!r}")
+    return values
+
+
 def format_rays_summary(s: dict) -> str:
     n = s["processed"]
     per = 1e3 * (s["compute_s"] + s["read_s"]) / n if n else 0.0
     lines = [
         f"rays {s['shard']} of {s['store']}: {n} views processed, {s['skipped']} skipped (done before), "
-        f"{s['shards_written']} shards written{left_to_others(s)}; store {s['done_in_store']}/{s['views']} views done",
+        f"{s['shards_written']} shards written{left_to_others_note(s)}; store {s['done_in_store']}/{s['views']} views done",
     ]
     if n:
         seen = s["seen_points_total"]
@@ -107,7 +139,7 @@ def format_rays_summary(s: dict) -> str:
 def format_segments_summary(s: dict) -> str:
     return (f"segments {s['shard']} of {s['store']}: {s['filled']} views filled from masks, {s['unchanged']} already "
             f"up to date, {s['waiting_for_masks']} waiting for their masks, {s['not_computed']} without rays yet; "
-            f"{s['shards_written']} shards written{left_to_others(s)} in {s['wall_s']:.1f} s")
+            f"{s['shards_written']} shards written{left_to_others_note(s)} in {s['wall_s']:.1f} s")
 
 
 @app.command()

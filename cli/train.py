@@ -195,8 +195,9 @@ def predict(
                                        "benchmark's evaluation reads (nuScenes lidarseg: class indices 1-16 "
                                        "under lidarseg/<split>/, <split>/submission.json; KITTI: as dataset)."),
 ) -> None:
-    """Per-point predictions in the dataset's own label format (nuScenes lidarseg .bin, KITTI .label), or in the
-    benchmark's layout (--format challenge)."""
+    """Per-point predictions in the dataset's own label format, or in the benchmark's layout.
+
+    The dataset's own format: nuScenes lidarseg .bin, KITTI .label; the benchmark's: --format challenge."""
     from segprep.train.predict import prediction_files, predict_run
 
     s = predict_run(run, dataset.value, root, out, version=version, split=split.value, device=device, workers=workers,

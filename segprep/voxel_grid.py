@@ -90,17 +90,6 @@ class VoxelGrid:
         size, lo, hi = PRESETS[dataset]
         return cls(size, lo, hi)
 
-    @classmethod
-    def from_options(cls, dataset: str, grid: str | None = None, range_: str | None = None) -> VoxelGrid:
-        """The dataset's preset, with `--grid n_rho,n_phi,n_z` and `--range rho0,phi0,z0,rho1,phi1,z1` overrides."""
-        size, lo, hi = PRESETS[dataset]
-        if grid is not None:
-            size = tuple(_parse_numbers(grid, 3, "--grid", int))
-        if range_ is not None:
-            nums = _parse_numbers(range_, 6, "--range", float)
-            lo, hi = tuple(nums[:3]), tuple(nums[3:])
-        return cls(size, lo, hi)
-
     def to_json(self) -> dict:
         return {"size": list(self.size), "lo": list(self.lo), "hi": list(self.hi)}
 
@@ -290,31 +279,3 @@ def cylindrical_to_cartesian(cyl: np.ndarray) -> np.ndarray:
     cyl = np.asarray(cyl, dtype=np.float64)
     return np.stack([cyl[..., 0] * np.cos(cyl[..., 1]), cyl[..., 0] * np.sin(cyl[..., 1]), cyl[..., 2]], axis=-1)
 
-
-def _number(text: str, kind):
-    """int or float of `text`; for floats also pi and -pi (how the presets' phi range is written)."""
-    if kind is float and text.lower() in ("pi", "+pi", "-pi"):
-        return -np.pi if text.startswith("-") else np.pi
-    return kind(text)
-
-
-def _parse_numbers(text: str, n: int, option: str, kind):
-    parts = text.replace(" ", "").split(",")
-    try:
-        values = [_number(p, kind) for p in parts]
-    except ValueError:
-        bad = next(p for p in parts if not _is_number(p, kind))
-        what = "integers" if kind is int else "numbers (or pi, -pi)"
-        raise InputError(None, f"{option}: expected {n} comma-separated {what}, {bad!r} is not one "
-                               f"(got {text!r})") from None
-    if len(values) != n:
-        raise InputError(None, f"{option}: expected {n} comma-separated numbers, got {len(values)} in {text!r}")
-    return values
-
-
-def _is_number(text: str, kind) -> bool:
-    try:
-        _number(text, kind)
-    except ValueError:
-        return False
-    return True

@@ -150,10 +150,6 @@ def test_uncrop():
     crop = [10, 20, 14, 23]
     np.testing.assert_array_equal(amg.uncrop_boxes(np.array([[0, 0, 3, 2]]), crop), [[10, 20, 13, 22]])
     np.testing.assert_array_equal(amg.uncrop_points(np.array([[1.5, 2.0]]), crop), [[11.5, 22.0]])
-    m = np.ones((1, 3, 4), bool)
-    full = amg.uncrop_masks(m, crop, 30, 20)
-    assert full.shape == (1, 30, 20) and full.sum() == 12 and full[0, 20:23, 10:14].all()
-    assert amg.uncrop_masks(m, [0, 0, 4, 3], 3, 4) is m
 
 
 # ------------------------------------------------------------------------------------------- NMS
@@ -249,10 +245,6 @@ def test_torch_backend_equals_numpy():
     scores = rng.random(5).astype(np.float32)
     np.testing.assert_array_equal(amg.nms(torch.from_numpy(boxes), torch.from_numpy(scores), 0.5).numpy(),
                                   amg.nms(boxes, scores, 0.5))
-    part = np.ascontiguousarray(masks[:, :55, :60])  # the crop's size
-    np.testing.assert_array_equal(amg.uncrop_masks(torch.from_numpy(part), crop, 70, 90).numpy(),
-                                  official.uncrop_masks(torch.from_numpy(part), crop, 70, 90).numpy())
-    np.testing.assert_array_equal(amg.uncrop_masks(part, crop, 70, 90), amg.uncrop_masks(torch.from_numpy(part), crop, 70, 90).numpy())
 
 
 # -------------------------------------------------------------------------------------- painting

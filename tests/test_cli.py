@@ -29,11 +29,31 @@ def test_help(command):
     assert r.returncode == 0 and "Usage" in r.stdout
 
 
+def test_every_command_summary_is_one_line():
+    """`segprep --help` lists a command by its help's first paragraph, line breaks and all: keep it one line."""
+    import typer.main
+
+    from segprep.cli.main import app
+
+    def commands(group, prefix=""):
+        for name, command in getattr(group, "commands", {}).items():
+            yield prefix + name, command
+            yield from commands(command, prefix + name + " ")
+
+    found = dict(commands(typer.main.get_command(app)))
+    assert set(COMMANDS) <= set(found)
+    for name, command in found.items():
+        summary = (command.help or "").strip().split("\n\n")[0]
+        assert summary and "\n" not in summary, (name, summary)
+
+
 @pytest.mark.parametrize("args, problem", [
     (("calib", "--dataset", "nuscenes"), "calib: Missing option '--root'."),
     (("synth", "--format", "waymo", "--out", "/tmp/x"), "synth: Invalid value for '--format': "),
     (("masks", "--sam-model", "m"), "masks: No such option: --sam-model"),
     (("rays", "--resume", "--overwrite", "--dataset", "nuscenes", "--store", "s"), "rays: Invalid value: use either"),
+    (("rays", "--dataset", "nuscenes", "--store", "s", "--root", "r", "--grid", "240,180"),
+     "rays: Invalid value: --grid: expected 3 comma-separated numbers, got 2 in '240,180'"),
     (("frobnicate",), "segprep: No such command 'frobnicate'."),
     (("eval", "--run"), "segprep eval: Option '--run' requires an argument."),  # told in the top context
     (("viz", "bev", "--out"), "segprep viz bev: Option '--out' requires an argument."),

@@ -81,7 +81,7 @@ def test_phi_wraps():
     assert not front.periodic_phi
     assert front.voxel_index(np.array([[5.0, -3.0, 0.0], [5.0, 3.0, 0.0]]))[:, 1].tolist() == [0, 89]
     # the brief's --range example spans a bit more than 2 pi: still periodic
-    assert VoxelGrid.from_options("nuscenes", "240,180,20", "0,-3.1416,-4,50,3.1416,2").periodic_phi
+    assert VoxelGrid((240, 180, 20), (0, -3.1416, -4), (50, 3.1416, 2)).periodic_phi
 
 
 def test_centres_round_trip():
@@ -135,19 +135,26 @@ def test_bounds_margin_and_trilinear_corners():
     assert set(c[0, :, 1].tolist()) == {178, 0}
 
 
-def test_options_are_checked():
-    with pytest.raises(InputError, match="--grid: expected 3 comma-separated numbers"):
-        VoxelGrid.from_options("nuscenes", "240,180")
-    with pytest.raises(InputError, match="--range: expected 6"):
-        VoxelGrid.from_options("nuscenes", None, "0,1,2")
+def test_grid_and_range_options_are_checked():
+    import typer
+
+    from segprep.cli.rays import grid_option
+
+    with pytest.raises(typer.BadParameter, match="--grid: expected 3 comma-separated numbers"):
+        grid_option("nuscenes", "240,180", None)
+    with pytest.raises(typer.BadParameter, match="--range: expected 6"):
+        grid_option("nuscenes", None, "0,1,2")
     with pytest.raises(InputError, match="finite min < max"):
-        VoxelGrid.from_options("nuscenes", None, "0,-3,-4,50,-4,2")
+        grid_option("nuscenes", None, "0,-3,-4,50,-4,2")
     with pytest.raises(InputError, match="at least 2"):
-        VoxelGrid.from_options("nuscenes", "1,180,20")
-    with pytest.raises(InputError, match=r"--grid: expected 3 comma-separated integers, '2.5' is not one"):
-        VoxelGrid.from_options("nuscenes", "240,180,2.5")
-    with pytest.raises(InputError, match=r"--range: expected 6 comma-separated numbers \(or pi, -pi\), 'tau' is not"):
-        VoxelGrid.from_options("nuscenes", None, "0,-pi,-4,50,tau,2")
-    assert VoxelGrid.from_options("nuscenes", None, "0,-pi,-4,50,pi,2") == VoxelGrid.preset("nuscenes")  # as --help
-    g = VoxelGrid.from_options("semantickitti", "480,360,32", None)
-    assert g.size == (480, 360, 32) and g.phi_period_bins == 359
+        grid_option("nuscenes", "1,180,20", None)
+    with pytest.raises(typer.BadParameter, match=r"--grid: expected 3 comma-separated integers, '2.5' is not one"):
+        grid_option("nuscenes", "240,180,2.5", None)
+    with pytest.raises(typer.BadParameter, match=r"--range: expected 6 comma-separated numbers \(or pi, -pi\), 'tau' is"):
+        grid_option("nuscenes", None, "0,-pi,-4,50,tau,2")
+    assert grid_option("nuscenes", None, "0,-pi,-4,50,pi,2") == VoxelGrid.preset("nuscenes")  # as --help
+    assert grid_option("nuscenes", None, None) == VoxelGrid.preset("nuscenes")
+    g = grid_option("semantickitti", "480,360,32", None)
+    assert g.size == (480, 360, 32) and g.phi_period_bins == 359 and g.lo == VoxelGrid.preset("semantickitti").lo
+    g = grid_option("nuscenes", None, "0, -pi, -5, 60, +pi, 3")
+    assert g.size == (240, 180, 20) and g.lo == (0.0, -np.pi, -5.0) and g.hi == (60.0, np.pi, 3.0)

@@ -213,20 +213,6 @@ def uncrop_points(points, crop_box: list[int]):
     return points + points.new_tensor([x0, y0]) if _is_torch(points) else points + np.array([x0, y0])
 
 
-def uncrop_masks(masks, crop_box: list[int], orig_h: int, orig_w: int):
-    """(n, ch, cw) masks of a crop -> (n, H, W), zero outside the crop."""
-    x0, y0, x1, y1 = crop_box
-    if (x0, y0, x1, y1) == (0, 0, orig_w, orig_h):
-        return masks
-    if _is_torch(masks):
-        import torch.nn.functional as F
-
-        return F.pad(masks, (x0, orig_w - x1, y0, orig_h - y1), value=0)
-    out = np.zeros((masks.shape[0], orig_h, orig_w), masks.dtype)
-    out[:, y0:y1, x0:x1] = masks
-    return out
-
-
 # ------------------------------------------------------------------------------------------------ NMS
 
 def box_area(boxes):

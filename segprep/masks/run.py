@@ -53,7 +53,6 @@ def run_masks(
     shard: tuple[int, int] = (0, 1),
     views_per_shard: int | None = None,
     prefetch: int = 4,
-    durable: bool = True,
     progress: Callable[[Iterable], Iterable] = lambda it: it,
 ) -> dict:
     """Compute the masks of this process's shards of the store at `store`; returns a summary.
@@ -73,7 +72,7 @@ def run_masks(
     _check_images_exist(store, top, root, images, mode, shard, views_per_shard)
 
     with open_masks(store, top, generator, mode=mode, shard=shard, views_per_shard=views_per_shard,
-                    durable=durable, opened_as=opened_as) as group:
+                    opened_as=opened_as) as group:
         kmax = int(group.group.attrs["kmax"])
         plan, skipped = group.pending()
         order = [i for rows in plan.values() for i in rows]

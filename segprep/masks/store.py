@@ -81,15 +81,14 @@ def mask_attributes(generator, kmax: int) -> dict:
 
 
 def open_masks(store: str | Path, root, generator, *, mode: str = "create", shard: tuple[int, int] = (0, 1),
-               views_per_shard: int | None = None, durable: bool = True,
-               opened_as: tuple[int, int] | None = None) -> ShardedGroup:
+               views_per_shard: int | None = None, opened_as: tuple[int, int] | None = None) -> ShardedGroup:
     """The masks group of the (already opened and checked) store `root` at `store`, for writing; `opened_as`: see
     ShardedGroup.open."""
     hw = np.asarray(root["views"]["hw"][...])
     hmax, wmax = (int(x) for x in hw.max(axis=0))
     kmax = mask_bound(generator)
     return ShardedGroup.open(store, GROUP, mask_columns(hmax, wmax, kmax), mask_attributes(generator, kmax),
-                             mode=mode, shard=shard, views_per_shard=views_per_shard, durable=durable,
+                             mode=mode, shard=shard, views_per_shard=views_per_shard,
                              opened_as=opened_as)
 
 

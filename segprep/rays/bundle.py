@@ -141,6 +141,3 @@ class RayBundle:
 
     def __len__(self) -> int:
         return len(self.directions)
-
-    def samples(self, near: float = DEFAULT_NEAR, far: float = DEFAULT_FAR, samples: int = DEFAULT_SAMPLES) -> np.ndarray:
-        return sample_points(self.origin, self.directions, near, far, samples)

@@ -87,10 +87,12 @@ class Camera:
 
     @property
     def origin(self) -> np.ndarray:
+        """(3,) the camera centre in the LiDAR frame."""
         return np.asarray(self.T_lidar_cam, dtype=np.float64)[:3, 3].copy()
 
     @property
-    def R(self) -> np.ndarray:
+    def R_lidar_cam(self) -> np.ndarray:
+        """(3, 3) camera-to-LiDAR rotation: the camera's axes in the LiDAR frame."""
         return np.asarray(self.T_lidar_cam, dtype=np.float64)[:3, :3]
 
 
@@ -141,7 +143,7 @@ def project_points(points: np.ndarray, cam: Camera, near: float, far: float):
     (N,) bool seen: inside the image, in front of the camera, distance within [near, far])."""
     pts = np.asarray(points, dtype=np.float64)[:, :3]
     rel = pts - cam.origin
-    xc = apply_matrix(cam.R.T, rel)
+    xc = apply_matrix(cam.R_lidar_cam.T, rel)
     dist = np.sqrt(rel[:, 0] * rel[:, 0] + rel[:, 1] * rel[:, 1] + rel[:, 2] * rel[:, 2])
     w = apply_matrix(np.asarray(cam.K, dtype=np.float64), xc)
     z = xc[:, 2]
@@ -204,7 +206,7 @@ def _image_boxes(reg: dict, cam: Camera) -> np.ndarray:
     corners = np.stack(corners, axis=1)  # (m, 8, 3)
     m = len(corners)
     flat = corners.reshape(-1, 3) - cam.origin
-    xc = apply_matrix(cam.R.T, flat)
+    xc = apply_matrix(cam.R_lidar_cam.T, flat)
     p = apply_matrix(np.asarray(cam.K, dtype=np.float64), xc)
     zc = xc[:, 2].reshape(m, 8)
     with np.errstate(divide="ignore", invalid="ignore"):

@@ -92,7 +92,6 @@ def run_rays(
     mode: str = "create",
     shard: tuple[int, int] = (0, 1),
     views_per_shard: int | None = None,
-    durable: bool = True,
     progress: Callable[[Iterable], Iterable] = lambda it: it,
 ) -> dict:
     """Compute the rays of this process's shards of the store at `store`; returns a summary."""
@@ -139,7 +138,7 @@ def run_rays(
         per_view: list[dict] = []
         compute = 0.0
         with open_rays(store, params, capacity, mode=mode, shard=shard, views_per_shard=views_per_shard,
-                       durable=durable, opened_as=opened_as) as group:
+                       opened_as=opened_as) as group:
             plan, skipped = group.pending()
             order = [i for rows in plan.values() for i in rows]
             shards_written = 0
@@ -262,7 +261,6 @@ def run_segments_only(
     *,
     dataset: str | None = None,
     shard: tuple[int, int] = (0, 1),
-    durable: bool = True,
     progress: Callable[[Iterable], Iterable] = lambda it: it,
 ) -> dict:
     """(Re)fill the segment ids of finished rays from the store's masks; the rays stay as they are."""
@@ -290,7 +288,7 @@ def run_segments_only(
         filled = unchanged = waiting = not_computed = shards_written = 0
         held: list[int] = []  # shards another process was writing
         group = ShardedGroup.open(store, GROUP, ray_columns(capacity), attributes, mode="resume", shard=shard,
-                                  views_per_shard=per_shard, durable=durable, recompute_lost=False,
+                                  views_per_shard=per_shard, recompute_lost=False,
                                   opened_as=opened_as)
         with group:
             owned = group.owned_shards()

@@ -95,11 +95,11 @@ def grid_of(parameters: dict) -> VoxelGrid:
 
 def open_rays(store: str | Path, parameters: dict, capacity: int, *, mode: str = "create",
               shard: tuple[int, int] = (0, 1), views_per_shard: int | None = None,
-              durable: bool = True, opened_as: tuple[int, int] | None = None) -> ShardedGroup:
+              opened_as: tuple[int, int] | None = None) -> ShardedGroup:
     """Group rays of the store, through ShardedGroup.open; views_per_shard None: the group's, or
     segprep.store.sharded.default_views_per_shard for a new one."""
     return ShardedGroup.open(store, GROUP, ray_columns(capacity), ray_attributes(parameters, capacity), mode=mode,
-                             shard=shard, views_per_shard=views_per_shard, durable=durable, opened_as=opened_as)
+                             shard=shard, views_per_shard=views_per_shard, opened_as=opened_as)
 
 
 # ---- masks --------------------------------------------------------------------------------

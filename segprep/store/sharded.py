@@ -98,14 +98,8 @@ def default_views_per_shard(rows: int) -> int:
 
 
 class AtomicLocalStore(LocalStore):
-    """A Zarr LocalStore whose every file write is atomic (temporary file + rename), see atomic_write."""
-
-    def __init__(self, root: Path | str, *, read_only: bool = False, durable: bool = True) -> None:
-        super().__init__(root, read_only=read_only)
-        self.durable = durable
-
-    def with_read_only(self, read_only: bool = False):
-        return type(self)(self.root, read_only=read_only, durable=self.durable)
+    """A Zarr LocalStore whose every file write is atomic and durable (temporary file, fsync, rename), see
+    atomic_write."""
 
     async def _prepare(self) -> None:
         if not self._is_open:
@@ -114,19 +108,19 @@ class AtomicLocalStore(LocalStore):
 
     async def set(self, key: str, value) -> None:
         await self._prepare()
-        await asyncio.to_thread(atomic_write, self.root / key, value.to_bytes(), self.durable)
+        await asyncio.to_thread(atomic_write, self.root / key, value.to_bytes())
 
     async def set_if_not_exists(self, key: str, value) -> None:
         await self._prepare()
         try:
-            await asyncio.to_thread(atomic_write, self.root / key, value.to_bytes(), self.durable, True)
+            await asyncio.to_thread(atomic_write, self.root / key, value.to_bytes(), exclusive=True)
         except FileExistsError:
             pass
 
     def set_sync(self, key: str, value) -> None:
         self._ensure_open_sync()
         self._check_writable()
-        atomic_write(self.root / key, value.to_bytes(), self.durable)
+        atomic_write(self.root / key, value.to_bytes())
 
 
 # --------------------------------------------------------------------------------------------
@@ -322,7 +316,7 @@ class ShardedGroup:
     @classmethod
     def open(cls, store: str | Path, name: str, columns: list[Column], attributes: dict, *, mode: str = "create",
              shard: tuple[int, int] = (0, 1), views_per_shard: int | None = None,
-             durable: bool = True, recompute_lost: bool = True,
+             recompute_lost: bool = True,
              opened_as: tuple[int, int] | None = None) -> ShardedGroup:
         """Create, join, resume or replace group `name` of the store at `store` (already checked).
 
@@ -344,7 +338,7 @@ class ShardedGroup:
         reserved = {"done"} & {c.name for c in columns}
         if reserved:
             raise ValueError(f"column names reserved by the writer: {sorted(reserved)}")
-        root = zarr.open_group(store=AtomicLocalStore(store, durable=durable), mode="r+", zarr_format=3)
+        root = zarr.open_group(store=AtomicLocalStore(store), mode="r+", zarr_format=3)
         views = root["views"]
         rows = int(views.attrs["count"])
         fingerprint = views_fingerprint(views)
@@ -403,7 +397,7 @@ class ShardedGroup:
                         raise InputError(gpath, f"already holds finished views of --shard {k}/{n} (use --resume to "
                                                 "continue, or --overwrite to recompute them)")
             if not exists:
-                cls._create(store, tmp, name, wanted, columns, rows, views_per_shard, durable)
+                cls._create(store, tmp, name, wanted, columns, rows, views_per_shard)
             try:
                 use_lock.acquire(exclusive=False, blocking=True)  # converts an exclusive lock taken above
             except Exception:  # e.g. no lock directory: a new store, without one, may be at the path now
@@ -411,7 +405,7 @@ class ShardedGroup:
                 raise
             # a calib that listed the lock files before this job made its own swapped meanwhile
             _refuse_if_replaced(store, opened_as)
-            group = zarr.open_group(store=AtomicLocalStore(gpath, durable=durable), mode="r+", zarr_format=3)
+            group = zarr.open_group(store=AtomicLocalStore(gpath), mode="r+", zarr_format=3)
         except BaseException:
             use_lock.release()
             raise
@@ -477,13 +471,12 @@ class ShardedGroup:
         return None
 
     @staticmethod
-    def _create(store: Path, tmp: Path, name: str, attrs: dict, columns: list[Column], rows: int, per_shard: int,
-                durable: bool) -> None:
+    def _create(store: Path, tmp: Path, name: str, attrs: dict, columns: list[Column], rows: int, per_shard: int) -> None:
         """Build the group in STORE/.segprep/tmp and rename it into place (atomic)."""
         staging = tmp / f"new-{name}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
         staging.parent.mkdir(parents=True, exist_ok=True)
         try:
-            group = zarr.open_group(store=AtomicLocalStore(staging, durable=durable), mode="w-", zarr_format=3,
+            group = zarr.open_group(store=AtomicLocalStore(staging), mode="w-", zarr_format=3,
                                     attributes={**attrs, EVERY_CHUNK_STORED: True})
             for c in columns:
                 group.create_array(c.name, shape=(rows, *c.shape), dtype=c.dtype, chunks=(chunk_rows(c, per_shard), *c.shape),
@@ -500,8 +493,7 @@ class ShardedGroup:
         except BaseException:
             shutil.rmtree(staging, ignore_errors=True)
             raise
-        if durable:
-            fsync_dir(store)
+        fsync_dir(store)
 
     # ---- geometry -------------------------------------------------------------------------
 
