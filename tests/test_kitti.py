@@ -345,6 +345,50 @@ def test_bad_sequence_files(copy, case, rel, match):
     assert str(d / rel) in str(e.value)
 
 
+def test_calib_txt_of_kitti_raw_and_with_comments_reads_the_same(copy):
+    """KITTI raw's calib files carry a `calib_time: 09-Jan-2012 13:57:47` line and name Tr `Tr_velo_to_cam`;
+    other keys (R0_rect: 9 numbers) and '#' comments are not read. The camera comes out the same."""
+    before = SemanticKittiReader(copy).scans[0].views[0]
+    _edit_calib(copy, lambda ln: ("calib_time: 09-Jan-2012 13:57:47\n# rectified, from the devkit\n"
+                                  "R0_rect: 1 0 0 0 1 0 0 0 1\n" + ln) if ln.startswith("P0:")
+                else ln.replace("Tr:", "Tr_velo_to_cam:"))
+    after = SemanticKittiReader(copy).scans[0].views[0]
+    np.testing.assert_array_equal(after.K, before.K)
+    np.testing.assert_array_equal(after.T_lidar_cam, before.T_lidar_cam)
+
+
+@pytest.mark.parametrize("again", ["P2:", "Tr_velo_to_cam:"])
+def test_calib_txt_giving_a_matrix_twice_is_refused(copy, again):
+    """Which of two P2 (or a Tr and a Tr_velo_to_cam) holds would be a guess: before, the last line won, silently."""
+    path = _edit_calib(copy, lambda ln: ln + (ln.replace("Tr:", again) if ln.startswith(again[:2]) else ""))
+    with pytest.raises(InputError, match=r"line \d+: (P2|Tr) given again \(first on line \d+\)") as e:
+        SemanticKittiReader(copy)
+    assert e.value.path == str(path)
+
+
+def test_a_test_sequence_without_images_is_named_as_one(copy):
+    """Users often have image_2 for 00-10 only: --split all names the test sequence and the splits that skip it."""
+    shutil.copytree(copy / "sequences/00", copy / "sequences/11")
+    shutil.rmtree(copy / "sequences/11/image_2")
+    with pytest.raises(InputError, match="11 is a test sequence, which --split train or val does not read"):
+        SemanticKittiReader(copy, split="all")
+    assert SemanticKittiReader(copy, split="train").scans
+    assert SemanticKittiReader(copy, split="test", cameras=False).scans
+
+
+def test_evaluating_on_a_split_not_on_disk_says_so(copy):
+    """Without sequence 08 on disk, eval on val says the split has no scans, not that they lack labels."""
+    from segprep.train.evaluate import labeled_split
+
+    shutil.rmtree(copy / "sequences/08")
+    with pytest.raises(InputError, match="split 'val' has no scans to evaluate on"):
+        labeled_split("semantickitti", copy, None, "val")
+    (copy / "sequences/00/labels/000000.label").unlink()
+    (copy / "sequences/00/labels/000001.label").unlink()
+    with pytest.raises(InputError, match="split 'train' has no labeled scans to evaluate on"):
+        labeled_split("semantickitti", copy, None, "train")
+
+
 def test_bad_point_and_label_files(copy):
     d = copy / "sequences/00"
     r = SemanticKittiReader(copy)

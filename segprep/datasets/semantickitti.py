@@ -52,30 +52,38 @@ def sequence_split(sequence: str) -> str:
     return "test"
 
 
+CALIB_KEYS = ("P0", "P1", "P2", "P3", "Tr")
+
+
 def read_calib(path: Path) -> dict[str, np.ndarray]:
-    """calib.txt -> {"P0".."P3", "Tr": (3, 4)} (only the keys present; "Tr_velo_to_cam" read as "Tr")."""
+    """calib.txt -> {"P0".."P3", "Tr": (3, 4)}, the keys present ("Tr_velo_to_cam", KITTI raw's name, read as
+    "Tr"). Other keys (R0_rect, Tr_imu_to_velo, calib_time, ...) and '#' comments are skipped; a matrix given
+    twice is refused: which one holds would be a guess."""
     file_stat(path, "calibration file missing")
-    out = {}
+    out, line_of = {}, {}
     for n, line in enumerate(read_text(path, "calibration file").splitlines(), 1):
-        if not line.strip():
+        if not line.strip() or line.lstrip().startswith("#"):
             continue
         key, sep, rest = line.partition(":")
         key = key.strip()
         if not sep:
             raise InputError(path, f"line {n}: expected 'KEY: 12 numbers'")
+        key = "Tr" if key == "Tr_velo_to_cam" else key
+        if key not in CALIB_KEYS:
+            continue
+        if key in line_of:
+            raise InputError(path, f"line {n}: {key} given again (first on line {line_of[key]})")
+        line_of[key] = n
         try:
             vals = np.array([float(v) for v in rest.split()], dtype=np.float64)
         except ValueError:
             raise InputError(path, f"line {n} ({key}): not a list of numbers") from None
-        if key == "Tr_velo_to_cam":
-            key = "Tr"
-        if key in ("P0", "P1", "P2", "P3", "Tr"):
-            if vals.size != 12:
-                raise InputError(path, f"{key} has {vals.size} numbers, expected 12 (3x4 row-major)")
-            if not np.all(np.isfinite(vals)):
-                bad = rest.split()[int(np.argmin(np.isfinite(vals)))]
-                raise InputError(path, f"line {n}: {key} has a non-finite value ({bad!r})")
-        out[key] = vals.reshape(3, 4) if vals.size == 12 else vals
+        if vals.size != 12:
+            raise InputError(path, f"{key} has {vals.size} numbers, expected 12 (3x4 row-major)")
+        if not np.all(np.isfinite(vals)):
+            bad = rest.split()[int(np.argmin(np.isfinite(vals)))]
+            raise InputError(path, f"line {n}: {key} has a non-finite value ({bad!r})")
+        out[key] = vals.reshape(3, 4)
     return out
 
 
@@ -143,7 +151,9 @@ class SemanticKittiReader:
             images = set(os.listdir(img_dir)) if img_dir.is_dir() else set()
             for n in names:
                 if f"{n}.png" not in images:
-                    raise InputError(img_dir / f"{n}.png", f"image missing (every scan needs its {CAMERA} image)")
+                    hint = (f"; {seq} is a test sequence, which --split train or val does not read"
+                            if sequence_split(seq) == "test" else "")
+                    raise InputError(img_dir / f"{n}.png", f"image missing (every scan needs its {CAMERA} image{hint})")
             hw = png_size(img_dir / f"{names[0]}.png")
             P2, Tr = calib["P2"], calib["Tr"]
             K = P2[:, :3].copy()

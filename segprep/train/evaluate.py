@@ -100,6 +100,8 @@ def labeled_split(dataset: str, root, version: str | None, split: str, reader=No
         reader = open_dataset(dataset, root, version=version, split=split, cameras=False, scans=scans)
     of_split = [s for s in reader.scans if reader.split == split or s.split == split]
     scans = [s for s in of_split if s.label is not None]
+    if not of_split:
+        raise InputError(root, f"split {split!r} has no scans to evaluate on")
     if not scans:
         raise InputError(root, f"split {split!r} has no labeled scans to evaluate on")
     if len(scans) < len(of_split):  # not silently: the mIoU is of part of the split
