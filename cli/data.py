@@ -40,7 +40,7 @@ def calib(
     dataset: Format = typer.Option(..., "--dataset", help="Dataset format of --root."),
     root: Path = typer.Option(..., "--root", help="Dataset root directory."),
     store: Path = typer.Option(..., "--store", help="Store to create (a .zarr directory)."),
-    version: Optional[str] = typer.Option(None, help="nuScenes version (v1.0-mini, v1.0-trainval); default: the one present."),
+    version: Optional[str] = typer.Option(None, help="nuScenes version (v1.0-mini, v1.0-trainval, v1.0-test); default: the one present."),
     split: Split = typer.Option(Split.all, help="Official split to include."),
     labeled_fraction: Optional[float] = typer.Option(None, help="Labeled subset: floor(p * N) train scans drawn uniformly."),
     split_seed: Optional[int] = typer.Option(None, min=0, help="Seed of the --labeled-fraction draw (default 0)."),

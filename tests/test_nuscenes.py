@@ -309,9 +309,13 @@ def test_bad_roots(tmp_path, ds):
     assert str(tmp_path / "other") in str(e.value)
     two = _copy(ds, tmp_path / "two")
     shutil.copytree(two / "v1.0-mini", two / "v1.0-trainval")
-    with pytest.raises(InputError, match="several table folders"):
+    with pytest.raises(InputError, match=r"several table folders \(v1\.0-mini, v1\.0-trainval\): pass --version"):
         NuScenesReader(two)
     assert len(NuScenesReader(two, version="v1.0-mini").scans) == SCANS * SEQUENCES
+    # an archive extracted beside the tables (its blobs' folder) is not a version
+    blobs = _copy(ds, tmp_path / "blobs")
+    (blobs / "v1.0-trainval01_blobs" / "samples").mkdir(parents=True)
+    assert NuScenesReader(blobs).version == "v1.0-mini"
     with pytest.raises(InputError, match="unknown nuScenes version"):
         NuScenesReader(ds, version="v2.0-mini")
     with pytest.raises(InputError, match="does not exist"):
@@ -394,6 +398,14 @@ def test_bad_data_files(tmp_path, ds):
     with pytest.raises(InputError, match="labels but") as e:
         r.load(info)
     assert e.value.path == str(root / info.label)
+    lidar.write_bytes(good)
+
+    labels = (root / info.label).read_bytes()
+    (root / info.label).write_bytes(labels[:-1] + bytes([77]))  # no category 77: damaged, not "ignore"
+    with pytest.raises(InputError, match=r"holds label 77, not a nuScenes-lidarseg category index \(0-31\)") as e:
+        r.load(info)
+    assert e.value.path == str(root / info.label)
+    (root / info.label).write_bytes(labels)
 
     pts = np.frombuffer(good, np.float32).reshape(-1, 5).copy()
     pts[[5, 17, 99], 0] = np.nan

@@ -44,6 +44,23 @@ def test_nuscenes_list_of_sample_tokens(tmp_path):
     assert labeled_ids(_scans(), list_file=f) == {"sd0003", "sd0007"}
 
 
+def test_nuscenes_list_of_lidar_sample_data_tokens(tmp_path):
+    """segprep's own scan id (scans/id in the store) is the LIDAR_TOP sample_data token: a list of those works too."""
+    f = tmp_path / "ids.txt"
+    f.write_text("sd0003\nsample0007\n")
+    assert labeled_ids(_scans(), list_file=f) == {"sd0003", "sd0007"}
+
+
+def test_a_pickle_is_told_it_is_not_a_list(tmp_path):
+    """LaserMix ships nuScenes splits as mmdetection3d info pickles: say what a list is, not "not UTF-8"."""
+    import pickle
+
+    f = tmp_path / "nuscenes_infos_train.10.pkl"
+    f.write_bytes(pickle.dumps({"infos": []}))
+    with pytest.raises(InputError, match=r"is a pickle \(mmdetection3d infos\?\): a labeled list is a text file"):
+        labeled_ids(_scans(), list_file=f)
+
+
 def test_kitti_list_of_scan_paths(tmp_path):
     f = tmp_path / "semantickitti_10.txt"
     f.write_text("sequences/00/velodyne/000002.bin\n/data/kitti/dataset/sequences/00/velodyne/000011.bin\n")

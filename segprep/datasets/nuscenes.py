@@ -97,12 +97,13 @@ class NuScenesReader:
     # --- tables ------------------------------------------------------------------------------------
 
     def _pick_version(self, version: str | None) -> str:
-        present = sorted(p.name for p in self.root.glob("v1.0-*") if p.is_dir())
+        # the versions' names only: extracted archives (v1.0-trainval01_blobs/, ...) are not table folders
+        present = sorted(p.name for p in self.root.glob("v1.0-*") if p.is_dir() and p.name in VERSIONS)
         if version is None:
             if not present:
                 raise InputError(self.root, "no v1.0-* table folder (expected v1.0-mini, v1.0-trainval or v1.0-test)")
             if len(present) > 1:
-                raise InputError(self.root, f"several table folders ({', '.join(present)}): pass the version")
+                raise InputError(self.root, f"several table folders ({', '.join(present)}): pass --version")
             version = present[0]
         if version not in VERSIONS:
             raise InputError(self.root / version, f"unknown nuScenes version {version!r} (expected one of {', '.join(VERSIONS)})")
@@ -347,6 +348,9 @@ class NuScenesReader:
             raw = np.fromfile(self.root / info.label, dtype=np.uint8).astype(np.int64)
             if raw.size != n:
                 raise InputError(self.root / info.label, f"has {raw.size} labels but {info.lidar} has {n} points")
+            if n and raw.max() >= len(NUSCENES_CATEGORIES):  # not a category: a damaged file, not "ignore"
+                raise InputError(self.root / info.label, f"holds label {raw.max()}, not a nuScenes-lidarseg category "
+                                                         f"index (0-{len(NUSCENES_CATEGORIES) - 1})")
             labels = raw_to_train("nuscenes", raw)
         return Scan(info=info, points=points, raw_labels=raw, labels=labels)
 

@@ -1,8 +1,9 @@
 """Labeled subsets of the train split for semi-supervised training (LaserMix protocol).
 
 A subset is either a seeded uniform draw of floor(p * N) train scans, or a LaserMix-style list
-file: one entry per line, nuScenes sample tokens or KITTI scan paths such as
-`sequences/00/velodyne/000123.bin` (any path ending in SS/velodyne/NNNNNN.bin, or "SS/NNNNNN").
+file: one entry per line, nuScenes sample tokens (or LIDAR_TOP sample_data tokens, segprep's scan ids) or
+KITTI scan paths such as `sequences/00/velodyne/000123.bin` (any path ending in SS/velodyne/NNNNNN.bin, or
+"SS/NNNNNN").
 """
 
 from __future__ import annotations
@@ -40,8 +41,11 @@ def _entry_key(entry: str) -> str:
 def read_labeled_list(path: Path, train_scans: list[ScanInfo]) -> set[str]:
     """Scan ids named by a LaserMix-style list file; every entry must be a train scan."""
     path = Path(path)
+    if path.suffix.lower() in (".pkl", ".pickle"):  # LaserMix's mmdetection3d info files
+        raise InputError(path, "is a pickle (mmdetection3d infos?): a labeled list is a text file of one nuScenes "
+                               "sample token or KITTI scan path per line")
     entries = [ln.strip() for ln in read_text(path, "labeled list").splitlines() if ln.strip()]
-    by_key = {s.token or s.id: s.id for s in train_scans}
+    by_key = {s.id: s.id for s in train_scans} | {s.token: s.id for s in train_scans if s.token}
     unknown = [e for e in entries if _entry_key(e) not in by_key]
     if unknown:
         raise InputError(path, f"{len(unknown)} entries are not train scans of this dataset (first: {unknown[0]!r})")
