@@ -43,7 +43,7 @@ def masks(
     box_nms_thresh: float = typer.Option(0.7, help="SAM: box NMS IoU threshold within a crop."),
     crop_n_layers: int = typer.Option(0, min=0, help="SAM: crop layers (0 = the full image only)."),
     crop_nms_thresh: float = typer.Option(0.7, help="SAM: box NMS IoU threshold across crops."),
-    crop_overlap_ratio: float = typer.Option(512 / 1500, show_default="512/1500, as SAM",
+    crop_overlap_ratio: float = typer.Option(512 / 1500, show_default="512/1500 as SAM",
                                              help="SAM: overlap of neighbouring crops."),
     crop_n_points_downscale_factor: int = typer.Option(1, min=1, help="SAM: grid downscale per crop layer."),
     min_mask_region_area: int = typer.Option(0, min=0, help="SAM: remove holes / islands smaller than this (px)."),

@@ -75,17 +75,27 @@ def rays(
 
 def grid_option(dataset: str, grid: str | None, range_: str | None):
     """The dataset's preset VoxelGrid with the `--grid n_rho,n_phi,n_z` and `--range rho0,phi0,z0,rho1,phi1,z1`
-    overrides."""
+    overrides; a bad value is a usage error naming its option."""
+    from segprep.errors import InputError
     from segprep.voxel_grid import VoxelGrid
 
-    preset = VoxelGrid.preset(dataset)
-    size = numbers_option(grid, 3, "--grid", int) if grid is not None else preset.size
-    bounds = numbers_option(range_, 6, "--range", float) if range_ is not None else (*preset.lo, *preset.hi)
-    return dataclasses.replace(preset, size=tuple(size), lo=tuple(bounds[:3]), hi=tuple(bounds[3:]))
+    out = VoxelGrid.preset(dataset)
+    option = "--grid"
+    try:
+        if grid is not None:
+            out = dataclasses.replace(out, size=tuple(numbers_option(grid, 3, int)))
+        option = "--range"
+        if range_ is not None:
+            bounds = numbers_option(range_, 6, float)
+            out = dataclasses.replace(out, lo=tuple(bounds[:3]), hi=tuple(bounds[3:]))
+    except (InputError, ValueError) as e:  # VoxelGrid's checks: sizes >= 2, finite min < max
+        raise typer.BadParameter(str(e), param_hint=f"'{option}'") from None
+    return out
 
 
-def numbers_option(text: str, n: int, option: str, kind) -> list:
-    """`text` as n comma-separated ints or floats; a float may be pi or -pi, as the presets' phi range is written."""
+def numbers_option(text: str, n: int, kind) -> list:
+    """`text` as n comma-separated ints or floats; a float may be pi or -pi, as the presets' phi range is written.
+    ValueError says what is wrong."""
     def number(part: str):
         if kind is float and part.lower() in ("pi", "+pi", "-pi"):
             return -math.pi if part.startswith("-") else math.pi
@@ -97,10 +107,9 @@ def numbers_option(text: str, n: int, option: str, kind) -> list:
         try:
             values.append(number(part))
         except ValueError:
-            raise typer.BadParameter(f"{option}: expected {n} comma-separated {what}, {part!r} is not one "
-                                     f"(got {text!r})") from None
+            raise ValueError(f"expected {n} comma-separated {what}, {part!r} is not one (got {text!r})") from None
     if len(values) != n:
-        raise typer.BadParameter(f"{option}: expected {n} comma-separated numbers, got {len(values)} in {text!r}")
+        raise ValueError(f"expected {n} comma-separated numbers, got {len(values)} in {text!r}")
     return values
 
 

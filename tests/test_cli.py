@@ -53,7 +53,9 @@ def test_every_command_summary_is_one_line():
     (("masks", "--sam-model", "m"), "masks: No such option: --sam-model"),
     (("rays", "--resume", "--overwrite", "--dataset", "nuscenes", "--store", "s"), "rays: Invalid value: use either"),
     (("rays", "--dataset", "nuscenes", "--store", "s", "--root", "r", "--grid", "240,180"),
-     "rays: Invalid value: --grid: expected 3 comma-separated numbers, got 2 in '240,180'"),
+     "rays: Invalid value for '--grid': expected 3 comma-separated numbers, got 2 in '240,180'"),
+    (("rays", "--dataset", "nuscenes", "--store", "s", "--root", "r", "--range", "0,-3,-4,50,-4,2"),
+     "rays: Invalid value for '--range': grid range needs finite min < max per axis"),
     (("frobnicate",), "segprep: No such command 'frobnicate'."),
     (("eval", "--run"), "segprep eval: Option '--run' requires an argument."),  # told in the top context
     (("viz", "bev", "--out"), "segprep viz bev: Option '--out' requires an argument."),

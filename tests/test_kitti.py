@@ -346,8 +346,8 @@ def test_bad_sequence_files(copy, case, rel, match):
 
 
 def test_calib_txt_of_kitti_raw_and_with_comments_reads_the_same(copy):
-    """KITTI raw's calib files carry a `calib_time: 09-Jan-2012 13:57:47` line and name Tr `Tr_velo_to_cam`;
-    other keys (R0_rect: 9 numbers) and '#' comments are not read. The camera comes out the same."""
+    """KITTI raw's calib files carry a `calib_time: 09-Jan-2012 13:57:47` line, KITTI object's name Tr
+    `Tr_velo_to_cam`; other keys (R0_rect: 9 numbers) and '#' comments are not read. The camera comes out the same."""
     before = SemanticKittiReader(copy).scans[0].views[0]
     _edit_calib(copy, lambda ln: ("calib_time: 09-Jan-2012 13:57:47\n# rectified, from the devkit\n"
                                   "R0_rect: 1 0 0 0 1 0 0 0 1\n" + ln) if ln.startswith("P0:")
@@ -361,7 +361,8 @@ def test_calib_txt_of_kitti_raw_and_with_comments_reads_the_same(copy):
 def test_calib_txt_giving_a_matrix_twice_is_refused(copy, again):
     """Which of two P2 (or a Tr and a Tr_velo_to_cam) holds would be a guess: before, the last line won, silently."""
     path = _edit_calib(copy, lambda ln: ln + (ln.replace("Tr:", again) if ln.startswith(again[:2]) else ""))
-    with pytest.raises(InputError, match=r"line \d+: (P2|Tr) given again \(first on line \d+\)") as e:
+    name = "P2" if again == "P2:" else r"Tr_velo_to_cam \(= Tr\)"
+    with pytest.raises(InputError, match=rf"line \d+: {name} given again \(first on line \d+\)") as e:
         SemanticKittiReader(copy)
     assert e.value.path == str(path)
 
@@ -372,6 +373,8 @@ def test_a_test_sequence_without_images_is_named_as_one(copy):
     shutil.rmtree(copy / "sequences/11/image_2")
     with pytest.raises(InputError, match="11 is a test sequence, which --split train or val does not read"):
         SemanticKittiReader(copy, split="all")
+    with pytest.raises(InputError, match=r"image missing \(every scan needs its image_2 image\)$"):
+        SemanticKittiReader(copy, split="test")
     assert SemanticKittiReader(copy, split="train").scans
     assert SemanticKittiReader(copy, split="test", cameras=False).scans
 

@@ -579,8 +579,8 @@ def test_a_resume_on_other_scans_is_refused(data, tmp_path):
 
 def test_a_resume_with_another_thread_count_is_told_it_will_not_continue_exactly(data, tmp_path):
     """On the CPU torch's BatchNorm sums its batch statistics in an order that depends on the thread count: a
-    resume with another one (a requeue onto a node with other --cpus-per-task) gives other weights, in the last
-    bits at first, more with every step. The run goes on, with a warning saying how to continue exactly."""
+    resume with another one (a requeue onto a node with other --cpus-per-task) gives other weights, more with
+    every step. The run goes on, with a warning saying how to continue exactly."""
     from segprep.errors import SegprepWarning
     from segprep.train.engine import train
 

@@ -3,7 +3,6 @@
 import numpy as np
 import pytest
 
-from segprep.errors import InputError
 from segprep.voxel_grid import (
     VoxelGrid,
     cartesian_to_cylindrical,
@@ -140,17 +139,19 @@ def test_grid_and_range_options_are_checked():
 
     from segprep.cli.rays import grid_option
 
-    with pytest.raises(typer.BadParameter, match="--grid: expected 3 comma-separated numbers"):
+    with pytest.raises(typer.BadParameter, match="expected 3 comma-separated numbers"):
         grid_option("nuscenes", "240,180", None)
-    with pytest.raises(typer.BadParameter, match="--range: expected 6"):
+    with pytest.raises(typer.BadParameter, match="expected 6"):
         grid_option("nuscenes", None, "0,1,2")
-    with pytest.raises(InputError, match="finite min < max"):
+    with pytest.raises(typer.BadParameter, match="finite min < max") as e:
         grid_option("nuscenes", None, "0,-3,-4,50,-4,2")
-    with pytest.raises(InputError, match="at least 2"):
+    assert e.value.param_hint == "'--range'"
+    with pytest.raises(typer.BadParameter, match="at least 2") as e:
         grid_option("nuscenes", "1,180,20", None)
-    with pytest.raises(typer.BadParameter, match=r"--grid: expected 3 comma-separated integers, '2.5' is not one"):
+    assert e.value.param_hint == "'--grid'"
+    with pytest.raises(typer.BadParameter, match=r"expected 3 comma-separated integers, '2.5' is not one"):
         grid_option("nuscenes", "240,180,2.5", None)
-    with pytest.raises(typer.BadParameter, match=r"--range: expected 6 comma-separated numbers \(or pi, -pi\), 'tau' is"):
+    with pytest.raises(typer.BadParameter, match=r"expected 6 comma-separated numbers \(or pi, -pi\), 'tau' is"):
         grid_option("nuscenes", None, "0,-pi,-4,50,tau,2")
     assert grid_option("nuscenes", None, "0,-pi,-4,50,pi,2") == VoxelGrid.preset("nuscenes")  # as --help
     assert grid_option("nuscenes", None, None) == VoxelGrid.preset("nuscenes")

@@ -56,9 +56,9 @@ CALIB_KEYS = ("P0", "P1", "P2", "P3", "Tr")
 
 
 def read_calib(path: Path) -> dict[str, np.ndarray]:
-    """calib.txt -> {"P0".."P3", "Tr": (3, 4)}, the keys present ("Tr_velo_to_cam", KITTI raw's name, read as
-    "Tr"). Other keys (R0_rect, Tr_imu_to_velo, calib_time, ...) and '#' comments are skipped; a matrix given
-    twice is refused: which one holds would be a guess."""
+    """calib.txt -> {"P0".."P3", "Tr": (3, 4)}, the keys present ("Tr_velo_to_cam", KITTI object's name, read as
+    "Tr"). Other keys (R0_rect, Tr_imu_to_velo, KITTI raw's calib_time, ...) and '#' comments are skipped; a
+    matrix given twice is refused: which one holds would be a guess."""
     file_stat(path, "calibration file missing")
     out, line_of = {}, {}
     for n, line in enumerate(read_text(path, "calibration file").splitlines(), 1):
@@ -68,11 +68,12 @@ def read_calib(path: Path) -> dict[str, np.ndarray]:
         key = key.strip()
         if not sep:
             raise InputError(path, f"line {n}: expected 'KEY: 12 numbers'")
-        key = "Tr" if key == "Tr_velo_to_cam" else key
+        written, key = key, "Tr" if key == "Tr_velo_to_cam" else key
         if key not in CALIB_KEYS:
             continue
         if key in line_of:
-            raise InputError(path, f"line {n}: {key} given again (first on line {line_of[key]})")
+            name = key if written == key else f"{written} (= {key})"
+            raise InputError(path, f"line {n}: {name} given again (first on line {line_of[key]})")
         line_of[key] = n
         try:
             vals = np.array([float(v) for v in rest.split()], dtype=np.float64)
@@ -152,7 +153,7 @@ class SemanticKittiReader:
             for n in names:
                 if f"{n}.png" not in images:
                     hint = (f"; {seq} is a test sequence, which --split train or val does not read"
-                            if sequence_split(seq) == "test" else "")
+                            if sequence_split(seq) == "test" and self.split == "all" else "")
                     raise InputError(img_dir / f"{n}.png", f"image missing (every scan needs its {CAMERA} image{hint})")
             hw = png_size(img_dir / f"{names[0]}.png")
             P2, Tr = calib["P2"], calib["Tr"]

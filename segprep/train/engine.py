@@ -623,8 +623,8 @@ class Trainer:
             warnings.warn(SegprepWarning(
                 f"{self.run_dir / CHECKPOINT_NAME}: its last steps ran with {threads} torch thread(s), this resume "
                 f"with {torch.get_num_threads()}: on the CPU the weights will differ from an uninterrupted run's, "
-                f"in the last bits at first and more with every step (torch's CPU BatchNorm sums its statistics "
-                f"in an order that depends on the thread count); --threads {threads} continues exactly"), stacklevel=2)
+                f"more with every step (torch's CPU BatchNorm sums its statistics in an order that depends on the "
+                f"thread count); --threads {threads} continues exactly"), stacklevel=2)
         with weights_of(self.run_dir / CHECKPOINT_NAME):
             load_weights(self.model, state["model"])
         self.optimizer.load_state_dict(state["optimizer"])
