@@ -1273,7 +1273,7 @@ def test_cuda_device_backend_and_autocast_choices(monkeypatch):
     8.0+ and never with spconv (its convolutions cast to fp16 under autocast); spconv only as a CUDA build,
     and not with deterministic."""
     import segprep.model.sparse as sparse
-    from segprep.train import engine
+    from segprep.train import device
     from segprep.train.config import TrainConfig
 
     current = []
@@ -1282,51 +1282,51 @@ def test_cuda_device_backend_and_autocast_choices(monkeypatch):
     monkeypatch.setattr(torch.cuda, "device_count", lambda: 2)
     monkeypatch.setattr(torch.cuda, "set_device", current.append)
     monkeypatch.setattr(torch.cuda, "get_device_capability", lambda device=None: capability[0])
-    assert engine.resolve_device("cuda", local_rank=3, world_size=4) == torch.device("cuda", 1)
-    assert engine.resolve_device("cuda:1") == torch.device("cuda", 1) and current == [torch.device("cuda", 1)] * 2
+    assert device.resolve_device("cuda", local_rank=3, world_size=4) == torch.device("cuda", 1)
+    assert device.resolve_device("cuda:1") == torch.device("cuda", 1) and current == [torch.device("cuda", 1)] * 2
     with pytest.raises(InputError, match="under torchrun would put every process on one GPU"):
-        engine.resolve_device("cuda:1", local_rank=0, world_size=2)
+        device.resolve_device("cuda:1", local_rank=0, world_size=2)
     with pytest.raises(InputError, match="this machine has 2 CUDA device"):
-        engine.resolve_device("cuda:2")
+        device.resolve_device("cuda:2")
     with pytest.raises(InputError, match="not a device"):
-        engine.resolve_device("gpu0")
+        device.resolve_device("gpu0")
 
     gpu = torch.device("cuda", 0)
     amp = {a: TrainConfig(dataset="nuscenes", root="r", store="s", amp=a).validate() for a in ("auto", "bf16")}
-    assert engine._autocast_dtype(amp["auto"], gpu, "torch") == torch.bfloat16
-    assert engine._autocast_dtype(amp["auto"], gpu, "spconv") == torch.float16
+    assert device.autocast_dtype(amp["auto"], gpu, "torch") == torch.bfloat16
+    assert device.autocast_dtype(amp["auto"], gpu, "spconv") == torch.float16
     with pytest.raises(InputError, match="spconv computes its convolutions in fp16"):
-        engine._autocast_dtype(amp["bf16"], gpu, "spconv")
+        device.autocast_dtype(amp["bf16"], gpu, "spconv")
     capability[0] = (7, 5)  # T4: bf16 only emulated
-    assert engine._autocast_dtype(amp["auto"], gpu, "torch") == torch.float16
+    assert device.autocast_dtype(amp["auto"], gpu, "torch") == torch.float16
     with pytest.raises(InputError, match=r"compute capability 7.5\) has no bf16 arithmetic"):
-        engine._autocast_dtype(amp["bf16"], gpu, "torch")
-    assert engine._autocast_dtype(amp["auto"], torch.device("cpu"), "torch") is None
+        device.autocast_dtype(amp["bf16"], gpu, "torch")
+    assert device.autocast_dtype(amp["auto"], torch.device("cpu"), "torch") is None
 
     cuda_build = [False]
     monkeypatch.setattr(sparse, "spconv_cuda_available", lambda: cuda_build[0])
-    assert engine.resolve_backend("auto", gpu) == "torch"  # CPU-only spconv wheel (or none)
+    assert device.resolve_backend("auto", gpu) == "torch"  # CPU-only spconv wheel (or none)
     with pytest.raises(InputError, match="no CUDA build of spconv"):
-        engine.resolve_backend("spconv", gpu)
+        device.resolve_backend("spconv", gpu)
     cuda_build[0] = True
-    assert engine.resolve_backend("auto", gpu) == "spconv"
-    assert engine.resolve_backend("auto", gpu, deterministic=True) == "torch"
-    assert engine.resolve_backend("auto", torch.device("cpu")) == "torch"
+    assert device.resolve_backend("auto", gpu) == "spconv"
+    assert device.resolve_backend("auto", gpu, deterministic=True) == "torch"
+    assert device.resolve_backend("auto", torch.device("cpu")) == "torch"
     with pytest.raises(InputError, match="backend spconv runs on CUDA only"):  # before the run directory is made
-        engine.resolve_backend("spconv", torch.device("cpu"))
+        device.resolve_backend("spconv", torch.device("cpu"))
 
 
 def test_deterministic_sets_a_fixed_cublas_workspace_unless_the_user_chose_one(monkeypatch):
     """torch's deterministic cuBLAS needs CUBLAS_WORKSPACE_CONFIG before the first matmul on the GPU."""
-    from segprep.train import engine
+    from segprep.train import device
 
     monkeypatch.setenv("CUBLAS_WORKSPACE_CONFIG", "")
     monkeypatch.delenv("CUBLAS_WORKSPACE_CONFIG")
-    engine.use_deterministic_algorithms()
+    device.use_deterministic_algorithms()
     assert os.environ["CUBLAS_WORKSPACE_CONFIG"] == ":4096:8"
     assert torch.are_deterministic_algorithms_enabled() and torch.is_deterministic_algorithms_warn_only_enabled()
     monkeypatch.setenv("CUBLAS_WORKSPACE_CONFIG", ":16:8")
-    engine.use_deterministic_algorithms()
+    device.use_deterministic_algorithms()
     assert os.environ["CUBLAS_WORKSPACE_CONFIG"] == ":16:8"
 
 

@@ -29,7 +29,7 @@ __all__ = ["BACKENDS", "MODES", "RESUME_MUTABLE", "TrainConfig", "fixed_setting_
            "refuse_fixed_changes", "resolve_config", "restart_config", "resume_config"]
 
 MODES = ("nerf", "sup-only", "no-sam", "perspective")
-BACKENDS = ("auto", "torch", "spconv")  # sparse convolutions (segprep.train.engine.resolve_backend)
+BACKENDS = ("auto", "torch", "spconv")  # sparse convolutions (segprep.train.device.resolve_backend)
 NEEDS_RAYS = ("nerf", "no-sam")
 NEEDS_MASKS = ("nerf", "perspective")
 HAS_NERF_HEAD = ("nerf", "no-sam")

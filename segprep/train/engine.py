@@ -75,7 +75,6 @@ import contextlib
 import hashlib
 import json
 import math
-import os
 import random
 import time
 import warnings
@@ -97,6 +96,7 @@ from segprep.model.cylinder3d import load_weights
 from segprep.store.sharded import hold_for_reading
 from segprep.train.config import RESUME_MUTABLE, TrainConfig, fixed_setting_changes, refuse_fixed_changes
 from segprep.train.data import MixedBatchSampler, ScanDataset, build_index, dead_worker_error, make_loader
+from segprep.train.device import autocast_dtype, resolve_backend, resolve_device, use_deterministic_algorithms
 from segprep.train.distributed import DistInfo, any_process, collective_device, failing_together
 from segprep.train.evaluate import holds_split
 from segprep.train.losses import combined_loss, semantic_loss
@@ -112,7 +112,7 @@ from segprep.train.run_dir import (
     BEST_MODEL_NAME, CHECKPOINT_NAME, CONFIG_NAME, LOCK_NAME, METRICS_NAME, MODEL_NAME, VAL_NAME)
 from segprep.train.validation import ValidationSet, append_line, validation_due
 
-__all__ = ["Trainer", "resolve_device", "train", "voxel_majority"]
+__all__ = ["Trainer", "train", "voxel_majority"]
 
 CHECKPOINT_FORMAT = "segprep-train-checkpoint-1"
 # fp16: the gradient scaler skips a step with a non-finite loss, but its scale does not act on the forward
@@ -133,60 +133,6 @@ def read_checkpoint(path: Path) -> dict:
     if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
         raise InputError(path, "not a segprep training checkpoint")
     return state
-
-def resolve_device(name: str, local_rank: int = 0, world_size: int = 1) -> torch.device:
-    """The torch device of `--device` (auto | cpu | cuda | cuda:N); plain cuda is this process's
-    GPU (LOCAL_RANK modulo the GPU count), which also becomes the current CUDA device: spconv launches its
-    kernels on the current device's stream, wherever its tensors are."""
-    if name == "auto":
-        name = "cuda" if torch.cuda.is_available() else "cpu"
-    try:
-        dev = torch.device(name)
-    except RuntimeError:
-        raise InputError(None, f"--device {name}: not a device (auto, cpu, cuda or cuda:N)") from None
-    if dev.type == "cuda":
-        if not torch.cuda.is_available():
-            raise InputError(None, "--device cuda: no CUDA device is available")
-        if dev.index is None:
-            dev = torch.device("cuda", local_rank % torch.cuda.device_count())
-        elif world_size > 1:
-            raise InputError(None, f"--device {name} under torchrun would put every process on one GPU: pass "
-                                   "--device cuda (each process takes its LOCAL_RANK's GPU)")
-        elif dev.index >= torch.cuda.device_count():
-            raise InputError(None, f"--device {name}: this machine has {torch.cuda.device_count()} CUDA device(s)")
-        torch.cuda.set_device(dev)
-    return dev
-
-
-def use_deterministic_algorithms() -> None:
-    """torch's deterministic algorithms (warn_only: an op without one warns, it does not stop a run) and cuDNN's.
-    cuBLAS is deterministic only with a fixed workspace (torch.use_deterministic_algorithms' docs), which torch reads
-    from CUBLAS_WORKSPACE_CONFIG once, at the first cuBLAS call: set here, before training's first matmul, unless the
-    user chose one."""
-    os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
-    torch.use_deterministic_algorithms(True, warn_only=True)
-    torch.backends.cudnn.deterministic = True
-    torch.backends.cudnn.benchmark = False
-
-
-def resolve_backend(backend: str, device: torch.device, deterministic: bool = False) -> str:
-    """'auto' is spconv on CUDA when a CUDA build of it is installed, else torch (spconv's CPU build is
-    wrong with several threads); with `deterministic`, torch (spconv's CUDA kernels are not covered by
-    torch.use_deterministic_algorithms). InputError for spconv on CUDA without a CUDA build of it, and for spconv
-    off CUDA (wrong with several threads, REFERENCE §8; the CPU wheel's backward pass needs CUDA)."""
-    from segprep.model.sparse import spconv_cuda_available
-
-    if backend == "spconv" and device.type != "cuda":
-        raise InputError(None, f"backend spconv runs on CUDA only (on the {device.type} its results are wrong with "
-                               "several threads and its backward pass needs CUDA): use backend torch or auto")
-    if backend == "spconv" and not spconv_cuda_available():
-        raise InputError(None, "backend spconv on CUDA: no CUDA build of spconv is importable (install "
-                               "spconv-cu12x matching your CUDA, not the CPU wheel `spconv`)")
-    if backend != "auto":
-        return backend
-    if device.type != "cuda" or deterministic:
-        return "torch"
-    return "spconv" if spconv_cuda_available() else "torch"
 
 
 def voxel_majority(voxel_row: torch.Tensor, labels: torch.Tensor, num_voxels: int, num_classes: int,
@@ -212,25 +158,6 @@ def lidar_rays(batch, t_samples: torch.Tensor):
     keep = (r > float(t_samples[0])) & (r < float(t_samples[-1]))
     idx, o, v, r = idx[keep], o[keep], v[keep], r[keep]
     return o, v / r[:, None], batch.points[idx, 0].long(), batch.labels[idx]
-
-
-def _autocast_dtype(cfg: TrainConfig, device: torch.device, backend: str) -> torch.dtype | None:
-    """auto: bf16 on GPUs with bf16 arithmetic (compute capability 8.0+: A100, H100, ...; not emulated),
-    else fp16 with the gradient scaler; fp16 also with spconv, whose convolutions cast their inputs to fp16
-    under any autocast (amp.custom_fwd(cast_inputs=torch.float16)): a bf16 run would train them in fp16
-    without the scaler."""
-    if device.type != "cuda" or cfg.amp == "off":
-        return None
-    if cfg.amp == "bf16" and backend == "spconv":
-        raise InputError(None, "--amp bf16: spconv computes its convolutions in fp16 under autocast; use --amp "
-                               "fp16 (with the gradient scaler), --amp off, or the torch backend (config backend: torch)")
-    capability = torch.cuda.get_device_capability(device)
-    if cfg.amp == "bf16" and capability[0] < 8:
-        raise InputError(None, f"--amp bf16: {device} (compute capability {capability[0]}.{capability[1]}) has no "
-                               "bf16 arithmetic (8.0+: A100, H100, ...); use --amp fp16 or auto")
-    if cfg.amp == "bf16" or (cfg.amp == "auto" and capability[0] >= 8 and backend != "spconv"):
-        return torch.bfloat16
-    return torch.float16
 
 
 def _dist_setup(device_name: str) -> tuple[DistInfo, torch.device]:
@@ -323,7 +250,7 @@ class Trainer:
                     hold.release()
                 raise
             self.backend = resolve_backend(cfg.backend, self.device, cfg.deterministic)
-            self.amp_dtype = _autocast_dtype(cfg, self.device, self.backend)
+            self.amp_dtype = autocast_dtype(cfg, self.device, self.backend)
             if cfg.amp in ("bf16", "fp16") and self.device.type != "cuda" and self.dist.main:  # not silently
                 warnings.warn(SegprepWarning(f"--amp {cfg.amp} is for CUDA: on the {self.device.type} training runs "
                                              "in float32"), stacklevel=2)

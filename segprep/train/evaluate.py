@@ -122,7 +122,7 @@ def predict_scan(model, points: np.ndarray, device: torch.device) -> np.ndarray:
 
 def inference_setup(run_dir, dataset: str, device: str = "auto", backend: str = "auto"):
     """(model, meta, device) for `dataset`, refusing a model trained on other classes (InputError naming the file)."""
-    from segprep.train.engine import resolve_backend, resolve_device
+    from segprep.train.device import resolve_backend, resolve_device
     from segprep.train.model import inference_model_path, load_inference_model
 
     path = inference_model_path(run_dir)

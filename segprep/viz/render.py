@@ -77,7 +77,8 @@ def load_run_model(run_dir: str | Path, device="cpu"):
 
     from segprep.model.cylinder3d import load_weights
     from segprep.train.config import TrainConfig
-    from segprep.train.engine import read_checkpoint, resolve_backend
+    from segprep.train.device import resolve_backend
+    from segprep.train.engine import read_checkpoint
     from segprep.train.model import SegmentationModel, weights_of
     from segprep.voxel_grid import VoxelGrid
 
@@ -133,7 +134,7 @@ def render_view(run_dir: str | Path, *, store: str | Path, root: str | Path, dat
 
     from segprep.nerf import VoxelHash, render_rays
     from segprep.rays.bundle import sample_distances, segment_ids
-    from segprep.train.engine import resolve_device
+    from segprep.train.device import resolve_device
     from segprep.train.pseudo_labels import confidence_sampler, entropy, no_sam_pseudo_labels
 
     if stride < 1:
