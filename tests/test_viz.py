@@ -113,6 +113,18 @@ def test_bev_raster_orientation_and_highest_point_wins():
     assert (r[0], u[0]) == (-2.0, 5.0)
 
 
+@pytest.mark.parametrize("hw, k", [((23, 37), 4), ((900, 1600), 8), ((5, 3), 1), ((7, 11), 16)])
+def test_stride_grid_shape_is_the_shape_of_the_stride_pixels(hw, k):
+    """grid_rays returns the grid's shape for the figures: it must be stride_pixels' rows and columns."""
+    from segprep.rays.bundle import stride_count, stride_grid_shape, stride_pixels
+
+    uv = stride_pixels(hw, k)
+    rows, cols = stride_grid_shape(hw, k)
+    assert len(uv) == rows * cols == stride_count(hw, k)
+    grid = uv.reshape(rows, cols, 2)  # row-major: v constant along a row, u along a column
+    assert (grid[:, :, 1] == grid[:, :1, 1]).all() and (grid[:, :, 0] == grid[:1, :, 0]).all()
+
+
 def test_upsample_grid_puts_each_value_on_its_pixel_centre():
     from segprep.rays.bundle import stride_pixels
     from segprep.viz.image import upsample_grid

@@ -105,10 +105,16 @@ def stride_pixels(hw: tuple[int, int], stride: int) -> np.ndarray:
     return np.stack([uu.ravel(), vv.ravel()], axis=1)
 
 
-def stride_count(hw: tuple[int, int], stride: int) -> int:
+def stride_grid_shape(hw: tuple[int, int], stride: int) -> tuple[int, int]:
+    """(rows, columns) of stride_pixels' grid."""
     h, w = hw
     off = (int(stride) - 1) // 2
-    return len(range(off, w, stride)) * len(range(off, h, stride))
+    return len(range(off, h, stride)), len(range(off, w, stride))
+
+
+def stride_count(hw: tuple[int, int], stride: int) -> int:
+    rows, cols = stride_grid_shape(hw, stride)
+    return rows * cols
 
 
 def segment_ids(segments: np.ndarray, uv: np.ndarray) -> np.ndarray:

@@ -103,13 +103,10 @@ def load_run_model(run_dir: str | Path, device="cpu"):
 def grid_rays(K: np.ndarray, T_lidar_cam: np.ndarray, hw: tuple[int, int], stride: int):
     """Rays through every `stride`-th pixel centre of the whole image: (uv (R, 2) float32, origin (3,) float64,
     directions (R, 3) float32, grid shape (h, w)), row-major, exactly as `segprep rays --stride` stores them."""
-    from segprep.rays.bundle import stored_rays, stride_count, stride_pixels
+    from segprep.rays.bundle import stored_rays, stride_grid_shape, stride_pixels
 
-    off = (int(stride) - 1) // 2
-    shape = (len(range(off, hw[0], stride)), len(range(off, hw[1], stride)))
-    assert shape[0] * shape[1] == stride_count(hw, stride)
     uv, d = stored_rays(K, T_lidar_cam, hw, stride_pixels(hw, stride))
-    return uv, np.asarray(T_lidar_cam, dtype=np.float64)[:3, 3].copy(), d, shape
+    return uv, np.asarray(T_lidar_cam, dtype=np.float64)[:3, 3].copy(), d, stride_grid_shape(hw, stride)
 
 
 def _sample_range(cfg, top) -> tuple[float, float, int]:
