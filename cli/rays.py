@@ -118,7 +118,8 @@ def format_rays_summary(s: dict) -> str:
     per = 1e3 * (s["compute_s"] + s["read_s"]) / n if n else 0.0
     lines = [
         f"rays {s['shard']} of {s['store']}: {n} views processed, {s['skipped']} skipped (done before), "
-        f"{s['shards_written']} shards written{left_to_others_note(s)}; store {s['done_in_store']}/{s['views']} views done",
+        f"{s['shards_written']} shards written{left_to_others_note(s)}; store {s['done_in_store']}/{s['views']} "
+        "views done",
     ]
     if n:
         seen = s["seen_points_total"]

@@ -489,7 +489,8 @@ def test_a_mini_train_store_says_which_of_its_scans_training_leaves_out(tmp_path
                            "--max-steps", 1, "--width", 4, "--out", tmp_path / "run"))
     assert r.stderr.splitlines() == [
         f"warning: {store}: 1 of the store's 2 mini_train scans are of scenes in nuScenes' official val split "
-        "(of mini_train's scenes, scene-0553, scene-0796 are); segprep keeps the official splits, so training uses the other 1 (and "
+        "(of mini_train's scenes, scene-0553, scene-0796 are); segprep keeps the official splits, so training uses "
+        "the other 1 (and "
         "--val-split val includes those scenes)"], r.stderr
     assert "1 labeled + 0 unlabeled scans" in r.stdout
     # an option the mode does not use is said to be ignored, not taken silently

@@ -471,7 +471,8 @@ class ShardedGroup:
         return None
 
     @staticmethod
-    def _create(store: Path, tmp: Path, name: str, attrs: dict, columns: list[Column], rows: int, per_shard: int) -> None:
+    def _create(store: Path, tmp: Path, name: str, attrs: dict, columns: list[Column], rows: int,
+                per_shard: int) -> None:
         """Build the group in STORE/.segprep/tmp and rename it into place (atomic)."""
         staging = tmp / f"new-{name}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
         staging.parent.mkdir(parents=True, exist_ok=True)

@@ -180,9 +180,9 @@ def build_index(cfg: TrainConfig) -> DataIndex:
         official = official_splits()
         names = ", ".join(sorted(set(official["mini_train"]) & set(official["val"])))
         index.notes.append(f"{store_path}: {len(ids) - len(train_rows)} of the store's {len(ids)} mini_train scans "
-                           f"are of scenes in nuScenes' official val split (of mini_train's scenes, {names} are); segprep keeps the official "
-                           f"splits, so training uses the other {len(train_rows)} (and --val-split val includes "
-                           "those scenes)")
+                           f"are of scenes in nuScenes' official val split (of mini_train's scenes, {names} are); "
+                           f"segprep keeps the official splits, so training uses the other {len(train_rows)} (and "
+                           "--val-split val includes those scenes)")
     uviews = sorted(v for r in unlabeled for v in views_of[r])
     if cfg.mode != "sup-only" and not uviews:
         raise InputError(store_path, "the unlabeled scans have no camera views")
