@@ -326,6 +326,59 @@ def test_generic_sharded_group(store):
     open_store(store)  # a group without a schema file is left alone by the store check
 
 
+def test_the_shard_loop_writes_finished_shards_keeps_views_done_meanwhile_and_leaves_held_shards(store):
+    """compute_pending_shards (masks and rays): a failure in shard 2 leaves shards 0 and 1 written and done;
+    views another process finished after the plan was read are kept, not recomputed; a shard another process
+    holds is left to it; the progress bar is advanced past every planned view."""
+    from segprep.file_lock import FileLock
+    from segprep.store.shard_job import compute_pending_shards
+    from segprep.store.sharded import _lock_dir
+
+    cols = [Column("value", "float32", (), float("nan"))]
+    computed, dropped, ticked = [], [], []
+
+    def fill(i, data, r):
+        if i == 10:
+            raise InputError(None, "view 10 is bad")
+        computed.append(i)
+        data["value"][r] = i
+
+    def ticks(order):
+        for i in order:
+            ticked.append(i)
+            yield i
+
+    with ShardedGroup.open(store, "demo", cols, {}, views_per_shard=4) as g:
+        plan = g.pending()
+        with pytest.raises(InputError, match="view 10 is bad"):
+            compute_pending_shards(g, plan, fill, discard=dropped.append)
+        assert g.done().tolist() == [True] * 8 + [False] * 4
+        assert np.array_equal(g.read(1)["value"], [4, 5, 6, 7]) and computed == list(range(10))
+
+    with ShardedGroup.open(store, "demo", cols, {}, mode="resume") as g:
+        plan = g.pending()
+        assert plan == ({2: [8, 9, 10, 11]}, 8)
+        data = g.blank(2)
+        data["value"][:] = -1
+        with g.claim(2):
+            g.write(2, data)  # another process finishes shard 2 after this one read its plan
+        computed.clear()
+        s = compute_pending_shards(g, plan, fill, progress=ticks, discard=dropped.append)
+        assert (s.skipped, s.shards_written, s.held, computed) == (8 + 4, 0, [], [])
+        assert dropped == [8, 9, 10, 11] and ticked == [8, 9, 10, 11]
+
+    with ShardedGroup.open(store, "other", cols, {}, views_per_shard=4) as g:
+        lock = FileLock(_lock_dir(store) / "other.shard-000001.lock")
+        assert lock.acquire(exclusive=True, blocking=False)  # another process writes shard 1
+        try:
+            with pytest.warns(SegprepWarning, match="shard 1 .* is being written by"):
+                s = compute_pending_shards(g, g.pending(), lambda i, data, r: computed.append(i), delay=0.01)
+        finally:
+            lock.release()
+        assert (s.skipped, s.shards_written, s.held) == (0, 2, [1])
+        assert g.done().tolist() == [True] * 4 + [False] * 4 + [True] * 4
+
+
 # ---- concurrency, interruption, determinism --------------------------------------------------
 
 def test_concurrent_shard_processes_equal_one_process_fake(store, root, reference):

@@ -1,10 +1,9 @@
 """`segprep masks`: run a mask generator on every camera image of a store and write group `masks`.
 
-The job is split and made restartable by `segprep.store.sharded`: this process computes the Zarr
-shards it owns (`shard=(K, N)`), one shard at a time. Three things overlap: background threads read
-and decode the next images, the generator (main thread) works on the current one, and a writer
-thread compresses and writes the previous shard (at most one write in flight; a shard's lock is
-held until its done flags are on disk).
+The job is split and made restartable by `segprep.store.sharded`, and run shard by shard by
+`segprep.store.shard_job`: this process computes the Zarr shards it owns (`shard=(K, N)`). Three
+things overlap: background threads read and decode the next images, the generator (main thread)
+works on the current one, and a writer thread compresses and writes the previous shard.
 """
 
 from __future__ import annotations
@@ -12,7 +11,6 @@ from __future__ import annotations
 import os
 import time
 from collections.abc import Callable, Iterable
-from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +20,8 @@ from segprep.errors import InputError, file_stat
 from segprep.masks.store import open_masks, pack
 from segprep.prefetch import Prefetcher
 from segprep.store import open_store
-from segprep.store.sharded import rows_to_compute, store_identity, warn_if_left_undone
+from segprep.store.shard_job import compute_pending_shards
+from segprep.store.sharded import rows_to_compute, store_identity
 
 # Test hook: seconds to sleep after each shard is written (lets tests interrupt a run between shards).
 SHARD_DELAY_ENV = "SEGPREP_MASKS_SHARD_DELAY"
@@ -34,13 +33,6 @@ def _check_images_exist(store: Path, top, root: Path, images: list[str], mode: s
     for i in np.flatnonzero(rows_to_compute(store, top, "masks", len(images), mode, shard, per_shard)):
         if file_stat(root / images[i], "image not found").st_size == 0:
             raise InputError(root / images[i], EMPTY_IMAGE)
-
-
-def _write_and_release(group, j: int, data: dict, claim) -> None:
-    try:
-        group.write(j, data)
-    finally:
-        claim.__exit__(None, None, None)
 
 
 def run_masks(
@@ -71,86 +63,41 @@ def run_masks(
     delay = float(os.environ.get(SHARD_DELAY_ENV, "0") or 0)
     _check_images_exist(store, top, root, images, mode, shard, views_per_shard)
 
+    counts: list[int] = []
+    timings = {"encoder": 0.0, "decoder": 0.0, "post": 0.0}
+    waited = 0.0
+
     with open_masks(store, top, generator, mode=mode, shard=shard, views_per_shard=views_per_shard,
                     opened_as=opened_as) as group:
         kmax = int(group.group.attrs["kmax"])
-        plan, skipped = group.pending()
-        order = [i for rows in plan.values() for i in rows]
-        counts: list[int] = []
-        timings = {"encoder": 0.0, "decoder": 0.0, "post": 0.0}
-        waited = 0.0
-        shards_written = 0
-        held: list[int] = []  # shards another process was writing
+        pending = group.pending()
+        order = [i for rows in pending[0].values() for i in rows]
         reader = Prefetcher(lambda i: read_image(root / images[i], tuple(hw[i])), order, depth=prefetch)
-        # Shard j is compressed and written in a background thread while shard j+1 is computed; at
-        # most one write is in flight, and shard j's lock is held until its done flags are on disk.
-        writer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="segprep-write")
-        pending: Future | None = None
 
-        def wait_for_write() -> None:
-            nonlocal pending
-            if pending is not None:
-                future, pending = pending, None
-                future.result()
+        def compute_view(i: int, data: dict, r: int) -> None:
+            nonlocal waited
+            t0 = time.perf_counter()
+            rgb = reader.get(i)
+            waited += time.perf_counter() - t0
+            seg = generator(rgb)
+            counts.append(pack(seg, tuple(hw[i]), data, r, kmax, str(root / images[i])))
+            for key in timings:
+                timings[key] += float(seg.timings.get(key, 0.0))
 
-        ticks = iter(progress(order))
         try:
-            for j, rows in plan.items():
-                claim = group.claim_unless_held(j, held)
-                if claim is None:  # another process writes it: left to it
-                    for i in rows:
-                        next(ticks, None)
-                        reader.discard(i)
-                    continue
-                try:
-                    now = group.shard_done(j)  # another process may have finished it meanwhile
-                    start = group.shard_rows(j).start
-                    todo = {i for i in rows if not now[i - start]}
-                    data = group.refill(j, now) if todo else None  # keeps the views done before
-                    for i in rows:
-                        next(ticks, None)
-                        if i not in todo:
-                            reader.discard(i)
-                            skipped += 1
-                            continue
-                        t0 = time.perf_counter()
-                        rgb = reader.get(i)
-                        waited += time.perf_counter() - t0
-                        seg = generator(rgb)
-                        counts.append(pack(seg, tuple(hw[i]), data, i - start, kmax, str(root / images[i])))
-                        for key in timings:
-                            timings[key] += float(seg.timings.get(key, 0.0))
-                    wait_for_write()
-                except BaseException:
-                    claim.__exit__(None, None, None)
-                    raise
-                if data is None:
-                    claim.__exit__(None, None, None)
-                    continue
-                pending = writer.submit(_write_and_release, group, j, data, claim)
-                shards_written += 1
-                if delay:
-                    wait_for_write()
-                    time.sleep(delay)
-            for _ in ticks:  # let a progress bar finish
-                pass
-            wait_for_write()
-            warn_if_left_undone(group, held)
+            run = compute_pending_shards(group, pending, compute_view, progress=progress, discard=reader.discard,
+                                         delay=delay)
         finally:
-            try:
-                wait_for_write()  # a shard computed completely is written even when a later one fails
-            finally:
-                writer.shutdown(wait=True)
-                reader.close()
+            reader.close()
         complete = group.complete()
 
     return {
         "views": len(images),
         "shard": f"{shard[0]}/{shard[1]}",
         "processed": len(counts),
-        "skipped": skipped,
-        "shards_written": shards_written,
-        "shards_left_to_others": len(held),
+        "skipped": run.skipped,
+        "shards_written": run.shards_written,
+        "shards_left_to_others": len(run.held),
         "masks_mean": float(np.mean(counts)) if counts else 0.0,
         "masks_median": float(np.median(counts)) if counts else 0.0,
         "timings": timings,

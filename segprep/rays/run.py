@@ -1,11 +1,12 @@
 """`segprep rays`: the ray bundle of every camera image of a store, written to group `rays`.
 
-The job is split and made restartable by `segprep.store.sharded`, exactly as `segprep masks`:
-this process computes the Zarr shards it owns (`shard=(K, N)`), one shard at a time, reading each
-scan once for all its views. Everything it checks (store, dataset, masks, parameters) is checked
-before the group is created or changed, so bad input writes nothing (sampling of the user's own is
-tried on one view first). Group masks is held for reading while the job runs: no `masks --overwrite`
-replaces it under the segment ids being copied.
+The job is split and made restartable by `segprep.store.sharded`, and run shard by shard by
+`segprep.store.shard_job`, exactly as `segprep masks`: this process computes the Zarr shards it owns
+(`shard=(K, N)`), the next one while the last is written, reading each scan once for all its views.
+Everything it checks (store, dataset, masks, parameters) is checked before the group is created or
+changed, so bad input writes nothing (sampling of the user's own is tried on one view first). Group
+masks is held for reading while the job runs: no `masks --overwrite` replaces it under the segment
+ids being copied.
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ from segprep.rays.store import (
 )
 from segprep.store import child_groups, open_store
 from segprep.store.calib import StoreScans, read_view_calibration
+from segprep.store.shard_job import compute_pending_shards
 from segprep.store.sharded import (
     ShardedGroup, hold_for_reading, rows_to_compute, store_identity, views_fingerprint, warn_if_left_undone)
 from segprep.voxel_grid import VoxelGrid
@@ -137,55 +139,24 @@ def run_rays(
 
         per_view: list[dict] = []
         compute = 0.0
+
+        def compute_view(i: int, data: dict, r: int) -> None:
+            nonlocal compute
+            pts = scans.points(int(scan_index[i]))
+            cam = Camera(K[i], T[i], (int(hw[i, 0]), int(hw[i, 1])))
+            t0 = time.perf_counter()
+            vr = min_cover(pts, cam, sampling) if method == "min-cover" else stride_rays(pts, cam, sampling,
+                                                                                          int(stride))
+            compute += time.perf_counter() - t0
+            per_view.append(_pack(data, r, vr, capacity, masks, masks_done, masks_id, i, cam.hw))
+
         with open_rays(store, params, capacity, mode=mode, shard=shard, views_per_shard=views_per_shard,
                        opened_as=opened_as) as group:
-            plan, skipped = group.pending()
-            order = [i for rows in plan.values() for i in rows]
-            shards_written = 0
-            held: list[int] = []  # shards another process was writing
-            ticks = iter(progress(order))
-            for j, rows in plan.items():
-                claim = group.claim_unless_held(j, held)
-                if claim is None:  # another process writes it: left to it
-                    for _ in rows:
-                        next(ticks, None)
-                    continue
-                with ExitStack() as claimed:
-                    claimed.push(claim)
-                    now = group.shard_done(j)  # another process may have finished some meanwhile
-                    start = group.shard_rows(j).start
-                    todo = [i for i in rows if not now[i - start]]
-                    if not todo:
-                        for _ in rows:
-                            next(ticks, None)
-                        skipped += len(rows)
-                        continue
-                    data = group.refill(j, now)  # keeps the views done before
-                    for i in rows:
-                        next(ticks, None)
-                        if i not in todo:
-                            skipped += 1
-                            continue
-                        pts = scans.points(int(scan_index[i]))
-                        cam = Camera(K[i], T[i], (int(hw[i, 0]), int(hw[i, 1])))
-                        t0 = time.perf_counter()
-                        if method == "min-cover":
-                            vr = min_cover(pts, cam, sampling)
-                        else:
-                            vr = stride_rays(pts, cam, sampling, int(stride))
-                        compute += time.perf_counter() - t0
-                        per_view.append(_pack(data, i - start, vr, capacity, masks, masks_done, masks_id, i, cam.hw))
-                    group.write(j, data)
-                    shards_written += 1
-                if delay:
-                    time.sleep(delay)
-            for _ in ticks:
-                pass
-            warn_if_left_undone(group, held)
+            run = compute_pending_shards(group, group.pending(), compute_view, progress=progress, delay=delay)
             complete = group.complete()
 
-        return _summary(store, shard, method, per_view, skipped, shards_written, complete, len(hw), compute,
-                        scans.read_time, time.perf_counter() - t_start, masks is not None, len(held))
+        return _summary(store, shard, method, per_view, run.skipped, run.shards_written, complete, len(hw),
+                        compute, scans.read_time, time.perf_counter() - t_start, masks is not None, len(run.held))
 
 
 @contextmanager
