@@ -21,7 +21,7 @@ def data(tmp_path_factory):
 
 def test_lidar_rays_aim_from_the_origin_at_the_chosen_points():
     from segprep.train.data import Item, collate
-    from segprep.train.engine import lidar_rays
+    from segprep.train.objective import lidar_rays
 
     pts = np.array([[10, 0, 0, 1], [0, 20, 0, 1], [1, 0, 0, 1], [0, 0, 60, 1]], np.float32)  # 1 m, 60 m: out of range
     a = Item(0, 0, pts, np.array([3, 4, 5, 6]), lidar_point=np.array([0, 1, 2, 3]), lidar_origin=np.zeros(3))

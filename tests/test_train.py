@@ -114,10 +114,11 @@ def test_the_step_gives_the_pseudo_labelers_each_image_and_labels_only_unlabeled
     import dataclasses
 
     import segprep.train.engine as engine
+    import segprep.train.objective as objective
 
     calls = []
-    real_sampler = engine.confidence_sampler
-    monkeypatch.setattr(engine, "confidence_sampler", lambda probs, view, segment, *a, **k: (
+    real_sampler = objective.confidence_sampler
+    monkeypatch.setattr(objective, "confidence_sampler", lambda probs, view, segment, *a, **k: (
         calls.append((view, segment)), real_sampler(probs, view, segment, *a, **k))[1])
     tr = engine.Trainer(tiny(data, entropy_threshold=10.0, max_points=2000, rays_per_view=100), tmp_path / "nerf")
     batch = _fixed_batch(tr)
@@ -126,13 +127,13 @@ def test_the_step_gives_the_pseudo_labelers_each_image_and_labels_only_unlabeled
     [(view, segment)] = calls
     assert torch.equal(view, batch.ray_image) and torch.equal(segment, batch.ray_segment)
 
-    real_perspective = engine.perspective_pseudo_labels
+    real_perspective = objective.perspective_pseudo_labels
 
     def every_point_class_0(*args, **kwargs):
         pp = real_perspective(*args, **kwargs)
         return dataclasses.replace(pp, point_labels=torch.zeros_like(pp.point_labels))
 
-    monkeypatch.setattr(engine, "perspective_pseudo_labels", every_point_class_0)
+    monkeypatch.setattr(objective, "perspective_pseudo_labels", every_point_class_0)
     tr = engine.Trainer(tiny(data, mode="perspective", max_points=2000), tmp_path / "persp")
     batch = _fixed_batch(tr)
     assert batch.num_labeled == 1 and batch.batch_size == 2
@@ -1332,7 +1333,7 @@ def test_deterministic_sets_a_fixed_cublas_workspace_unless_the_user_chose_one(m
 
 
 def test_voxel_majority_is_cylinder3ds_vote():
-    from segprep.train.engine import voxel_majority
+    from segprep.train.objective import voxel_majority
 
     # voxel 0: 2 x class 3, 1 x class 1 -> 3; voxel 1: class 2 vs ignore, one each -> ignore (ignore is the
     # lowest raw label in Cylinder3D); voxel 2: classes 4 and 1 tie -> 1; voxel 3: no points; voxel 4: 2 ignore
@@ -1362,7 +1363,9 @@ def test_sampler_shards_mixes_and_is_deterministic():
     again.set_epoch(1, start_step=1)
     ranks[1].set_epoch(1)
     assert list(again) == list(ranks[1])[1:]
-    with pytest.raises(InputError, match="number of processes"):
+    with pytest.raises(InputError, match=r"number of processes differs from the checkpoint's \(1 there, 2 now\): "
+                                         r"resume it with 1 process in all \(torchrun --nnodes x --nproc_per_node; "
+                                         r"1: without torchrun\)"):
         again.check_state(MixedBatchSampler(lab, unl, 1, 2, seed=5, rank=0, world_size=1).state_dict())
 
 

@@ -553,8 +553,11 @@ class MixedBatchSampler:
             if state.get(k) != mine[k]:
                 what = {"world_size": "number of processes", "labeled": "labeled subset",
                         "unlabeled": "unlabeled pool"}.get(k, k)
+                n = state.get(k)
+                hint = (f": resume it with {n} process{'' if n == 1 else 'es'} in all (torchrun --nnodes x "
+                        "--nproc_per_node; 1: without torchrun)" if k == "world_size" else "")
                 raise InputError(where, f"cannot resume exactly: the {what} differs from the checkpoint's "
-                                       f"({state.get(k)!r} there, {mine[k]!r} now)")
+                                       f"({state.get(k)!r} there, {mine[k]!r} now){hint}")
 
 
 def _worker_init(_):
