@@ -23,9 +23,12 @@ def _str(p):
 
 @app.command()
 def train(
-    dataset: Optional[Format] = typer.Option(None, "--dataset", help="Dataset format of --root (= the store's)."),
-    root: Optional[Path] = typer.Option(None, "--root", help="Dataset root (scans and labels are read from it)."),
-    store: Optional[Path] = typer.Option(None, "--store", help="Store from `segprep calib` (+ masks, rays per mode)."),
+    dataset: Optional[Format] = typer.Option(None, "--dataset", help="Dataset format of --root (= the store's). "
+                                                                        "Required, here or in --config."),
+    root: Optional[Path] = typer.Option(None, "--root", help="Dataset root (scans and labels are read from it). "
+                                                             "Required, here or in --config."),
+    store: Optional[Path] = typer.Option(None, "--store", help="Store from `segprep calib` (+ masks, rays per mode). "
+                                                               "Required, here or in --config."),
     out: Path = typer.Option(..., "--out", help="Run directory: config, metrics, checkpoint, model.pt."),
     mode: Optional[str] = typer.Option(None, "--mode", help="nerf (the paper; default) | sup-only | no-sam | "
                                                             "perspective."),
