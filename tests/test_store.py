@@ -295,6 +295,37 @@ def test_bad_calibration_writes_nothing(tmp_path):
     assert list(tmp_path.iterdir()) == []
 
 
+def test_a_store_build_that_fails_on_a_full_disk_leaves_nothing_though_other_writes_were_in_flight(tmp_path):
+    """A failed zarr write leaves its sibling chunk writes running on zarr's I/O thread; removing the build
+    directory at once let them create it again (seen once in CI's full-disk calib case). 20 tries of a
+    64-chunk array written under a 600-byte file size limit, in a process of its own: no build is left, and
+    nothing is said about tasks destroyed pending."""
+    import subprocess
+    import sys
+
+    script = f"""
+import os, resource, signal
+import numpy as np
+from pathlib import Path
+from segprep.store.store import atomic_store
+signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+resource.setrlimit(resource.RLIMIT_FSIZE, (600, 600))
+for k in range(20):
+    try:
+        with atomic_store(Path({str(tmp_path)!r}) / f"s{{k}}.zarr", overwrite=False) as g:
+            a = g.create_array("x", shape=(64, 100), chunks=(1, 100), dtype="float64", compressors=None)
+            a[:] = np.random.default_rng(k).random((64, 100))
+    except OSError as e:  # segprep.errors.write_error: an environment failure
+        assert "cannot write the store (File too large)" in str(e), e
+    else:
+        raise AssertionError("the write did not fail")
+"""
+    r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == []
+    assert r.stderr == ""
+
+
 @pytest.mark.parametrize("error", [0.8e-5, 1.5e-5])
 def test_calib_and_later_reads_agree_on_a_rigid_transform(tmp_path, error):
     """|R R^T - I| = error on the diagonal: calib and read_view_calibration (rays, train, viz) use one

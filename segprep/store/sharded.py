@@ -80,6 +80,7 @@ from segprep.file_lock import FileLock
 from segprep.store.integrity import (
     CHUNK_COMPRESSORS, EVERY_CHUNK_STORED, STORE_EVERY_CHUNK, arrays_without_metadata, missing_files_error,
     missing_shard_files, nonempty_file, unreadable_metadata)
+from segprep.store.zarr_io import remove_failed_build
 
 WORK_DIR = ".segprep"  # under the store root: locks/ and tmp/ (staging and trash of whole groups)
 MODES = ("create", "resume", "overwrite")
@@ -485,14 +486,14 @@ class ShardedGroup:
                                    compressors=CHUNK_COMPRESSORS)
             os.rename(staging, store / name)
         except OSError as e:
-            shutil.rmtree(staging, ignore_errors=True)
+            remove_failed_build(staging)
             if e.errno in (errno.EEXIST, errno.ENOTEMPTY):  # only when flock does not reach all writers
                 raise InputError(store / name, "was created by another process at the same time although this one "
                                                "held the create lock: flock does not work between the writers' "
                                                "machines on this file system; run again with --resume") from None
             raise write_error(store / name, e, "cannot create the group") from None
         except BaseException:
-            shutil.rmtree(staging, ignore_errors=True)
+            remove_failed_build(staging)
             raise
         fsync_dir(store)
 

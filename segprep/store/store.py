@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import functools
 import os
-import shutil
 import warnings
 from collections.abc import Callable, Iterable
 from contextlib import contextmanager
@@ -26,6 +25,7 @@ from segprep.store.integrity import (
 from segprep.store.schema import SCHEMA_VERSION, describe_group, has_schema, schema_errors
 from segprep.store.sharded import (
     OTHER_VIEWS, WORK_DIR, hold_every_group, incomplete_error, recompute_hint, resume_hint, views_fingerprint)
+from segprep.store.zarr_io import remove_failed_build
 
 ROW_CHUNK = 4096  # rows per chunk of the per-view / per-scan tables
 TABLES = ("views", "scans")  # the groups calib writes, which store.schema.json requires
@@ -247,8 +247,8 @@ def atomic_store(path: str | Path, overwrite: bool):
             raise InputError(path, "was created by another process while this one wrote the store, and is kept "
                                    "(rerun to compare the calibrations)") from None
     except OSError as e:
-        shutil.rmtree(tmp, ignore_errors=True)
+        remove_failed_build(tmp)
         raise write_error(path, e, "cannot write the store") from None
     except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
+        remove_failed_build(tmp)
         raise
