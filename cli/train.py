@@ -88,8 +88,6 @@ def train(
     rank0 = here.main  # torchrun's process 0 shows progress and the summary
     try:
         cfg = run_config(out, overrides, config, resume)
-        if split_seed is not None and cfg.labeled_fraction is None:  # it would be ignored, silently
-            raise InputError(None, "--split-seed seeds the --labeled-fraction draw: give --labeled-fraction too")
         if cfg.mode == "sup-only" and batch_unlabeled is not None and rank0:  # not silently either
             import warnings
 

@@ -45,7 +45,7 @@ def parallax_report(store: str | Path, root: str | Path, *, dataset: str | None 
     """Per-view arrays (see the module doc) for every view of the store; scans read from `root`."""
     check_distance_range(near, far)
 
-    top = open_store(store, mode="r", dataset=dataset, reads=())  # the views table only
+    top = open_store(store, dataset=dataset, reads=())  # the views table only
     views = top["views"]
     scans = StoreScans(top, Path(root), top.attrs["segprep"]["dataset"])
     calib = read_view_calibration(top, store)

@@ -51,7 +51,7 @@ from segprep.errors import InputError
 
 TWO_PI = 2.0 * np.pi
 
-# LaserMix's Cylinder3D settings for all three datasets (REFERENCE.md section 3).
+# LaserMix's Cylinder3D settings for all three datasets (its configs' grid_size and min/max volume space).
 PRESETS = {
     "nuscenes": ((240, 180, 20), (0.0, -np.pi, -4.0), (50.0, np.pi, 2.0)),
     "semantickitti": ((240, 180, 20), (0.0, -np.pi, -4.0), (50.0, np.pi, 2.0)),
@@ -93,11 +93,12 @@ class VoxelGrid:
     def to_json(self) -> dict:
         return {"size": list(self.size), "lo": list(self.lo), "hi": list(self.hi)}
 
-    # ---- derived constants ----------------------------------------------------------------
+    @classmethod
+    def from_json(cls, doc: dict) -> VoxelGrid:
+        """The inverse of `to_json`."""
+        return cls(tuple(doc["size"]), tuple(doc["lo"]), tuple(doc["hi"]))
 
-    @property
-    def shape(self) -> tuple[int, int, int]:
-        return self.size
+    # ---- derived constants ----------------------------------------------------------------
 
     @property
     def n_voxels(self) -> int:

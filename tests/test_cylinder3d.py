@@ -151,7 +151,7 @@ def test_inference_model_from_training_checkpoint(scans):
 
 
 def test_spconv_backend_loads_torch_weights(scans):
-    """Same state dict, same forward (spconv's CPU build: one thread, forward only; REFERENCE §8)."""
+    """Same state dict, same forward (spconv's CPU build: one thread, forward only: wrong with several)."""
     pytest.importorskip("spconv.pytorch")
     mine = build().eval()
     g = torch.Generator().manual_seed(0)

@@ -37,7 +37,8 @@ from segprep.rays.cover import (
     visible_voxels,
 )
 from segprep.rays.run import _pack, _summary, run_rays, run_segments_only
-from segprep.rays.store import load_view_rays, masks_source_id
+from segprep.masks.store import masks_source_id
+from segprep.rays.store import load_view_rays
 from segprep.store import open_store
 from segprep.store.calib import write_calibration
 from segprep.store.summary import store_summary

@@ -183,6 +183,20 @@ def test_the_painted_map_and_its_records_are_the_masks_in_paint_order(setup):
                                                                ms.box[order]))
 
 
+@pytest.mark.parametrize("variant", ["sam", "hq"])
+@pytest.mark.parametrize("crops", [dict(crop_n_layers=0), dict(crop_n_layers=1, crop_n_points_downscale_factor=2)])
+def test_the_mask_bound_is_every_mask_the_decoder_returns(setup, variant, crops):
+    """max_masks (the store's kmax) counts what the decoder gives for an image before any filter: SAM's three
+    masks per prompt or HQ-SAM's one, over every crop's prompts."""
+    from segprep.masks.store import mask_bound
+
+    gen = SamMaskGenerator(setup[variant][0], provider="cpu", points_per_side=4, **crops)
+    decoded, filter_batch = [], gen._filter_batch
+    gen._filter_batch = lambda logits, iou, *a: (decoded.append(iou.size), filter_batch(logits, iou, *a))[1]
+    gen.masks(setup["image"][:120, :200])
+    assert mask_bound(gen) == gen.max_masks == sum(decoded) > 0
+
+
 def test_torch_backend_equals_numpy(setup):
     """The device backend (IO binding into torch tensors, torch post-processing) run on the CPU."""
     a = setup["ours"].get(("sam", repr(sorted(BASE.items()))))

@@ -115,10 +115,11 @@ def test_the_step_gives_the_pseudo_labelers_each_image_and_labels_only_unlabeled
 
     import segprep.train.engine as engine
     import segprep.train.objective as objective
+    import segprep.train.pseudo_labels as pseudo_labels
 
     calls = []
-    real_sampler = objective.confidence_sampler
-    monkeypatch.setattr(objective, "confidence_sampler", lambda probs, view, segment, *a, **k: (
+    real_sampler = pseudo_labels.confidence_sampler
+    monkeypatch.setattr(pseudo_labels, "confidence_sampler", lambda probs, view, segment, *a, **k: (
         calls.append((view, segment)), real_sampler(probs, view, segment, *a, **k))[1])
     tr = engine.Trainer(tiny(data, entropy_threshold=10.0, max_points=2000, rays_per_view=100), tmp_path / "nerf")
     batch = _fixed_batch(tr)
@@ -1610,7 +1611,7 @@ def rendered_agreement(dataset, root, store, scans, grid=None) -> tuple[int, int
     for row, info in enumerate(reader.scans[:scans]):
         scan = reader.load(info)
         _, vox = point_features(scan.points, grid)
-        key = linear_key(torch.cat([torch.zeros(len(vox), 1, dtype=torch.int64), vox], 1), grid.shape)
+        key = linear_key(torch.cat([torch.zeros(len(vox), 1, dtype=torch.int64), vox], 1), grid.size)
         ukey, inv = torch.unique(key, return_inverse=True)
         lab = torch.from_numpy(scan.labels.astype(np.int64))
         valid = lab != IGNORE
@@ -1620,7 +1621,7 @@ def rendered_agreement(dataset, root, store, scans, grid=None) -> tuple[int, int
         has = votes.sum(1) > 0
         feats[has, votes[has].argmax(1)] = 1.0
         feats[:, C] = 1.0  # occupied (voxels of unlabeled points too: they block rays but vote no class)
-        sparse = SparseTensor(feats, decode_key(ukey, grid.shape), grid.shape, 1)
+        sparse = SparseTensor(feats, decode_key(ukey, grid.size), grid.size, 1)
         for v in np.flatnonzero(scan_index == row):
             b = load_view_rays(top["rays"], int(v))
             o = torch.from_numpy(np.broadcast_to(b.origin, b.directions.shape).copy())
@@ -1696,9 +1697,9 @@ def test_perspective_projection_lands_on_the_points_own_class(data):
         seg_map = np.asarray(top["masks"]["segments"][view])
 
         h, w = (int(x) for x in index.hw[view])
-        rows, seg = point_segments(item.points[:, :3].astype(np.float64), index.K[view], index.T[view], (h, w),
-                                   lambda hh, ww, m=seg_map: m[:hh, :ww])
-        uv, z = project(index.K[view], transform_points(invert_T(index.T[view]), item.points[rows, :3]))
+        rows, seg = point_segments(item.points[:, :3].astype(np.float64), index.K[view], index.T_lidar_cam[view],
+                                   (h, w), lambda hh, ww, m=seg_map: m[:hh, :ww])
+        uv, z = project(index.K[view], transform_points(invert_T(index.T_lidar_cam[view]), item.points[rows, :3]))
         px = np.floor(uv).astype(np.int64)
         assert np.all(z > 0) and np.all((px >= 0) & (px < [w, h]))
         assert np.array_equal(seg, seg_map[px[:, 1], px[:, 0]]) and np.all(seg > 0)

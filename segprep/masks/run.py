@@ -57,7 +57,7 @@ def run_masks(
     store, root = Path(store), Path(root)
     t_start = time.perf_counter()
     opened_as = store_identity(store)  # before the views are read: a store replaced meanwhile is refused at open
-    top = open_store(store, mode="r", dataset=dataset, reads=())  # its own group: open_masks checks it
+    top = open_store(store, dataset=dataset, reads=())  # its own group: open_masks checks it
     images = top["views"]["image"][...].tolist()
     hw = np.asarray(top["views"]["hw"][...], dtype=np.int64)
     delay = float(os.environ.get(SHARD_DELAY_ENV, "0") or 0)

@@ -149,6 +149,9 @@ class SamMaskGenerator:
         }
         self.checksums = dict(self.model.meta["checksums"])
         self.checksums.setdefault("source", self.model.meta.get("source", {}).get("sha256"))
+        # at most one mask per prompt (HQ-SAM) or three (SAM's multimask) in each crop; crop layer i has 4^i crops
+        per_prompt = 1 if self.model.variant == "hq" else 3
+        self.max_masks = per_prompt * sum(4 ** i * len(grid) for i, grid in enumerate(self.point_grids))
 
     # ------------------------------------------------------------------------------------ public
 

@@ -1,8 +1,6 @@
 """SLIC superpixels as a mask generator (the SLidR baseline: scikit-image, n_segments 150, compactness 6, sigma 3).
 
-Minimal version written on the store side so `segprep masks --generator slic` and its tests run;
-the model side may replace it as long as the interface stays: name, parameters, checksums,
-__call__(image_rgb) -> SegmentMap.
+The interface every generator has: name, parameters, checksums, __call__(image_rgb) -> SegmentMap.
 """
 
 from __future__ import annotations

@@ -19,36 +19,26 @@ Attributes: count (V), views_per_shard, views_fingerprint, generator, parameters
 
 from __future__ import annotations
 
+import hashlib
+import json
 from pathlib import Path
 
 import numpy as np
 
 from segprep.errors import InputError
 from segprep.store.sharded import Column, ShardedGroup
+from segprep.store.store import child_groups
 
 GROUP = "masks"
 MAX_IDS = int(np.iinfo(np.uint16).max)
 
 
 def mask_bound(generator) -> int:
-    """Kmax: a hard upper bound of the number of masks `generator` can return for one image.
-
-    A generator may state it (`max_masks`); otherwise it follows from the parameters:
-    SAM keeps at most 3 masks per prompt point (HQ-SAM, parameter variant "hq": 1) of every crop, where crop layer i has
-    (2^i)^2 crops and int(points_per_side / downscale^i)^2 points; SLIC at most 4 * n_segments.
-    """
+    """Kmax: the hard upper bound `generator.max_masks` of the number of masks it returns for one image,
+    checked against the uint16 segment ids."""
     bound = getattr(generator, "max_masks", None)
-    p = generator.parameters
     if bound is None:
-        if generator.name == "slic":
-            bound = 4 * int(p["n_segments"])
-        elif generator.name == "sam":
-            n, layers = int(p["points_per_side"]), int(p.get("crop_n_layers", 0))
-            scale = int(p.get("crop_n_points_downscale_factor", 1))
-            per_point = 1 if p.get("variant") == "hq" else 3
-            bound = sum((2 ** i) ** 2 * int(n / scale ** i) ** 2 * per_point for i in range(layers + 1))
-        else:
-            raise ValueError(f"generator {generator.name!r} states no max_masks")
+        raise ValueError(f"generator {generator.name!r} states no max_masks")
     bound = int(bound)
     if not 1 <= bound <= MAX_IDS:
         fewer = {"slic": "use a smaller --slic-n-segments", "sam": "use fewer points or crop layers"}.get(generator.name,
@@ -56,6 +46,23 @@ def mask_bound(generator) -> int:
         raise InputError(None, f"{generator.name} with these parameters can return up to {bound} masks per image; "
                                f"segment ids are uint16, so at most {MAX_IDS} ({fewer})")
     return bound
+
+
+def masks_source_id(masks) -> int:
+    """A positive int64 naming a masks group's content: its generator, parameters, model checksums
+    and views. Two masks groups with the same id hold the same masks."""
+    a = dict(masks.attrs)
+    doc = {k: a.get(k) for k in ("generator", "parameters", "checksums", "views_fingerprint")}
+    digest = hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).digest()
+    return (int.from_bytes(digest[:8], "big") & ((1 << 63) - 1)) | 1
+
+
+def store_masks(top) -> tuple[object | None, int]:
+    """The store's masks group and its source id, or (None, 0) when there is none. `top` is opened with masks in
+    `reads`: open_store has checked that they are the masks of this store's views."""
+    if "masks" not in child_groups(top):
+        return None, 0
+    return top["masks"], masks_source_id(top["masks"])
 
 
 def mask_columns(hmax: int, wmax: int, kmax: int) -> list[Column]:

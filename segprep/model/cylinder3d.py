@@ -1,5 +1,5 @@
 """Cylinder3D (Zhu et al., "Cylindrical and Asymmetrical 3D Convolution Networks for LiDAR-based
-Perception", TPAMI 2021), the backbone and vox3D head of the paper (REFERENCE §4).
+Perception", TPAMI 2021), the backbone and vox3D head of the paper (its section III).
 
 Structure and parameter names follow the official xinge008/Cylinder3D (`cylinder_fea_generator.py`,
 `segmentator_3d_asymm_spconv.py`, spconv 2.x version), so its checkpoints' keys and shapes match:
@@ -237,9 +237,9 @@ class Cylinder3D(nn.Module):
         if batch_size is None:
             batch_size = n if n is not None else int(batch.max()) + 1 if batch.numel() else 1
         feats, vox = point_features(xyzi, self.grid)
-        key = linear_key(torch.cat([batch[:, None], vox], dim=1), self.grid.shape)
+        key = linear_key(torch.cat([batch[:, None], vox], dim=1), self.grid.size)
         ukey, row = torch.unique(key, sorted=True, return_inverse=True)
-        return feats, row, decode_key(ukey, self.grid.shape), ukey, int(batch_size)
+        return feats, row, decode_key(ukey, self.grid.size), ukey, int(batch_size)
 
     def forward(self, points: torch.Tensor | Sequence[torch.Tensor], batch_size: int | None = None) -> dict:
         """points: a list of (N_b, >= 4) scans (x, y, z, intensity) or one (N, 5) tensor (batch, x, y, z,
@@ -250,7 +250,7 @@ class Cylinder3D(nn.Module):
           point_voxel_row: (N,) int64 row of each point's voxel in both sparse tensors."""
         feats, row, indices, keys, batch_size = self.voxelize(points, batch_size)
         pooled = self.cylinder_3d_generator(feats, row, indices.shape[0])
-        x = SparseTensor(pooled, indices, self.grid.shape, batch_size)
+        x = SparseTensor(pooled, indices, self.grid.size, batch_size)
         x._keys = keys
         logits, vfeats = self.cylinder_3d_spconv_seg(x)
         if logits.indices.shape[0] != indices.shape[0]:

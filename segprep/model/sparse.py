@@ -501,7 +501,7 @@ def make_backend(name: str = "auto") -> SimpleNamespace:
     `to_native(SparseTensor)` and `from_native(tensor) -> SparseTensor`.
 
     "auto": spconv when a CUDA build of it is importable and CUDA is available, else the pure-PyTorch backend (spconv's
-    CPU build is wrong with more than one thread and has no backward pass; REFERENCE §8)."""
+    CPU build is wrong with more than one thread and has no backward pass: measured with spconv 2.3.8)"""
     if name == "auto":
         name = "spconv" if spconv_cuda_available() else "torch"
     if name == "torch":

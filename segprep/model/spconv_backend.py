@@ -4,9 +4,9 @@ backed by `spconv.pytorch` (its CUDA kernels; install `spconv-cu12x` on a GPU ma
 Weights are spconv 2.2+'s (out, k0, k1, k2, in) in both backends and the parameter names are the same
 (`weight`, `bias`), so state dicts load across backends unchanged. Importing this module imports spconv.
 
-spconv's CPU build computes wrong results with more than one thread and its backward pass asserts CUDA
-(REFERENCE §8), so `to_native` refuses CPU features unless torch runs single-threaded, and training on
-the CPU must use the torch backend.
+spconv's CPU build computes wrong results with more than one thread (spconv 2.3.8: a max error of 0.4-0.5
+against dense conv3d, varying run to run) and its backward pass asserts CUDA, so `to_native` refuses CPU
+features unless torch runs single-threaded, and training on the CPU must use the torch backend.
 """
 
 from __future__ import annotations

@@ -20,13 +20,12 @@ from pathlib import Path
 import numpy as np
 
 from segprep.errors import InputError
-from segprep.masks.store import read_segments
+from segprep.masks.store import read_segments, store_masks
 from segprep.rays.bundle import DEFAULT_FAR, DEFAULT_NEAR, DEFAULT_SAMPLES, check_distance_range, segment_ids
 from segprep.rays.cover import DEFAULT_MARGIN, Camera, CoarseSampling, Sampling, min_cover, stride_rays
 from segprep.rays.store import (
     GROUP,
     capacity_for,
-    store_masks,
     grid_of,
     open_rays,
     ray_columns,
@@ -101,7 +100,7 @@ def run_rays(
     t_start = time.perf_counter()
     check_parameters(method, stride, near, far, samples, margin)
     opened_as = store_identity(store)  # before the store is read: a store replaced meanwhile is refused at open
-    top = open_store(store, mode="r", dataset=dataset, reads=("masks",))  # rays: ShardedGroup.open checks it
+    top = open_store(store, dataset=dataset, reads=("masks",))  # rays: ShardedGroup.open checks it
     dataset = top.attrs["segprep"]["dataset"]
     grid = grid or VoxelGrid.preset(dataset)
     views = top["views"]
@@ -238,7 +237,7 @@ def run_segments_only(
     store = Path(store)
     t_start = time.perf_counter()
     opened_as = store_identity(store)
-    top = open_store(store, mode="r", dataset=dataset, reads=("masks", GROUP))
+    top = open_store(store, dataset=dataset, reads=("masks", GROUP))
     if GROUP not in child_groups(top):
         raise InputError(store, "has no rays group (run `segprep rays` first)")
     with _masks_held(store, top):

@@ -24,8 +24,6 @@ samples, grid, range, margin), capacity, pixels, segments.
 
 from __future__ import annotations
 
-import hashlib
-import json
 from pathlib import Path
 
 import numpy as np
@@ -33,7 +31,6 @@ import numpy as np
 from segprep.errors import InputError
 from segprep.rays.bundle import RayBundle, stride_count
 from segprep.store.sharded import Column, ShardedGroup
-from segprep.store.store import child_groups
 from segprep.voxel_grid import VoxelGrid
 
 GROUP = "rays"
@@ -100,25 +97,6 @@ def open_rays(store: str | Path, parameters: dict, capacity: int, *, mode: str =
     segprep.store.sharded.default_views_per_shard for a new one."""
     return ShardedGroup.open(store, GROUP, ray_columns(capacity), ray_attributes(parameters, capacity), mode=mode,
                              shard=shard, views_per_shard=views_per_shard, opened_as=opened_as)
-
-
-# ---- masks --------------------------------------------------------------------------------
-
-def masks_source_id(masks) -> int:
-    """A positive int64 naming a masks group's content: its generator, parameters, model checksums
-    and views. Two masks groups with the same id hold the same masks."""
-    a = dict(masks.attrs)
-    doc = {k: a.get(k) for k in ("generator", "parameters", "checksums", "views_fingerprint")}
-    digest = hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).digest()
-    return (int.from_bytes(digest[:8], "big") & ((1 << 63) - 1)) | 1
-
-
-def store_masks(top) -> tuple[object | None, int]:
-    """The store's masks group and its source id, or (None, 0) when there is none. `top` is opened with masks in
-    `reads`: open_store has checked that they are the masks of this store's views."""
-    if "masks" not in child_groups(top):
-        return None, 0
-    return top["masks"], masks_source_id(top["masks"])
 
 
 # ---- reading ------------------------------------------------------------------------------

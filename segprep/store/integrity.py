@@ -40,7 +40,8 @@ CHUNK_COMPRESSORS = (ZstdCodec(level=3), Crc32cCodec())  # of every chunk segpre
 _MARK = 918273645546372819  # an axis-0 index no array reaches: encoded, then cut out
 
 
-def _rows_per_file(array: zarr.Array) -> int:
+def rows_per_file(array: zarr.Array) -> int:
+    """Rows (views) per storage file along axis 0: a shard's, or a chunk's in an unsharded array."""
     return (array.shards or array.chunks)[0]
 
 
@@ -86,7 +87,7 @@ def _absent_files(path: Path, name: str, array: zarr.Array, indices: Iterable[in
         -> list[tuple[int, str]]:
     """(first row, path relative to the group) of the absent files of array `name` of the group at `path`:
     all its files, or those of `indices` along axis 0."""
-    rows = _rows_per_file(array)
+    rows = rows_per_file(array)
     indices = range(-(-array.shape[0] // rows)) if indices is None else list(indices)
     return [(i * rows, f"{name}/{head}{i}{tail}") for head, tail in key_templates(array)
             for i in absent(f"{path}/{name}", head, tail, indices)]
@@ -112,14 +113,14 @@ def missing_shard_files(path: Path, group: zarr.Group, arrays: dict[str, zarr.Ar
     done = arrays.get("done")
     if not group.attrs.get(EVERY_CHUNK_STORED) or done is None:
         return []
-    per_shard = _rows_per_file(done)
+    per_shard = rows_per_file(done)
     written = np.ones(-(-done.shape[0] // per_shard), dtype=bool)
     written[[row // per_shard for row, _ in _absent_files(path, "done", done)]] = False
     views = np.arange(done.shape[0])
     found = []
     for name, array in arrays.items():
         if name != "done" and array.shape[:1] == done.shape:
-            per_file = _rows_per_file(array)  # segprep's writer: per_shard
+            per_file = rows_per_file(array)  # segprep's writer: per_shard
             files = np.flatnonzero(written) if per_file == per_shard else \
                 np.unique(views[written[views // per_shard]] // per_file)
             found += _absent_files(path, name, array, files.tolist())

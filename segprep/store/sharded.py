@@ -79,7 +79,7 @@ from segprep.errors import InputError, SegprepWarning, write_error
 from segprep.file_lock import FileLock
 from segprep.store.integrity import (
     CHUNK_COMPRESSORS, EVERY_CHUNK_STORED, STORE_EVERY_CHUNK, arrays_without_metadata, missing_files_error,
-    missing_shard_files, nonempty_file, unreadable_metadata)
+    missing_shard_files, nonempty_file, rows_per_file, unreadable_metadata)
 from segprep.store.zarr_io import remove_failed_build
 
 WORK_DIR = ".segprep"  # under the store root: locks/ and tmp/ (staging and trash of whole groups)
@@ -466,7 +466,7 @@ class ShardedGroup:
                 return f"has no array {c.name!r}"
             if a.shape != (rows, *c.shape) or np.dtype(a.dtype) != np.dtype(c.dtype):
                 return f"array {c.name} is {a.dtype} {a.shape}, expected {np.dtype(c.dtype)} {(rows, *c.shape)}"
-            per_file = (a.shards or a.chunks)[0]
+            per_file = rows_per_file(a)
             if rows and per_file != wanted["views_per_shard"]:  # shard j must be file j of every array
                 return f"array {c.name} holds {per_file} views per file, the group's shards {wanted['views_per_shard']}"
         return None

@@ -168,9 +168,8 @@ def child_groups(top: zarr.Group) -> frozenset[str]:
                          and (path / e.name / "zarr.json").is_file())
 
 
-def open_store(path: str | Path, mode: str = "r", dataset: str | None = None,
-               reads: Iterable[str] | None = None) -> zarr.Group:
-    """Open an existing store and check its layout and files; with `dataset`, refuse a store of another one.
+def open_store(path: str | Path, dataset: str | None = None, reads: Iterable[str] | None = None) -> zarr.Group:
+    """Open an existing store read-only and check its layout and files; with `dataset`, refuse a store of another one.
     Test for a group with child_groups, not `name in group`.
 
     A problem of the store or its calib tables is always raised; one of a per-view group (masks, rays) only
@@ -186,7 +185,7 @@ def open_store(path: str | Path, mode: str = "r", dataset: str | None = None,
                                    f"to finish, or rename {aside[-1].name} back to {path.name} to keep the old store")
         raise InputError(path, "no segprep store here (run `segprep calib` first)")
     try:
-        group = zarr.open_group(str(path), mode=mode, zarr_format=3)
+        group = zarr.open_group(str(path), mode="r", zarr_format=3)
     except Exception as e:  # zarr raises assorted types for corrupt metadata
         raise InputError(path, f"cannot open the store ({type(e).__name__}: {e})") from None
     reads = None if reads is None else tuple(reads)

@@ -33,7 +33,7 @@ def group_summary(group: zarr.Group) -> dict:
 def ray_segment_sources(root: zarr.Group) -> dict:
     """Finished rays views by where their mask segment ids came from: the store's masks, other masks
     (stale: replaced since), or none (no finished masks when the rays were computed)."""
-    from segprep.rays.store import masks_source_id
+    from segprep.masks.store import masks_source_id
 
     rays = root["rays"]
     source = np.asarray(rays["masks_source"][...], dtype=np.int64)[np.asarray(rays["done"][...], dtype=bool)]

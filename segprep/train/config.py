@@ -4,7 +4,7 @@ Resolution order (later wins): the dataclass defaults, the dataset preset (`H_th
 (`--config FILE`, JSON or YAML; keys are the field names below), then the options given on the
 command line. The resolved config is saved as RUN_DIR/config.json and a resumed run reads it back.
 
-Paper defaults (Implementation Details; REFERENCE §6): loss weights beta 0.5, lambda 0.1, mu 3.0,
+Paper defaults (its Implementation Details): loss weights beta 0.5, lambda 0.1, mu 3.0,
 nu 1.0, gamma linear 1 -> 0 over the epochs; entropy threshold H_th 1.6 (nuScenes) and 1.8
 (SemanticKITTI, ScribbleKITTI), natural log; near 2.3 m, far 50 m, 458 samples (read from the
 store's rays group, which must agree); NeRF head 2 layers, 64 hidden; Cylinder3D width 32.
@@ -338,16 +338,22 @@ def run_config(run_dir: str | Path, overrides: dict, config_file: str | Path | N
                resume: bool = False) -> TrainConfig:
     """The config `segprep train --out RUN_DIR [--resume]` runs with: a new run's (resolve_config); a resumed
     run's saved config with only RESUME_MUTABLE settings changed (resume_config); a run that stopped before its
-    first checkpoint kept nothing, so it starts over with any setting changed (restart_config)."""
+    first checkpoint kept nothing, so it starts over with any setting changed (restart_config). A split_seed given
+    in `overrides` without a labeled_fraction is refused: it would be ignored, silently."""
     if not resume:
-        return resolve_config(overrides, config_file)
-    saved_file = Path(run_dir) / CONFIG_NAME
-    if not saved_file.is_file():
-        raise InputError(run_dir, f"nothing to resume: no {CONFIG_NAME} in this run directory")
-    saved = TrainConfig.load(saved_file)
-    if (Path(run_dir) / CHECKPOINT_NAME).is_file():
-        return resume_config(saved, overrides, config_file)
-    return restart_config(saved, saved_file, overrides, config_file)
+        cfg = resolve_config(overrides, config_file)
+    else:
+        saved_file = Path(run_dir) / CONFIG_NAME
+        if not saved_file.is_file():
+            raise InputError(run_dir, f"nothing to resume: no {CONFIG_NAME} in this run directory")
+        saved = TrainConfig.load(saved_file)
+        if (Path(run_dir) / CHECKPOINT_NAME).is_file():
+            cfg = resume_config(saved, overrides, config_file)
+        else:
+            cfg = restart_config(saved, saved_file, overrides, config_file)
+    if overrides.get("split_seed") is not None and cfg.labeled_fraction is None:
+        raise InputError(None, "--split-seed seeds the --labeled-fraction draw: give --labeled-fraction too")
+    return cfg
 
 
 def resolve_config(overrides: dict, config_file: str | Path | None = None) -> TrainConfig:

@@ -86,7 +86,8 @@ class DataIndex:
     views_of: dict[int, list[int]]  # store scan row -> its store view rows
     hw: np.ndarray  # (V, 2) per view
     K: np.ndarray  # (V, 3, 3)
-    T: np.ndarray  # (V, 4, 4) the transform used for perspective projection
+    T_lidar_cam: np.ndarray  # (V, 4, 4) camera -> LiDAR of the perspective projection: views/T_lidar_cam, or
+    # views/T_lidar_cam_lidar_time with perspective_transform "lidar_time"
     near: float | None = None
     far: float | None = None
     samples: int | None = None
@@ -169,10 +170,10 @@ def build_index(cfg: TrainConfig) -> DataIndex:
     hw = np.asarray(views["hw"][...], dtype=np.int64)
     tname = "T_lidar_cam" if cfg.perspective_transform == "capture_time" else "T_lidar_cam_lidar_time"
     calib = read_view_calibration(top, store_path, names=("K", tname))
-    K, T = calib["K"], calib[tname]
+    K, T_lidar_cam = calib["K"], calib[tname]
     grid = VoxelGrid.preset(cfg.dataset)
     index = DataIndex(cfg.dataset, str(cfg.root), str(cfg.store), reader.version, split, ids,
-                      {r: infos[r] for r in train_rows}, labeled, unlabeled, views_of, hw, K, T, grid=grid,
+                      {r: infos[r] for r in train_rows}, labeled, unlabeled, views_of, hw, K, T_lidar_cam, grid=grid,
                       reader=reader)
     if split == "mini_train" and len(train_rows) < len(ids):
         from segprep.datasets.nuscenes import official_splits
@@ -189,7 +190,7 @@ def build_index(cfg: TrainConfig) -> DataIndex:
     groups = child_groups(top)
 
     if cfg.uses_masks:
-        from segprep.rays.store import store_masks
+        from segprep.masks.store import store_masks
 
         if "masks" not in groups:
             raise InputError(store_path, f"no masks group: mode {cfg.mode} needs the images' segment maps "
@@ -375,7 +376,7 @@ class ScanDataset(torch.utils.data.Dataset):
         xyz = item.points[:, :3].astype(np.float64)
         pp, pv, ps = [], [], []
         for view in self.index.views_of[item.row]:
-            pt, seg = point_segments(xyz, self.index.K[view], self.index.T[view], tuple(self.index.hw[view]),
+            pt, seg = point_segments(xyz, self.index.K[view], self.index.T_lidar_cam[view], tuple(self.index.hw[view]),
                                      lambda h, w, view=view: read_segments(masks, view, (h, w)))
             pp.append(pt)
             pv.append(np.full(len(pt), view, dtype=np.int64))

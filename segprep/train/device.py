@@ -50,7 +50,7 @@ def resolve_backend(backend: str, device: torch.device, deterministic: bool = Fa
     """'auto' is spconv on CUDA when a CUDA build of it is installed, else torch (spconv's CPU build is
     wrong with several threads); with `deterministic`, torch (spconv's CUDA kernels are not covered by
     torch.use_deterministic_algorithms). InputError for spconv on CUDA without a CUDA build of it, and for spconv
-    off CUDA (wrong with several threads, REFERENCE §8; the CPU wheel's backward pass needs CUDA)."""
+    off CUDA (wrong with several threads; the CPU wheel's backward pass needs CUDA)."""
     from segprep.model.sparse import spconv_cuda_available
 
     if backend == "spconv" and device.type != "cuda":

@@ -82,7 +82,7 @@ def holds_split(reader, version: str | None, split: str) -> bool:
 def inference_dataset(dataset: str) -> str:
     """The reader LiDAR-only inference (eval, validation, predict) reads `dataset` with: ScribbleKITTI is
     SemanticKITTI's scans, and its full labels/ are the ground truth of every split; the scribbles are training's
-    annotation only (REFERENCE §2), and predict needs no scribbles/."""
+    annotation only, and predict needs no scribbles/."""
     return "semantickitti" if dataset == "scribblekitti" else dataset
 
 

@@ -2,7 +2,7 @@
 
 L = beta L3D_vox + gamma L3D_nerf + lambda L2D_nerf, each term mu CE + nu Lovász, with beta 0.5,
 lambda 0.1, nu 1.0, mu 3.0 and gamma decreasing linearly per epoch from 1.0 to 0 (paper,
-implementation details; REFERENCE §6).
+implementation details).
 
 Lovász-softmax follows bermanmaxim/LovaszSoftmax (`lovasz_softmax_flat`, classes='present'): inputs
 are probabilities; for each class present in the labels, errors |fg - p_c| are sorted descending and

@@ -158,7 +158,7 @@ def load_inference_model(run_dir: str | Path, device: str | torch.device = "cpu"
         raise InputError(path, "holds no state_dict (the model's weights)")
     meta = dict(doc.get("meta", {}))
     g = meta.get("grid")
-    grid = VoxelGrid(tuple(g["size"]), tuple(g["lo"]), tuple(g["hi"])) if g else None
+    grid = VoxelGrid.from_json(g) if g else None
     with weights_of(path):
         model = Cylinder3D.from_state_dict(doc["state_dict"], prefix="net.", grid=grid, backend=backend)
     return model.to(device).eval(), meta

@@ -38,7 +38,7 @@ import torch
 from segprep.labels import IGNORE
 from segprep.train.config import TrainConfig
 from segprep.train.losses import LossConfig, combined_loss, semantic_loss
-from segprep.train.pseudo_labels import confidence_sampler, no_sam_pseudo_labels, perspective_pseudo_labels
+from segprep.train.pseudo_labels import perspective_pseudo_labels, ray_pseudo_labels
 
 
 def voxel_majority(voxel_row: torch.Tensor, labels: torch.Tensor, num_voxels: int, num_classes: int,
@@ -143,14 +143,11 @@ def batch_loss(out: dict, batch, inputs: ModelInputs, cfg: TrainConfig, loss_cfg
             ray_logits = ray_logits.float()
             with torch.no_grad():
                 probs = torch.softmax(ray_logits.detach(), dim=1)
-                if cfg.mode == "nerf":
-                    pl = confidence_sampler(probs, batch.ray_image, batch.ray_segment, cfg.threshold,
-                                            log_base=cfg.entropy_log_base)
-                    targets = pl.labels
+                targets, pl = ray_pseudo_labels(cfg.mode, probs, batch.ray_image, batch.ray_segment, cfg.threshold,
+                                                log_base=cfg.entropy_log_base)
+                if pl is not None:
                     values["segments"] = torch.tensor(float(pl.segment_id.numel()))
                     values["segments_kept"] = pl.segment_kept.sum().float()
-                else:
-                    targets = no_sam_pseudo_labels(probs, cfg.threshold, log_base=cfg.entropy_log_base)
                 values["rays"] = torch.tensor(float(targets.numel()))
                 values["rays_labeled"] = (targets != IGNORE).float().mean()
                 values["ray_opacity"] = ray_accumulation.detach().float().mean()

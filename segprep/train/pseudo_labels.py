@@ -35,6 +35,7 @@ __all__ = [
     "entropy",
     "no_sam_pseudo_labels",
     "perspective_pseudo_labels",
+    "ray_pseudo_labels",
 ]
 
 ENTROPY_THRESHOLDS = {"nuscenes": 1.6, "semantickitti": 1.8, "scribblekitti": 1.8}  # H_th (paper)
@@ -90,7 +91,7 @@ def _segments(probs, view, segment, threshold, log_base, ignore_index) -> Segmen
 @torch.no_grad()
 def confidence_sampler(probs: torch.Tensor, view: torch.Tensor, segment: torch.Tensor, threshold: float, *,
                        log_base: float = math.e, ignore_index: int = IGNORE) -> SegmentPseudoLabels:
-    """The paper's confidence sampler (mode nerf, eq. 3; REFERENCE §6).
+    """The paper's confidence sampler (mode nerf, eq. 3).
 
     probs (P, C): rendered ray probabilities y_p = softmax(l_p); view (P,) int: the image of each ray
     (any ids, unique per image within the batch); segment (P,) int: the SAM mask id of the ray's pixel
@@ -106,6 +107,18 @@ def no_sam_pseudo_labels(probs: torch.Tensor, threshold: float, *, log_base: flo
     """(P,) int64: each ray's argmax where its entropy is below `threshold`, else ignore_index."""
     probs = probs.detach()
     return torch.where(entropy(probs, log_base) < threshold, probs.argmax(1), ignore_index)
+
+
+def ray_pseudo_labels(mode: str, probs: torch.Tensor, view: torch.Tensor, segment: torch.Tensor, threshold: float, *,
+                      log_base: float = math.e) -> tuple[torch.Tensor, SegmentPseudoLabels | None]:
+    """The rays' pseudo-labels (P,) of a rendering mode: `confidence_sampler` for "nerf" (with its segments),
+    `no_sam_pseudo_labels` for "no-sam" (None: no segments)."""
+    if mode == "nerf":
+        pl = confidence_sampler(probs, view, segment, threshold, log_base=log_base)
+        return pl.labels, pl
+    if mode == "no-sam":
+        return no_sam_pseudo_labels(probs, threshold, log_base=log_base), None
+    raise ValueError(f"mode {mode!r} renders no rays")
 
 
 @dataclass

@@ -87,7 +87,6 @@ def write_figures(out_dir, *, dataset: str, root, store, runs: list, version: st
     rendered = next((r for r in runs if (m := run_mode(r)) == "no-sam" or (m == "nerf" and has_masks)), None)
     if rendered is not None:
         checkpoint_path(rendered)
-    if rendered is not None:
         check_run_dataset(rendered, ds)
     for r in runs[:2] if s is not None else []:  # the BEV's (LiDAR-only predictions)
         inference_model_path(r)

@@ -32,7 +32,7 @@ def masks_overlay(image: np.ndarray, segments: np.ndarray, alpha: float = 0.5, b
 def view_segments(top, store: str | Path, i: int, hw: tuple[int, int]) -> np.ndarray:
     """(H, W) uint16 segment map of view i; InputError when the store has no masks or view i's are not done."""
     from segprep.masks.store import read_segments
-    from segprep.rays.store import store_masks
+    from segprep.masks.store import store_masks
 
     require_group(top, store, "masks", "run `segprep masks` first")
     masks, _ = store_masks(top)

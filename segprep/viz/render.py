@@ -132,7 +132,7 @@ def render_view(run_dir: str | Path, *, store: str | Path, root: str | Path, dat
     from segprep.nerf import VoxelHash, render_rays
     from segprep.rays.bundle import sample_distances, segment_ids
     from segprep.train.device import resolve_device
-    from segprep.train.pseudo_labels import confidence_sampler, entropy, no_sam_pseudo_labels
+    from segprep.train.pseudo_labels import entropy, ray_pseudo_labels
 
     if stride < 1:
         raise InputError(None, f"--stride must be at least 1, got {stride}")
@@ -176,14 +176,11 @@ def render_view(run_dir: str | Path, *, store: str | Path, root: str | Path, dat
         probs = torch.softmax(torch.cat(logits), dim=1)
         h = entropy(probs, cfg.entropy_log_base)
         seg = segment_ids(segments, uv) if segments is not None else np.zeros(len(uv), np.uint16)
-        if cfg.mode == "nerf":
-            pl = confidence_sampler(probs, torch.zeros(len(uv), dtype=torch.int64, device=dev),
-                                    torch.from_numpy(seg.astype(np.int64)).to(dev), cfg.threshold,
-                                    log_base=cfg.entropy_log_base, ignore_index=IGNORE)
-            pseudo, method = pl.labels, "confidence sampler over the view's mask segments"
-        else:
-            pseudo, method = no_sam_pseudo_labels(probs, cfg.threshold, log_base=cfg.entropy_log_base,
-                                                  ignore_index=IGNORE), "per-ray argmax with entropy < H_th"
+        pseudo, _ = ray_pseudo_labels(cfg.mode, probs, torch.zeros(len(uv), dtype=torch.int64, device=dev),
+                                      torch.from_numpy(seg.astype(np.int64)).to(dev), cfg.threshold,
+                                      log_base=cfg.entropy_log_base)
+        method = ("confidence sampler over the view's mask segments" if cfg.mode == "nerf"
+                  else "per-ray argmax with entropy < H_th")
         C = probs.shape[1]
         out = {
             "probs": probs.cpu().numpy().reshape(*shape, C),

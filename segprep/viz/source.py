@@ -34,7 +34,7 @@ def open_viz_store(store: str | Path, dataset: str | None = None, reads: tuple[s
     `reads` (None: all) are checked for lost files."""
     from segprep.store import open_store
 
-    return open_store(store, mode="r", dataset=dataset, reads=reads)
+    return open_store(store, dataset=dataset, reads=reads)
 
 
 def require_group(top, store: str | Path, name: str, hint: str):
