@@ -106,7 +106,7 @@ reader = open_dataset("nuscenes", ROOT, split="all", cameras={cameras})
 STORE = """
 import zarr
 from segprep.datasets import open_dataset
-from segprep.store.calib import read_scans
+from segprep.store.tables import read_scans
 reader = open_dataset("nuscenes", ROOT, version="v1.0-trainval", split="all", cameras=False,
                       scans=read_scans(zarr.open_group(STORE, mode="r")))
 """

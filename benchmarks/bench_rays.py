@@ -7,7 +7,7 @@ view's set cover over the SAME candidate rays (one per seen point, plus the rays
 voxels no point ray reaches), solved with scipy.optimize.linprog(method="highs"). The bound is
 relative to that candidate set: a cover using rays outside it could be smaller still.
 
-Training augments each scan (segprep.train.data.augmentation: rotation, flip, scale, translation of the points
+Training augments each scan (segprep.train.augment.augmentation: rotation, flip, scale, translation of the points
 and the rays alike) and voxelises it again, and that map does not carry the grid onto itself: the last column
 is the fraction of the augmented scan's visible voxels the augmented min-cover rays still traverse, median
 and min over --draws draws of the default augmentation.
@@ -42,7 +42,7 @@ from segprep.rays.cover import Camera, Sampling, min_cover, project_points, visi
 from segprep.store import open_store  # noqa: E402
 from segprep.store.calib import write_calibration  # noqa: E402
 from segprep.train.config import TrainConfig  # noqa: E402
-from segprep.train.data import augmentation, transform_rays  # noqa: E402
+from segprep.train.augment import augmentation, transform_rays  # noqa: E402
 from segprep.voxel_grid import VoxelGrid  # noqa: E402
 
 

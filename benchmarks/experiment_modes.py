@@ -38,8 +38,9 @@ MODES = ("sup-only", "nerf", "no-sam", "perspective")
 
 def run_one(base: Path, mode: str, seed: int, a) -> dict:
     from segprep.train.config import TrainConfig, fixed_setting_changes
-    from segprep.train.data import MixedBatchSampler, build_index
+    from segprep.train.data import MixedBatchSampler
     from segprep.train.engine import Trainer
+    from segprep.train.index import build_index
     from segprep.train.evaluate import evaluate
 
     tag = "".join(f"-{k}={v}" for k, v in a.set)

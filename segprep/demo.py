@@ -268,8 +268,9 @@ def _step_rays(c: Context) -> dict:
 
 def _train(c: Context, mode: str, steps: int) -> dict:
     from segprep.train.config import TrainConfig, resolve_config
-    from segprep.train.data import MixedBatchSampler, build_index
+    from segprep.train.data import MixedBatchSampler
     from segprep.train.engine import read_checkpoint, train
+    from segprep.train.index import build_index
     from segprep.train.run_dir import CHECKPOINT_NAME, CONFIG_NAME, METRICS_NAME, MODEL_NAME
 
     s = c.s

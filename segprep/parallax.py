@@ -23,7 +23,7 @@ import numpy as np
 from segprep.rays.bundle import DEFAULT_FAR, DEFAULT_NEAR, check_distance_range
 from segprep.rays.cover import Camera, project_points
 from segprep.store import open_store
-from segprep.store.calib import StoreScans, read_view_calibration
+from segprep.store.tables import StoreScans, read_view_calibration
 from segprep.strict_json import finite
 
 

@@ -333,7 +333,7 @@ def test_calib_and_later_reads_agree_on_a_rigid_transform(tmp_path, error):
     import dataclasses
 
     from segprep.geometry import RIGID_TOL
-    from segprep.store.calib import read_view_calibration
+    from segprep.store.tables import read_view_calibration
 
     reader = FakeReader(tmp_path)
     v = reader.scans[1].views[0]

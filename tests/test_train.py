@@ -1198,7 +1198,7 @@ def test_ddp_input_errors_are_one_line_and_every_rank_stops(data, tmp_path):
     # "Connection closed by peer"
     import numpy as np
 
-    from segprep.train.data import build_index
+    from segprep.train.index import build_index
 
     root = tmp_path / "root"
     shutil.copytree(data["n_root"], root)
@@ -1375,7 +1375,8 @@ def test_a_scan_drawn_twice_into_a_batch_is_two_images_to_the_segments(data, mod
     """A pool that wraps around at an epoch's end can put one scan twice into a batch, augmented twice: its
     rays are two renders (its projections two predictions), and the confidence sampler (perspective's segment
     labels) takes each (image, segment) apart; it pooled the two copies when keyed by the store view row."""
-    from segprep.train.data import UNLABELED, ScanDataset, build_index, collate
+    from segprep.train.data import UNLABELED, ScanDataset, collate
+    from segprep.train.index import build_index
     from segprep.train.pseudo_labels import confidence_sampler, perspective_pseudo_labels
 
     cfg = tiny(data, max_points=2000, mode=mode)
@@ -1410,7 +1411,8 @@ def test_a_scan_drawn_twice_into_a_batch_is_two_images_to_the_segments(data, mod
 def test_augmentation_moves_points_and_rays_alike(data):
     """The same key gives the same item; augmented = A p + t for points and ray origins, A d / |A d| for
     directions, with one (A, t) per item; A is a z-rotation (+-45 deg), a flip and an x/y scale."""
-    from segprep.train.data import UNLABELED, ScanDataset, build_index
+    from segprep.train.data import UNLABELED, ScanDataset
+    from segprep.train.index import build_index
 
     cfg = tiny(data, max_points=None)
     index = build_index(cfg)
@@ -1685,7 +1687,8 @@ def test_perspective_projection_lands_on_the_points_own_class(data):
     from segprep.labels import IGNORE, raw_to_train
     from segprep.store import open_store
     from segprep.synth.groundtruth import NO_SURFACE, read_image_gt
-    from segprep.train.data import LABELED, ScanDataset, build_index, point_segments
+    from segprep.train.data import LABELED, ScanDataset, point_segments
+    from segprep.train.index import build_index
 
     cfg = tiny(data, mode="perspective", max_points=None, augment=False)
     index = build_index(cfg)

@@ -29,7 +29,7 @@ def open_dataset(name: str, root: str | Path, version: str | None = None, split:
                  scans: list | None = None):
     """The reader of dataset `name` at `root`, restricted to `split`; `cameras=False` for LiDAR-only work
     (train, eval, predict), which then needs no camera image on disk. `scans`: the records to read, e.g. a
-    store's (segprep.store.calib.read_scans), instead of the dataset's index: nuScenes' JSON tables, which
+    store's (segprep.store.tables.read_scans), instead of the dataset's index: nuScenes' JSON tables, which
     for v1.0-trainval take ~20 s and ~2.3 GiB in every process that parses them, are then not read."""
     if name == "nuscenes":
         from segprep.datasets.nuscenes import NuScenesReader as Reader

@@ -32,10 +32,10 @@ from segprep.rays.store import (
     ray_parameters,
 )
 from segprep.store import child_groups, open_store
-from segprep.store.calib import StoreScans, read_view_calibration
 from segprep.store.shard_job import compute_pending_shards
 from segprep.store.sharded import (
     ShardedGroup, hold_for_reading, rows_to_compute, store_identity, views_fingerprint, warn_if_left_undone)
+from segprep.store.tables import StoreScans, read_view_calibration
 from segprep.voxel_grid import VoxelGrid
 
 # Test hook: seconds to sleep after each shard is written (lets tests interrupt a run between shards).

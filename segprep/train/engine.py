@@ -69,10 +69,11 @@ from segprep.labels import CLASSES, num_classes
 from segprep.model.cylinder3d import load_weights
 from segprep.store.sharded import hold_for_reading
 from segprep.train.config import RESUME_MUTABLE, TrainConfig, fixed_setting_changes, refuse_fixed_changes
-from segprep.train.data import MixedBatchSampler, ScanDataset, build_index, dead_worker_error, make_loader
+from segprep.train.data import MixedBatchSampler, ScanDataset, dead_worker_error, make_loader
 from segprep.train.device import autocast_dtype, resolve_backend, resolve_device, use_deterministic_algorithms
 from segprep.train.distributed import DistInfo, any_process, collective_device, failing_together
 from segprep.train.evaluate import holds_split
+from segprep.train.index import build_index
 from segprep.train.model import (
     SegmentationModel,
     atomic_torch_save,

@@ -99,7 +99,7 @@ class ViewInfo:
 
 
 def view_info(top, store: str | Path, i: int) -> ViewInfo:
-    from segprep.store.calib import read_view_calibration
+    from segprep.store.tables import read_view_calibration
 
     v = top["views"]
     hw = tuple(int(x) for x in v["hw"][i])
@@ -111,7 +111,7 @@ def view_info(top, store: str | Path, i: int) -> ViewInfo:
 def load_scan(top, root: str | Path, scan_row: int, dataset: str, version: str | None = None):
     """The dataset reader's Scan (points (N, 4), labels) of store scan row `scan_row`."""
     from segprep.datasets import open_dataset
-    from segprep.store.calib import check_root_holds, read_scans
+    from segprep.store.tables import check_root_holds, read_scans
 
     meta = dict(top.attrs["segprep"])
     info = read_scans(top)[scan_row]
