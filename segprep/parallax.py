@@ -29,7 +29,8 @@ from segprep.strict_json import finite
 
 def view_parallax(points: np.ndarray, K: np.ndarray, T_lidar_cam: np.ndarray, T_lidar_cam_lidar_time: np.ndarray,
                   hw: tuple[int, int], near: float = DEFAULT_NEAR, far: float = DEFAULT_FAR) -> tuple[float, float, int]:
-    """(camera displacement m, median pixel shift px (NaN if no point), number of points) of one view."""
+    """(camera displacement m, median pixel shift px (NaN if no point), number of points) of one view, from the
+    scan's points (N, 3) in the LiDAR frame, K (3, 3) and the two camera -> LiDAR transforms (4, 4)."""
     cam_t = Camera(K, T_lidar_cam, hw)
     cam_l = Camera(K, T_lidar_cam_lidar_time, hw)
     uv_t, _, seen_t = project_points(points, cam_t, near, far)

@@ -188,8 +188,9 @@ class VoxelGrid:
         return (np.asarray(idx, dtype=np.float64) + 0.5) * self.interval + self.lo_arr
 
     def sample_ids(self, rho: np.ndarray, phi: np.ndarray, z: np.ndarray) -> np.ndarray:
-        """Linear ids of the voxels ray samples fall in, -1 outside the grid (samples are NOT
-        clipped: the unclipped bin index must lie in 0 .. size-1 on every axis; phi is wrapped)."""
+        """Linear ids (...) int64 of the voxels ray samples at cylindrical (rho, phi, z) (each of shape (...)) fall
+        in, -1 outside the grid (samples are NOT clipped: the unclipped bin index must lie in 0 .. size-1 on every
+        axis; phi is wrapped)."""
         iv = self.interval
         ir = np.floor((np.asarray(rho, dtype=np.float64) - self.lo[0]) / iv[0])
         ip = np.floor((self.wrap_phi(phi) - self.lo[1]) / iv[1])

@@ -83,7 +83,8 @@ def clamp_to_image(uv32: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
 
 
 def stored_rays(K: np.ndarray, T_lidar_cam: np.ndarray, hw: tuple[int, int], uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Pixel coordinates (float64, inside the image) -> the stored (uv float32, directions float32).
+    """Pixel coordinates uv (R, 2) float64 inside the (H, W) image -> the stored uv (R, 2) float32 and unit
+    directions (R, 3) float32 in the LiDAR frame (T_lidar_cam (4, 4): camera at capture time -> LiDAR).
 
     The direction is computed from the float32 uv, so the two agree to float32 precision.
     """
@@ -118,7 +119,8 @@ def stride_count(hw: tuple[int, int], stride: int) -> int:
 
 
 def segment_ids(segments: np.ndarray, uv: np.ndarray) -> np.ndarray:
-    """Mask segment id under each ray: segments[floor(v), floor(u)] of the view's (H, W) map."""
+    """(R,) uint16 mask segment id under each ray: segments[floor(v), floor(u)] of the view's (H, W) map, for
+    uv (R, 2) pixel coordinates (u right, v down)."""
     uv = np.asarray(uv, dtype=np.float64)
     cols = np.floor(uv[:, 0]).astype(np.int64)
     rows = np.floor(uv[:, 1]).astype(np.int64)

@@ -430,7 +430,8 @@ def marched_cover(origin: np.ndarray, directions: np.ndarray, voxel_ids: np.ndar
 # --------------------------------------------------------------------------------------------
 
 def greedy_cover(rays: np.ndarray, vox: np.ndarray, n_rays: int, n_vox: int) -> list[int]:
-    """A small set of rays covering every voxel some ray covers ((ray, voxel) pairs distinct, sorted by ray).
+    """A small set of rays (their indices in 0 .. n_rays-1) covering every voxel some ray covers, from the
+    (ray, voxel) pairs rays (P,) int64 and vox (P,) int64 in 0 .. n_vox-1, distinct and sorted by ray.
 
     Forced picks (a voxel only one ray covers), lazy greedy, then redundant picks pruned.
     """

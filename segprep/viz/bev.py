@@ -36,8 +36,9 @@ def bev_axes(points: np.ndarray, dataset: str) -> tuple[np.ndarray, np.ndarray, 
 
 def bev_raster(right: np.ndarray, up: np.ndarray, z: np.ndarray, colors: np.ndarray, extent: float = 50.0,
                size: int = 600, dot: int = 2, background=BACKGROUND) -> np.ndarray:
-    """(size, size, 3) top view of [-extent, extent]^2 m: each point a `dot` x `dot` px square in its colour; where
-    points share a pixel the highest (largest z) wins. Image row 0 is up = +extent."""
+    """(size, size, 3) uint8 top view of [-extent, extent]^2 m of points at right, up, z ((N,) each, metres), in
+    colors (N, 3) uint8: each point a `dot` x `dot` px square in its colour; where points share a pixel the highest
+    (largest z) wins. Image row 0 is up = +extent."""
     img = np.empty((size, size, 3), dtype=np.uint8)
     img[:] = np.asarray(background, dtype=np.uint8)
     scale = size / (2.0 * extent)
