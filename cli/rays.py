@@ -25,7 +25,7 @@ def rays(
                                                     f"default {DEFAULT_NEAR:g})."),
     far: Optional[float] = typer.Option(None, help=f"Farthest sample distance (m; default {DEFAULT_FAR:g})."),
     samples: Optional[int] = typer.Option(None, help="Samples per ray, uniform from near to far (both included; "
-                                                     f"default {DEFAULT_SAMPLES})."),
+                                                     f"2 to 10000, default {DEFAULT_SAMPLES})."),
     grid: Optional[str] = typer.Option(None, "--grid", help="Cylindrical grid bins n_rho,n_phi,n_z "
                                                            "(default 240,180,20, the dataset's preset)."),
     range_: Optional[str] = typer.Option(None, "--range", help="Grid range rho0,phi0,z0,rho1,phi1,z1 "

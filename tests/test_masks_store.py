@@ -281,6 +281,28 @@ def test_per_view_image_size_is_respected(tmp_path):
         assert not seg[h:, :].any() and not seg[:, w:].any()
 
 
+def test_a_masks_group_whose_arrays_do_not_fit_the_views_is_refused_and_bad_views_are_the_views_fault(store, root):
+    """An array shape its attributes and the views' image sizes do not give (segments smaller than the largest
+    image) is refused when the store is opened; a corrupt views table is told as the views', not the masks'."""
+    import json
+
+    run_masks(store, root, FakeGenerator(), views_per_shard=2)
+    open_store(store, reads=("masks",))
+    meta = store / "masks" / "segments" / "zarr.json"
+    doc = json.loads(meta.read_text())
+    meta.write_text(json.dumps({**doc, "shape": [12, 100, 200]}))
+    with pytest.raises(InputError, match=r"is \[12, 100, 200\], its group's attributes and the views' image sizes "
+                                         r"give \[12, 225, 400\]") as e:
+        open_store(store, reads=("masks",))
+    assert e.value.path == str(store / "masks" / "segments")
+    meta.write_text(json.dumps(doc))
+    chunk = store / "views" / "image" / "c" / "0"
+    chunk.write_bytes(chunk.read_bytes()[:-9])
+    with pytest.raises(InputError, match=r"cannot be read .*inspect --verify` names the file") as e:
+        open_store(store, reads=("masks",))
+    assert e.value.path == str(store / "views")
+
+
 @needs_slic
 def test_slic_masks_are_the_generators(store, root):
     from segprep.masks.slic_generator import SlicMaskGenerator

@@ -569,6 +569,50 @@ def test_bad_masks_of_another_dataset(nus, kitti, store, tmp_path):
     assert not (store / "rays").exists()
 
 
+def _edit_rays_attrs(**changes):
+    def edit(rays):
+        attrs = dict(rays.attrs)
+        for k, v in changes.items():
+            if k in attrs:
+                attrs[k] = v
+            else:
+                attrs["parameters"] = {**attrs["parameters"], k: v}
+        rays.attrs.update(attrs)
+    return edit
+
+
+def _edit_rays_count(value):
+    def edit(rays):
+        count = rays["count"][...]
+        count[0] = value
+        rays["count"][...] = count
+    return edit
+
+
+@pytest.mark.parametrize("edit, problem, at", [
+    (_edit_rays_attrs(samples=10**9), r"rays/attributes/parameters/samples: 1000000000 is greater than the maximum",
+     "open"),
+    (_edit_rays_attrs(far=1.0), r"rays: parameters: need 0 <= near < far, got near=2.3, far=1.0", "open"),
+    (_edit_rays_attrs(far=float("nan")), r"rays: parameters: need 0 <= near < far, got near=2.3, far=nan", "open"),
+    (_edit_rays_attrs(range=[0, 3.2, -4, 50, -3.2, 2]), r"rays: parameters: grid range needs finite min < max", "open"),
+    (_edit_rays_attrs(capacity=12), r"rays/uv: is \[12, \d+, 2\], its group's attributes and the views' image "
+                                    r"sizes give \[12, 12, 2\]", "open"),
+    (_edit_rays_count(40000), r"rays: view 0: count 40000 outside 0\.\.\d+ \(the group's capacity\)", "read"),
+    (_edit_rays_count(-5), r"rays: view 0: count -5 outside 0\.\.\d+", "read"),
+], ids=["samples huge", "far below near", "far nan", "range inverted", "capacity", "count above", "count negative"])
+def test_rays_that_an_edit_made_unusable_are_refused_naming_the_group(reference, tmp_path, edit, problem, at):
+    """Parameters the rays cannot have been computed with (training would hold rays x 10^9 samples), arrays not of
+    the capacity's shape, a count that would read fill values as rays: one error naming the group, not a crash or
+    a silent run on fill values."""
+    store = tmp_path / "s.zarr"
+    shutil.copytree(reference["plain"], store)
+    edit(zarr.open_group(str(store / "rays"), mode="r+"))
+    with pytest.raises(InputError, match=problem):
+        top = open_store(store, reads=("rays",))
+        assert at == "read", "opened"
+        load_view_rays(top["rays"], 0)
+
+
 @pytest.mark.parametrize("group, store_masks", [("masks", False), ("rays", False), ("rays", True)])
 def test_a_resume_of_a_group_made_for_other_views_says_so(nus, kitti, store, tmp_path, group, store_masks):
     """--resume on a group copied from a store of other views (2 KITTI views here, 12 in the store) is refused as
@@ -667,7 +711,8 @@ def test_bad_options(nus, store):
     for extra in (("--samples", 458), ("--near", 2.3), ("--far", 40), ("--root", root)):  # would be ignored
         r = cli("rays", "--dataset", "nuscenes", "--store", store, "--segments-only", *extra)
         assert r.returncode == 2 and "--segments-only keeps the rays as they are" in r.stderr, r.stderr
-    for kwargs, problem in (({"near": 60.0}, "need 0 <= near < far"), ({"samples": 1}, "at least 2 samples"),
+    for kwargs, problem in (({"near": 60.0}, "need 0 <= near < far"), ({"samples": 1}, "need 2 to 10000 samples per ray, got 1"),
+                            ({"samples": 10001}, "need 2 to 10000 samples"),
                             ({"method": "stride", "stride": 0}, "positive pixel step")):
         with pytest.raises(InputError, match=problem):
             run_rays(store, root, **kwargs)

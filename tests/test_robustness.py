@@ -849,8 +849,8 @@ def _(ctx):
 @case("rays", "store edited after calib (zero focal length)")
 def _(ctx):
     store = edited_after_calib(ctx, "K")
-    return Expect(rays_args(store, ctx.data.n), 2, store / "views", r"view 3 \(CAM_\w+ of scan .*\): K has a "
-                  "non-finite or non-positive focal length", [store])
+    return Expect(rays_args(store, ctx.data.n), 2, store / "views", r"view 3 \(CAM_\w+ of scan .*\): K is not a "
+                  "pinhole camera's", [store])
 
 
 @case("rays", "read-only store")

@@ -386,6 +386,59 @@ def test_a_view_of_no_scan_is_refused(tmp_path, bad, held):
         open_store(store, reads=())
 
 
+def _edit_views(array: str, row: int, value):
+    def edit(store: Path):
+        a = zarr.open_group(str(store / "views"), mode="r+")[array]
+        rows = a[...]
+        rows[row] = value(rows[row])
+        a[...] = rows
+    return edit
+
+
+def _views_hw_metadata(store: Path):
+    import json
+
+    meta = store / "views" / "hw" / "zarr.json"
+    meta.write_text(json.dumps({**json.loads(meta.read_text()), "data_type": "nope"}))
+
+
+@pytest.mark.parametrize("edit, file, problem", [
+    (_edit_views("scan_index", 0, lambda i: 1), "views",
+     r"view 0: views/scan does not match scans row 1 \(lidar1\), the row views/scan_index gives it"),
+    (_edit_views("t_lidar_us", 2, lambda t: t + 1), "views", r"view 2: views/t_lidar_us does not match scans row 1"),
+    (_edit_views("t_cam_us", 1, lambda t: 2**62), "views", r"views/t_cam_us holds 4611686018427387904, beyond"),
+    (_edit_views("hw", 4, lambda hw: [0, 0]), "views", r"view 4: views/hw is \[0, 0\], not an image size"),
+    (_views_hw_metadata, "views/hw/zarr.json", r"cannot be read \(.*nope"),
+], ids=["scan_index of another scan", "t_lidar_us of another time", "t_cam_us out of range", "hw zero",
+        "metadata zarr refuses"])
+def test_calib_tables_that_disagree_are_refused_naming_the_table(tmp_path, edit, file, problem):
+    """An edited store whose views would read another scan's points or times, or hold no image, is refused
+    when it is opened, with the table (or the file) named."""
+    store = tmp_path / "s.zarr"
+    write_calibration(FakeReader(tmp_path), store, set(), PARAMS)
+    open_store(store)
+    edit(store)
+    with pytest.raises(InputError, match=problem) as e:
+        open_store(store, reads=())
+    assert e.value.path == str(store / file)
+
+
+@pytest.mark.parametrize("column, value, problem", [
+    ("K", lambda K: K * [[1, 1, 1], [1, 1, 1], [0, 0, 5]], "K is not a pinhole camera's"),
+    ("K", lambda K: K + [[0, 0, 0], [1, 0, 0], [0, 0, 0]], "K is not a pinhole camera's"),
+    ("T_lidar_cam", lambda T: T + np.pad([[1e300]], ((0, 3), (3, 0))),
+     "T_lidar_cam is not a rigid transform within 10000 m of the LiDAR"),
+])
+def test_a_view_that_is_no_pinhole_camera_on_a_rig_is_refused(tmp_path, column, value, problem):
+    from segprep.store.tables import read_view_calibration
+
+    store = tmp_path / "s.zarr"
+    write_calibration(FakeReader(tmp_path), store, set(), PARAMS)
+    _edit_views(column, 3, lambda a: value(np.asarray(a)))(store)
+    with pytest.raises(InputError, match=rf"view 3 \(CAM_BACK of scan lidar1\): {problem}"):
+        read_view_calibration(open_store(store), store)
+
+
 def test_wrong_dtype_is_refused(tmp_path):
     store = tmp_path / "s.zarr"
     write_calibration(FakeReader(tmp_path), store, set(), PARAMS)

@@ -455,3 +455,22 @@ def test_render_refuses_a_checkpoint_whose_weights_do_not_fit_and_a_model_file(v
         load_run_model(run)
     assert e.value.path == str(run / "checkpoint.pt") and "\n" not in e.value.message
     assert not (tmp_path / "x.png").exists()
+
+
+def test_the_bev_ground_truth_of_a_scribblekitti_scan_is_its_full_labels_not_its_scribbles(tmp_path):
+    """What eval scores: SemanticKITTI's labels/ (the scribbles are training's annotation only)."""
+    from segprep.datasets import open_dataset
+    from segprep.store import open_store
+    from segprep.store.calib import calibrate
+    from segprep.synth import synthesize
+    from segprep.viz.source import load_ground_truth_scan, load_scan
+
+    root = synthesize("scribblekitti", tmp_path / "ds", scans=1, image_scale=0.25)
+    calibrate("scribblekitti", root, tmp_path / "s.zarr", split="train", check_points=False)
+    top = open_store(tmp_path / "s.zarr")
+    full = open_dataset("semantickitti", root, split="train", cameras=False)
+    want = full.load(full.scans[0]).labels
+    got = load_ground_truth_scan(top, root, 0, "scribblekitti")
+    scribbles = load_scan(top, root, 0, "scribblekitti").labels
+    np.testing.assert_array_equal(got.labels, want)
+    assert (scribbles == IGNORE).mean() > (want == IGNORE).mean() + 0.5  # the scribbles label few points

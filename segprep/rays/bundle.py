@@ -27,12 +27,20 @@ from segprep.errors import InputError
 DEFAULT_NEAR = 2.3  # metres (paper, Implementation Details)
 DEFAULT_FAR = 50.0
 DEFAULT_SAMPLES = 458
+MAX_SAMPLES = 10_000  # 5 mm apart over the paper's 47.7 m: far finer than a voxel; training holds rays x samples
 
 
 def check_distance_range(near: float, far: float) -> None:
     """InputError unless 0 <= near < far, both finite (metres from the camera centre)."""
     if not (np.isfinite(near) and np.isfinite(far) and 0 <= near < far):
         raise InputError(None, f"need 0 <= near < far, got near={near}, far={far}")
+
+
+def check_sampling(near: float, far: float, samples: int) -> None:
+    """InputError unless 0 <= near < far (finite) and 2 <= samples <= MAX_SAMPLES (an integer)."""
+    check_distance_range(near, far)
+    if isinstance(samples, bool) or int(samples) != samples or not 2 <= samples <= MAX_SAMPLES:
+        raise InputError(None, f"need 2 to {MAX_SAMPLES} samples per ray, got {samples}")
 
 
 def sample_distances(near: float = DEFAULT_NEAR, far: float = DEFAULT_FAR, samples: int = DEFAULT_SAMPLES) -> np.ndarray:

@@ -21,7 +21,7 @@ import numpy as np
 
 from segprep.errors import InputError
 from segprep.masks.store import read_segments, store_masks
-from segprep.rays.bundle import DEFAULT_FAR, DEFAULT_NEAR, DEFAULT_SAMPLES, check_distance_range, segment_ids
+from segprep.rays.bundle import DEFAULT_FAR, DEFAULT_NEAR, DEFAULT_SAMPLES, check_sampling, segment_ids
 from segprep.rays.cover import DEFAULT_MARGIN, Camera, CoarseSampling, Sampling, min_cover, stride_rays
 from segprep.rays.store import (
     GROUP,
@@ -48,9 +48,7 @@ def check_parameters(method: str, stride: int | None, near: float, far: float, s
         raise InputError(None, f"unknown ray mode {method!r} (expected one of {', '.join(METHODS)})")
     if method == "stride" and (stride is None or int(stride) < 1):
         raise InputError(None, f"--stride needs a positive pixel step, got {stride}")
-    check_distance_range(near, far)
-    if int(samples) < 2:
-        raise InputError(None, f"need at least 2 samples per ray, got {samples}")
+    check_sampling(near, far, samples)
     if not 0 <= margin < 0.25:
         raise InputError(None, f"the traversal margin is a fraction of a bin in [0, 0.25), got {margin}")
 

@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from segprep.errors import InputError
-from segprep.rays.bundle import RayBundle, stride_count
+from segprep.rays.bundle import RayBundle, check_sampling, stride_count
 from segprep.store.sharded import Column, ShardedGroup
 from segprep.voxel_grid import VoxelGrid
 
@@ -90,6 +90,17 @@ def grid_of(parameters: dict) -> VoxelGrid:
     return VoxelGrid(tuple(parameters["grid"]), tuple(r[:3]), tuple(r[3:]))
 
 
+def parameter_problem(parameters: dict) -> str | None:
+    """What makes a rays group's recorded parameters unusable (an edited store: near / far / samples, the grid), or
+    None; what the schema cannot say (finite numbers, far above near)."""
+    try:
+        check_sampling(parameters["near"], parameters["far"], parameters["samples"])
+        grid_of(parameters)
+    except InputError as e:
+        return f"parameters: {e.problem}"
+    return None
+
+
 def open_rays(store: str | Path, parameters: dict, capacity: int, *, mode: str = "create",
               shard: tuple[int, int] = (0, 1), views_per_shard: int | None = None,
               opened_as: tuple[int, int] | None = None) -> ShardedGroup:
@@ -120,9 +131,14 @@ def load_views_rays(rays, views: list[int], uv: bool = True) -> list[RayBundle]:
     try:
         head = {name: np.asarray(rays[name][lo:hi]) for name in ("done", "count", "origin", "visible_voxels",
                                                                   "covered_voxels")}
+        capacity = rays["direction"].shape[1]
         for i in views:
             if not bool(head["done"][i - lo]):
                 raise InputError(None, f"rays of view {i} have not been computed")
+            if not 0 <= int(head["count"][i - lo]) <= capacity:  # an edited count would read fill values as rays
+                raise InputError(Path(getattr(rays["done"].store, "root", "")) / "rays",
+                                 f"view {i}: count {int(head['count'][i - lo])} outside 0..{capacity} (the group's "
+                                 "capacity); recompute the rays with `segprep rays --overwrite`")
         width = int(head["count"][[i - lo for i in views]].max())
         per_ray = ("uv", "direction", "segment") if uv else ("direction", "segment")
         rows = {name: np.asarray(rays[name][lo:hi, :width]) for name in per_ray}

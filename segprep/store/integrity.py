@@ -147,6 +147,23 @@ def unreadable_metadata(path: Path) -> tuple[Path, str] | None:
     return None
 
 
+def unopenable_array(path: Path) -> tuple[Path, str] | None:
+    """(zarr.json, problem) of the first array of the group at `path` whose metadata is JSON that zarr refuses
+    (a data type, fill value or shape it cannot read), or None."""
+    try:
+        with os.scandir(path) as entries:
+            folders = sorted(e.name for e in entries if e.is_dir() and not e.name.startswith("."))
+    except OSError:
+        return None
+    for name in folders:
+        if (path / name / "zarr.json").is_file():
+            try:
+                zarr.open_array(str(path / name), mode="r", zarr_format=3)
+            except Exception as e:  # noqa: BLE001 - zarr raises assorted types for metadata it refuses
+                return path / name / "zarr.json", f"{type(e).__name__}: {e}"
+    return None
+
+
 def arrays_without_metadata(path: Path) -> list[str]:
     """Names of the folders in the group at `path` that hold no zarr.json: arrays whose metadata file was lost
     (zarr lists them as absent; segprep's groups hold arrays only)."""

@@ -6,10 +6,9 @@ into place, so an interrupted or failed run leaves the previous store, or none, 
 
 from __future__ import annotations
 
-import functools
 import os
 import warnings
-from collections.abc import Callable, Iterable
+from collections.abc import Iterable
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -18,10 +17,11 @@ import zarr
 
 from segprep import __version__
 from segprep.atomic_file import build_directory, moved_aside, swap_directory
+from segprep.datasets.records import MAX_ABS_TIME_US
 from segprep.errors import InputError, write_error
 from segprep.store.integrity import (
     CHUNK_COMPRESSORS, EVERY_CHUNK_STORED, STORE_EVERY_CHUNK, arrays_without_metadata, missing_files_error,
-    missing_shard_files, missing_table_files, unreadable_metadata)
+    missing_shard_files, missing_table_files, unopenable_array, unreadable_metadata)
 from segprep.store.schema import SCHEMA_VERSION, describe_group, has_schema, schema_errors
 from segprep.store.sharded import (
     OTHER_VIEWS, WORK_DIR, hold_every_group, incomplete_error, recompute_hint, resume_hint, views_fingerprint)
@@ -57,7 +57,7 @@ def _check(path: Path, group: zarr.Group, reads: Iterable[str] | None = None) ->
         raise InputError(path, "not a segprep store (no 'segprep' root attribute)")
     version = meta.get("schema_version")
     if version != SCHEMA_VERSION:
-        raise InputError(path, f"store schema version {version} is not supported (this segprep writes "
+        raise InputError(path, f"store schema version {version!r} is not supported (this segprep writes "
                                f"version {SCHEMA_VERSION}); re-create it with --overwrite")
     children, unusable = _children(path, group)
     for name in TABLES:
@@ -74,7 +74,12 @@ def _check(path: Path, group: zarr.Group, reads: Iterable[str] | None = None) ->
                                                   f"or {RECALIB}")
         if bad := unreadable_metadata(path / name):
             raise InputError(bad[0], f"cannot be read ({bad[1]}); copy the store again, or {RECALIB}")
-        arrays = dict(table.arrays())
+        try:
+            arrays = dict(table.arrays())
+        except Exception as e:  # noqa: BLE001 - metadata zarr refuses (a data type, fill value, shape it cannot read)
+            file, problem = (unreadable_metadata(path / name) or unopenable_array(path / name)
+                             or (path / name, f"{type(e).__name__}: {e}"))
+            raise InputError(file, f"cannot be read ({problem}); copy the store again, or {RECALIB}") from None
         count = table.attrs.get("count")
         _raise_first(path, _schema_problems(name, table, arrays) + [
             f"{name}/{a}: {arr.shape[0]} rows, expected {count}" for a, arr in arrays.items() if arr.shape[0] != count])
@@ -82,17 +87,47 @@ def _check(path: Path, group: zarr.Group, reads: Iterable[str] | None = None) ->
         if lost:
             raise missing_files_error(path / name, name, lost, f"copy the store again, or {RECALIB}")
     views, scans = children["views"], children["scans"]
+    try:
+        hw = _check_tables(path, views, scans)
+        checked = [(n, g) for n, g in children.items() if n not in TABLES and (reads is None or n in reads)]
+        fingerprint = views_fingerprint(views) if checked else None
+    except InputError:
+        raise
+    except Exception as e:  # noqa: BLE001 - a chunk that fails its checksum or codec
+        raise InputError(path / "views", f"cannot be read ({type(e).__name__}: {e}); `segprep inspect --verify` "
+                                         f"names the file; copy the store again, or {RECALIB}") from None
+    for name, child in checked:
+        problem = _group_problem(path, name, child, views.attrs["count"], fingerprint, hw)
+        if problem:
+            unusable[name] = problem
+    return dict(sorted(unusable.items()))
+
+
+def _check_tables(path: Path, views: zarr.Group, scans: zarr.Group) -> np.ndarray:
+    """Refuse calib tables that disagree with each other (an edited store): a view of no scan, or of another scan
+    than its own (views/scan, t_lidar_us against the scans row views/scan_index names), an image size below one
+    pixel, a time out of range. Returns hw (V, 2) int64."""
     scan_index = np.asarray(views["scan_index"][...], dtype=np.int64)
     if scan_index.size and not (0 <= scan_index.min() and scan_index.max() < scans.attrs["count"]):
         raise InputError(path / "views", f"views/scan_index holds {scan_index.min()}..{scan_index.max()}, outside the "
                                          f"{scans.attrs['count']} rows of scans; {RECALIB}")
-    fingerprint = functools.cache(lambda: views_fingerprint(views))
-    for name, child in children.items():
-        if name not in TABLES and (reads is None or name in reads):
-            problem = _group_problem(path, name, child, views.attrs["count"], fingerprint)
-            if problem:
-                unusable[name] = problem
-    return dict(sorted(unusable.items()))
+    ids, own = np.asarray(scans["id"][...]), np.asarray(views["scan"][...])
+    t_scan, t_lidar = (np.asarray(a[...], dtype=np.int64) for a in (scans["timestamp_us"], views["t_lidar_us"]))
+    for what, bad in (("views/scan", own != ids[scan_index]), ("views/t_lidar_us", t_lidar != t_scan[scan_index])):
+        if bad.any():
+            i = int(np.argmax(bad))
+            raise InputError(path / "views", f"view {i}: {what} does not match scans row {scan_index[i]} "
+                                             f"({ids[scan_index[i]]}), the row views/scan_index gives it; {RECALIB}")
+    for name, t in (("scans/timestamp_us", t_scan), ("views/t_lidar_us", t_lidar),
+                    ("views/t_cam_us", np.asarray(views["t_cam_us"][...], dtype=np.int64))):
+        if t.size and int(np.abs(t).max()) >= MAX_ABS_TIME_US:
+            raise InputError(path / name.split("/")[0], f"{name} holds {int(t[np.argmax(np.abs(t))])}, beyond "
+                                                        f"{MAX_ABS_TIME_US} us; {RECALIB}")
+    hw = np.asarray(views["hw"][...], dtype=np.int64)
+    if hw.size and hw.min() < 1:
+        i = int(np.argmax((hw < 1).any(1)))
+        raise InputError(path / "views", f"view {i}: views/hw is {hw[i].tolist()}, not an image size; {RECALIB}")
+    return hw
 
 
 def _children(path: Path, group: zarr.Group) -> tuple[dict[str, zarr.Group], dict[str, InputError]]:
@@ -106,7 +141,8 @@ def _children(path: Path, group: zarr.Group) -> tuple[dict[str, zarr.Group], dic
             try:
                 child = group[name]
             except Exception as e:  # noqa: BLE001 - zarr raises assorted types for corrupt metadata
-                file, problem = unreadable_metadata(path / name) or (path / name, f"{type(e).__name__}: {e}")
+                file, problem = (unreadable_metadata(path / name) or unopenable_array(path / name)
+                                 or (path / name, f"{type(e).__name__}: {e}"))
                 unusable[name] = InputError(file, f"cannot be read ({problem}); "
                                                   + (RECALIB if name in TABLES else recompute_hint(name)))
                 continue
@@ -129,10 +165,11 @@ def _raise_first(path: Path, problems: list[str]) -> None:
                                + (f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""))
 
 
-def _group_problem(path: Path, name: str, group: zarr.Group, views: int,
-                   fingerprint: Callable[[], str]) -> InputError | None:
+def _group_problem(path: Path, name: str, group: zarr.Group, views: int, fingerprint: str,
+                   hw: np.ndarray) -> InputError | None:
     """What makes a per-view group unusable: its schema, rows that are not the `views` rows of the views table
-    whose `fingerprint()` it records, or lost data files; None when it is fine."""
+    whose `fingerprint` it records, arrays not of the shape its attributes and the views' image sizes hw (V, 2)
+    give, or lost data files; None when it is fine."""
     for array in arrays_without_metadata(path / name):
         return incomplete_error(path / name / array, name)
     try:
@@ -141,15 +178,41 @@ def _group_problem(path: Path, name: str, group: zarr.Group, views: int,
         attrs = dict(group.attrs)
         if "views_fingerprint" in attrs:  # a view-sharded group (masks, rays)
             rows = {attrs.get("count"), *(a.shape[0] for a in arrays.values())}
-            if rows != {views} or attrs["views_fingerprint"] != fingerprint():
+            if rows != {views} or attrs["views_fingerprint"] != fingerprint:
                 return InputError(path / name, f"{OTHER_VIEWS}; {recompute_hint(name)}")
+        if name == "rays":  # (imported here, as in _columns)
+            from segprep.rays.store import parameter_problem
+
+            if problem := parameter_problem(attrs["parameters"]):
+                return InputError(path / name, f"{problem}; {recompute_hint(name)}")
+        for column in _columns(name, attrs, hw):
+            a = arrays[column.name]
+            if tuple(a.shape[1:]) != tuple(column.shape):
+                return InputError(path / name / column.name,
+                                  f"is {list(a.shape)}, its group's attributes and the views' image sizes give "
+                                  f"{[views, *column.shape]}; {recompute_hint(name)}")
         lost = missing_shard_files(path / name, group, arrays)
     except InputError as e:
         return e
     except Exception as e:  # noqa: BLE001 - an array's corrupt metadata
-        file, problem = unreadable_metadata(path / name) or (path / name, f"{type(e).__name__}: {e}")
+        file, problem = (unreadable_metadata(path / name) or unopenable_array(path / name)
+                         or (path / name, f"{type(e).__name__}: {e}"))
         return InputError(file, f"cannot be read ({problem}); {recompute_hint(name)}")
     return missing_files_error(path / name, name, lost, f"copy it again, or {resume_hint(name)}") if lost else None
+
+
+def _columns(name: str, attrs: dict, hw: np.ndarray) -> list:
+    """The columns (per-view trailing shapes) the group's writer made for these attributes and image sizes.
+    (Imported here: the group modules build on this one.)"""
+    if name == "masks":
+        from segprep.masks.store import mask_columns
+
+        return mask_columns(*(int(x) for x in hw.max(0)), int(attrs["kmax"]))
+    if name == "rays":
+        from segprep.rays.store import ray_columns
+
+        return ray_columns(int(attrs["capacity"]))
+    return []
 
 
 def group_problems(path: str | Path, group: zarr.Group) -> dict[str, InputError]:

@@ -16,17 +16,27 @@ from segprep.geometry import rigid_mask
 __all__ = ["StoreScans", "check_root_holds", "check_scan", "first_bad_view", "read_scans", "read_view_calibration"]
 
 
+MAX_RIG_TRANSLATION_M = 1e4  # a camera this far from its LiDAR is no rig: an edited or corrupt transform
+
+
 def first_bad_view(columns: dict[str, np.ndarray]) -> tuple[int, str] | None:
     """(row, column) of the first view whose calibration cannot be a pinhole camera on a rigid rig, or None.
-    `columns`: views columns K (V, 3, 3) and / or T_* (V, 4, 4); K is told first when a row has both wrong."""
+    `columns`: views columns K (V, 3, 3) and / or T_* (V, 4, 4); K is told first when a row has both wrong.
+    A pinhole K is upper triangular with positive focal lengths and bottom row (0, 0, 1); a rig transform is
+    rigid with its translation within MAX_RIG_TRANSLATION_M."""
     checks = []  # (column, (V,) bool bad)
     for name, a in columns.items():
         a = np.asarray(a, dtype=np.float64)
         if name == "K":
             K = a.reshape(-1, 3, 3)
-            checks.append((name, ~(np.isfinite(K).all((1, 2)) & (K[:, 0, 0] > 0) & (K[:, 1, 1] > 0))))
+            pinhole = (np.isfinite(K).all((1, 2)) & (K[:, 0, 0] > 0) & (K[:, 1, 1] > 0) & (K[:, 1, 0] == 0)
+                       & (K[:, 2] == [0, 0, 1]).all(1))
+            checks.append((name, ~pinhole))
         elif name.startswith("T_"):
-            checks.append((name, ~rigid_mask(a.reshape(-1, 4, 4))))
+            T = a.reshape(-1, 4, 4)
+            with np.errstate(invalid="ignore"):
+                near = np.abs(T[:, :3, 3]).max(1) <= MAX_RIG_TRANSLATION_M
+            checks.append((name, ~(rigid_mask(T) & near)))
     checks.sort(key=lambda c: c[0] != "K")
     bad = np.any([b for _, b in checks], axis=0) if checks else np.zeros(0, dtype=bool)
     if not bad.any():
@@ -45,7 +55,8 @@ def read_view_calibration(top, store: str | Path, rows=slice(None),
     bad = first_bad_view(out)
     if bad is not None:
         i, name = int(np.arange(views["hw"].shape[0])[rows][bad[0]]), bad[1]
-        what = "K has a non-finite or non-positive focal length" if name == "K" else f"{name} is not a rigid transform"
+        what = ("K is not a pinhole camera's (finite, focal lengths > 0, upper triangular, bottom row 0 0 1)"
+                if name == "K" else f"{name} is not a rigid transform within {MAX_RIG_TRANSLATION_M:g} m of the LiDAR")
         raise InputError(Path(store) / "views", f"view {i} ({views['camera'][i]} of scan {views['scan'][i]}): "
                                                 f"{what}; was the store edited after calib? (rerun `segprep calib`)")
     return out

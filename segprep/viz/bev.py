@@ -17,7 +17,8 @@ from segprep.errors import InputError
 from segprep.labels import CLASSES, IGNORE
 from segprep.viz.colors import BEV_IGNORE_COLOR, CORRECT_COLOR, INCORRECT_COLOR, class_palette, colorize_labels
 from segprep.viz.image import write_figure
-from segprep.viz.source import load_scan, open_viz_store, refuse_inside_inputs, resolve_scan, resolve_view, view_info
+from segprep.viz.source import (
+    load_ground_truth_scan, open_viz_store, refuse_inside_inputs, resolve_scan, resolve_view, view_info)
 
 __all__ = ["bev_axes", "bev_figure", "bev_raster", "default_bev_scan", "error_colors", "run_predictions",
            "visible_on_white"]
@@ -117,7 +118,7 @@ def bev_figure(out: str | Path, runs: list, *, store: str | Path, root: str | Pa
         k = view_info(top, store, resolve_view(top, store, view)).scan_index
     else:
         k = default_bev_scan(top, store)
-    s = load_scan(top, root, k, ds, version)
+    s = load_ground_truth_scan(top, root, k, ds, version)
     if s.labels is None:
         raise InputError(store, f"scan {k} ({s.info.id}) has no labels: the error map needs ground truth")
     right, up, (xl, yl) = bev_axes(s.points[:, :3], ds)

@@ -11,7 +11,7 @@ import numpy as np
 from segprep.errors import InputError
 from segprep.store.store import child_groups
 
-__all__ = ["ViewInfo", "load_scan", "open_viz_store", "refuse_inside_inputs", "require_group", "resolve_scan",
+__all__ = ["ViewInfo", "load_ground_truth_scan", "load_scan", "open_viz_store", "refuse_inside_inputs", "require_group", "resolve_scan",
            "resolve_view", "view_info"]
 
 
@@ -119,3 +119,19 @@ def load_scan(top, root: str | Path, scan_row: int, dataset: str, version: str |
     reader = open_dataset(dataset, root, version=version if version is not None else meta.get("version"),
                           split=meta.get("split", "all"), cameras=False, scans=[info])
     return reader.load(info)
+
+
+def load_ground_truth_scan(top, root: str | Path, scan_row: int, dataset: str, version: str | None = None):
+    """`load_scan` with the labels LiDAR-only inference scores against: ScribbleKITTI's are SemanticKITTI's full
+    labels/ (read through that reader, on the scan's split), not the scribbles its store's scans table names."""
+    from segprep.datasets import open_dataset
+    from segprep.store.tables import check_root_holds, read_scans
+    from segprep.train.evaluate import inference_dataset
+
+    scored = inference_dataset(dataset)
+    if scored == dataset:
+        return load_scan(top, root, scan_row, dataset, version)
+    info = read_scans(top)[scan_row]
+    check_root_holds(root, info)
+    reader = open_dataset(scored, root, split=info.split, cameras=False)
+    return reader.load(next(s for s in reader.scans if s.id == info.id))
