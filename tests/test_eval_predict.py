@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import math
 import re
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -86,7 +87,7 @@ def test_eval_command(data, run):
     res = json.loads((run / "eval_val.json").read_text())
     cm = np.load(run / "eval_val.npy")
     assert cm.shape == (16, 16) and cm.dtype == np.int64 and cm.sum() == res["points_evaluated"] > 0
-    assert res["scans"] == 4 and len(res["iou"]) == 16
+    assert res["scans"] == 4 and len(res["iou"]) == 16 and res["root"] == str(Path(data["n_root"]).resolve())
     assert res["points"] == res["points_evaluated"] + res["points_ignored"]
     vals = [v for v in res["iou"].values() if v is not None]
     assert res["classes_in_mean"] == len(vals) and res["miou"] == pytest.approx(np.mean(vals))

@@ -439,6 +439,15 @@ def test_a_view_that_is_no_pinhole_camera_on_a_rig_is_refused(tmp_path, column, 
         read_view_calibration(open_store(store), store)
 
 
+@pytest.mark.parametrize("doc", ['"nuscenes"', "[1, 2]"])
+def test_a_store_whose_metadata_is_no_json_object_says_so(tmp_path, doc):
+    store = tmp_path / "s.zarr"
+    write_calibration(FakeReader(tmp_path), store, set(), PARAMS)
+    (store / "zarr.json").write_text(doc)
+    with pytest.raises(InputError, match=r"s.zarr: cannot open the store \(zarr.json is not a JSON object\)$"):
+        open_store(store)
+
+
 def test_wrong_dtype_is_refused(tmp_path):
     store = tmp_path / "s.zarr"
     write_calibration(FakeReader(tmp_path), store, set(), PARAMS)

@@ -250,7 +250,9 @@ def open_store(path: str | Path, dataset: str | None = None, reads: Iterable[str
     try:
         group = zarr.open_group(str(path), mode="r", zarr_format=3)
     except Exception as e:  # zarr raises assorted types for corrupt metadata
-        raise InputError(path, f"cannot open the store ({type(e).__name__}: {e})") from None
+        not_an_object = unreadable_metadata(path) == (path / "zarr.json", "not a JSON object")
+        problem = "zarr.json is not a JSON object" if not_an_object else f"{type(e).__name__}: {e}"
+        raise InputError(path, f"cannot open the store ({problem})") from None
     reads = None if reads is None else tuple(reads)
     unusable = _check(path, group, reads)
     found = group.attrs["segprep"]["dataset"]

@@ -9,9 +9,10 @@ mIoU whenever every class occurs in the split, as on the full sequence 08, and a
 nuScenes has 16 classes, SemanticKITTI / ScribbleKITTI 19.
 ScribbleKITTI's val split is read from the full `labels/` (its reader does so).
 
-Outputs: RUN_DIR/eval_<split>.json (per-class IoU, mIoU, accuracy, point counts, scans, model step)
-and RUN_DIR/eval_<split>.npy (the C x C int64 confusion matrix, rows ground truth, columns prediction);
-for another model file of the run directory (model_best.pt) eval_<split>_<its name>.json / .npy.
+Outputs: RUN_DIR/eval_<split>.json (per-class IoU, mIoU, accuracy, point counts, scans, model step, the dataset
+root: a later eval of the split on another root replaces it) and RUN_DIR/eval_<split>.npy (the C x C int64 confusion
+matrix, rows ground truth, columns prediction); for another model file of the run directory (model_best.pt)
+eval_<split>_<its name>.json / .npy.
 """
 
 from __future__ import annotations
@@ -174,7 +175,8 @@ def evaluate(run_dir, dataset: str, root, version: str | None = None, split: str
         points += len(pred)
         ignored += int(np.sum(scan.labels == IGNORE))
     result = {
-        "dataset": dataset, "split": split, "version": reader.version, "scans": len(scans), "points": points,
+        "dataset": dataset, "root": str(Path(root).resolve()), "split": split, "version": reader.version,
+        "scans": len(scans), "points": points,
         "points_ignored": ignored, **iou_summary(cm, dataset),
         "note": "IoU in %; a class absent from both ground truth and predictions is null and excluded from the mean",
         "model": {k: meta.get(k) for k in ("dataset", "mode", "step", "epoch", "width")},
