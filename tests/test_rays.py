@@ -581,12 +581,16 @@ def _edit_rays_attrs(**changes):
     return edit
 
 
-def _edit_rays_count(value):
+def _edit_rays_row(array: str, value):
     def edit(rays):
-        count = rays["count"][...]
-        count[0] = value
-        rays["count"][...] = count
+        rows = rays[array][...]
+        rows[0] = value(rows[0])
+        rays[array][...] = rows
     return edit
+
+
+def _edit_rays_count(value):
+    return _edit_rays_row("count", lambda _: value)
 
 
 @pytest.mark.parametrize("edit, problem, at", [
@@ -599,7 +603,13 @@ def _edit_rays_count(value):
                                     r"sizes give \[12, 12, 2\]", "open"),
     (_edit_rays_count(40000), r"rays: view 0: count 40000 outside 0\.\.\d+ \(the group's capacity\)", "read"),
     (_edit_rays_count(-5), r"rays: view 0: count -5 outside 0\.\.\d+", "read"),
-], ids=["samples huge", "far below near", "far nan", "range inverted", "capacity", "count above", "count negative"])
+    (_edit_rays_row("direction", lambda d: np.where(np.arange(len(d))[:, None] == 3, 0.0, d)),
+     r"rays: view 0 has a direction that is not a unit vector", "read"),
+    (_edit_rays_row("direction", lambda d: np.where(np.arange(len(d))[:, None] == 3, np.nan, d)),
+     r"rays: view 0 has a direction that is not a unit vector", "read"),
+    (_edit_rays_row("origin", lambda o: o * np.inf), r"rays: view 0 has a non-finite origin", "read"),
+], ids=["samples huge", "far below near", "far nan", "range inverted", "capacity", "count above", "count negative",
+        "zero direction", "nan direction", "inf origin"])
 def test_rays_that_an_edit_made_unusable_are_refused_naming_the_group(reference, tmp_path, edit, problem, at):
     """Parameters the rays cannot have been computed with (training would hold rays x 10^9 samples), arrays not of
     the capacity's shape, a count that would read fill values as rays: one error naming the group, not a crash or

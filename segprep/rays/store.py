@@ -120,6 +120,11 @@ def load_view_rays(rays, i: int) -> RayBundle:
     return load_views_rays(rays, [i])[0]
 
 
+def _group_path(rays) -> Path:
+    """The rays group's directory, for error lines (a group, or a mapping of its arrays)."""
+    return Path(getattr(rays["done"].store, "root", "")) / GROUP
+
+
 def load_views_rays(rays, views: list[int], uv: bool = True) -> list[RayBundle]:
     """The RayBundles of `views` (store rows; a scan's views are consecutive rows) from a rays group, or from a
     mapping of its RAY_COLUMNS arrays opened once (each `rays[name]` of a group reads the array's metadata).
@@ -136,20 +141,28 @@ def load_views_rays(rays, views: list[int], uv: bool = True) -> list[RayBundle]:
             if not bool(head["done"][i - lo]):
                 raise InputError(None, f"rays of view {i} have not been computed")
             if not 0 <= int(head["count"][i - lo]) <= capacity:  # an edited count would read fill values as rays
-                raise InputError(Path(getattr(rays["done"].store, "root", "")) / "rays",
+                raise InputError(_group_path(rays),
                                  f"view {i}: count {int(head['count'][i - lo])} outside 0..{capacity} (the group's "
                                  "capacity); recompute the rays with `segprep rays --overwrite`")
         width = int(head["count"][[i - lo for i in views]].max())
         per_ray = ("uv", "direction", "segment") if uv else ("direction", "segment")
         rows = {name: np.asarray(rays[name][lo:hi, :width]) for name in per_ray}
     except (ValueError, RuntimeError) as e:  # a chunk that fails its checksum or codec
-        where = Path(getattr(rays["done"].store, "root", "")) / "rays"
+        where = _group_path(rays)
         which = f"view {lo}" if hi - lo == 1 else f"views {lo}..{hi - 1}"
         raise InputError(where, f"cannot read the rays of {which} (corrupt chunk: {e}); recompute them with "
                                 "`segprep rays --overwrite`") from None
     out = []
     for i in views:
         r, n = i - lo, int(head["count"][i - lo])
+        d = rows["direction"][r, :n]
+        with np.errstate(invalid="ignore", over="ignore"):
+            unit = np.abs(np.einsum("ij,ij->i", d, d, dtype=np.float64) - 1.0) < 1e-4  # False for NaN
+        if not (unit.all() and np.isfinite(head["origin"][r]).all()):
+            what = "a direction that is not a unit vector" if not unit.all() else "a non-finite origin"
+            raise InputError(_group_path(rays),
+                             f"view {i} has {what} (an edited or corrupt store); recompute the rays with "
+                             "`segprep rays --overwrite`")
         out.append(RayBundle(uv=rows["uv"][r, :n] if uv else None, origin=head["origin"][r],
                              directions=rows["direction"][r, :n], segment=rows["segment"][r, :n],
                              visible=int(head["visible_voxels"][r]), covered=int(head["covered_voxels"][r])))
