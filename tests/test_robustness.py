@@ -583,6 +583,18 @@ def _(ctx):
     return Expect(("inspect", store), 2, store, "cannot open the store", [store])
 
 
+@case("inspect", "rays parameters no rays command takes (samples edited to 10^9)")
+def _(ctx):
+    """Training would hold rays x 10^9 samples (killed for memory, before the check)."""
+    import zarr
+
+    store = ctx.copy(ctx.data.rays_store)
+    rays = zarr.open_group(str(store / "rays"), mode="r+")
+    rays.attrs["parameters"] = {**rays.attrs["parameters"], "samples": 10**9}
+    return Expect(("inspect", store), 2, store, r"rays/attributes/parameters/samples: 1000000000 is greater than the "
+                  "maximum of 10000", [store])
+
+
 @case("inspect", "corrupt table chunk")
 def _(ctx):
     store = ctx.copy(ctx.data.masks_store)
@@ -870,6 +882,20 @@ def _(ctx):
 
 def parallax_args(store, root):
     return ("parallax", "--dataset", "nuscenes", "--root", root, "--store", store, "--summary-only")
+
+
+@case("parallax", "a view of another scan (views/scan_index edited)")
+def _(ctx):
+    """It would measure the view with the other scan's points, exit 0."""
+    import zarr
+
+    store = ctx.copy(ctx.data.n_store, "edited.zarr")
+    index = zarr.open_group(str(store / "views"), mode="r+")["scan_index"]
+    rows = index[...]
+    rows[0] = 1 - rows[0]
+    index[...] = rows
+    return Expect(parallax_args(store, ctx.data.n), 2, store / "views",
+                  r"view 0: views/scan does not match scans row 1 \(\w+\), the row views/scan_index gives it", [store])
 
 
 @case("parallax", "truncated scan")
