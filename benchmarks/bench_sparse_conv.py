@@ -50,7 +50,7 @@ def bench_conv(points, repeats):
     torch.manual_seed(0)
     model = Cylinder3D(16, width=8, backend="torch")
     _, _, ind, _, b = model.voxelize([points])
-    x = SparseTensor(torch.randn(ind.shape[0], 32), ind, model.grid.shape, b)
+    x = SparseTensor(torch.randn(ind.shape[0], 32), ind, model.grid.size, b)
     conv = SubMConv3d(32, 32, 3)
     build = timed(lambda: subm_map(x, (3, 3, 3)), repeats)
     conv(x)  # caches the map on x's index set

@@ -281,9 +281,10 @@ def test_per_view_image_size_is_respected(tmp_path):
         assert not seg[h:, :].any() and not seg[:, w:].any()
 
 
-def test_a_masks_group_whose_arrays_do_not_fit_the_views_is_refused_and_bad_views_are_the_views_fault(store, root):
+def test_a_masks_group_whose_arrays_do_not_fit_the_views_is_refused_and_a_corrupt_table_chunk_is_named(store, root):
     """An array shape its attributes and the views' image sizes do not give (segments smaller than the largest
-    image) is refused when the store is opened; a corrupt views table is told as the views', not the masks'."""
+    image) is refused when the store is opened; a corrupt chunk of a calib table is named, not blamed on the
+    masks."""
     import json
 
     run_masks(store, root, FakeGenerator(), views_per_shard=2)
@@ -296,11 +297,14 @@ def test_a_masks_group_whose_arrays_do_not_fit_the_views_is_refused_and_bad_view
         open_store(store, reads=("masks",))
     assert e.value.path == str(store / "masks" / "segments")
     meta.write_text(json.dumps(doc))
-    chunk = store / "views" / "image" / "c" / "0"
-    chunk.write_bytes(chunk.read_bytes()[:-9])
-    with pytest.raises(InputError, match=r"cannot be read .*inspect --verify` names the file") as e:
-        open_store(store, reads=("masks",))
-    assert e.value.path == str(store / "views")
+    for table, array in (("views", "image"), ("scans", "timestamp_us")):
+        chunk = store / table / array / "c" / "0"
+        good = chunk.read_bytes()
+        chunk.write_bytes(good[:-9])
+        with pytest.raises(InputError, match=r"corrupt \(.*\): copy the store again, or rerun `segprep calib`") as e:
+            open_store(store, reads=("masks",))
+        assert e.value.path == str(chunk)
+        chunk.write_bytes(good)
 
 
 @needs_slic

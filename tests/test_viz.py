@@ -387,7 +387,7 @@ def test_a_view_edited_after_calib_is_refused(vdata, tmp_path):
                     "--view", "2", "--out", str(tmp_path / "x.png"), timeout=120)
     assert r.returncode == 2, r.stdout + r.stderr
     assert r.stderr.startswith(f"error: {store / 'views'}: view 2 (") and len(r.stderr.splitlines()) == 1, r.stderr
-    assert "non-positive focal length" in r.stderr and not (tmp_path / "x.png").exists()
+    assert "K is not a pinhole camera's" in r.stderr and not (tmp_path / "x.png").exists()
 
 
 # ---- outputs never among the inputs, model files that do not fit ---------------------------------

@@ -29,11 +29,14 @@ from pathlib import Path
 import numpy as np
 
 from segprep.errors import InputError
+from segprep.masks.store import masks_source_id  # noqa: F401 - named by SEGMENTS_NOTE
 from segprep.rays.bundle import RayBundle, check_sampling, stride_count
 from segprep.store.sharded import Column, ShardedGroup
 from segprep.voxel_grid import VoxelGrid
 
 GROUP = "rays"
+# The note's text is a recorded attribute (a run with another one may not continue a group): it keeps naming
+# segprep.rays.store.masks_source_id, which is therefore still importable from here.
 SEGMENTS_NOTE = ("segment = masks/segments[view, floor(v), floor(u)] of the masks identified by masks_source "
                  "(segprep.rays.store.masks_source_id); views with masks_source 0 had no finished masks when their "
                  "rays were computed: fill them with `segprep rays --segments-only` once masks exist")

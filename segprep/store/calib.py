@@ -13,7 +13,7 @@ import numpy as np
 from segprep.datasets.records import ScanInfo
 from segprep.errors import InputError, SegprepWarning
 from segprep.store.store import atomic_store, open_store, root_attributes, write_table
-from segprep.store.tables import first_bad_view
+from segprep.store.tables import MAX_RIG_TRANSLATION_M, first_bad_view
 
 
 def is_segprep_store(path: Path) -> bool:
@@ -163,8 +163,10 @@ def write_calibration(
         i, name = bad
         cam, K = views["camera"][i], views["K"][i]
         raise InputError(reader.root / views["image"][i],
-                         f"invalid intrinsics for {cam} (focal lengths {K[0, 0]}, {K[1, 1]})" if name == "K" else
-                         f"camera-to-LiDAR transform of {cam} is not a rigid transform")
+                         f"invalid intrinsics for {cam}: not a pinhole camera's (finite, focal lengths > 0, upper "
+                         f"triangular, bottom row 0 0 1), got {K.tolist()}" if name == "K" else
+                         f"camera-to-LiDAR transform of {cam} is not a rigid transform within "
+                         f"{MAX_RIG_TRANSLATION_M:g} m of the LiDAR")
     table = scans_table(scans, num_points, labeled)
     attrs = root_attributes(reader.name, reader.version, reader.split, parameters)
     summary = {"scans": len(scans), "views": len(views["scan"]), "labeled": len(labeled), "unchanged": False}

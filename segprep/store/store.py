@@ -20,8 +20,8 @@ from segprep.atomic_file import build_directory, moved_aside, swap_directory
 from segprep.datasets.records import MAX_ABS_TIME_US
 from segprep.errors import InputError, write_error
 from segprep.store.integrity import (
-    CHUNK_COMPRESSORS, EVERY_CHUNK_STORED, STORE_EVERY_CHUNK, arrays_without_metadata, missing_files_error,
-    missing_shard_files, missing_table_files, unopenable_array, unreadable_metadata)
+    CHUNK_COMPRESSORS, EVERY_CHUNK_STORED, STORE_EVERY_CHUNK, arrays_without_metadata, corrupt_files,
+    missing_files_error, missing_shard_files, missing_table_files, unopenable_array, unreadable_metadata)
 from segprep.store.schema import SCHEMA_VERSION, describe_group, has_schema, schema_errors
 from segprep.store.sharded import (
     OTHER_VIEWS, WORK_DIR, hold_every_group, incomplete_error, recompute_hint, resume_hint, views_fingerprint)
@@ -93,9 +93,13 @@ def _check(path: Path, group: zarr.Group, reads: Iterable[str] | None = None) ->
         fingerprint = views_fingerprint(views) if checked else None
     except InputError:
         raise
-    except Exception as e:  # noqa: BLE001 - a chunk that fails its checksum or codec
-        raise InputError(path / "views", f"cannot be read ({type(e).__name__}: {e}); `segprep inspect --verify` "
-                                         f"names the file; copy the store again, or {RECALIB}") from None
+    except Exception as e:  # noqa: BLE001 - a chunk that fails its checksum or codec: name it (only now read whole)
+        for name in TABLES:
+            if bad := corrupt_files(path / name, children[name]):
+                raise InputError(path / name / bad[0][0], f"corrupt ({bad[0][1]}): copy the store again, or "
+                                                          f"{RECALIB}") from None
+        raise InputError(path / "views", f"cannot be read ({type(e).__name__}: {e}); copy the store again, or "
+                                         f"{RECALIB}") from None
     for name, child in checked:
         problem = _group_problem(path, name, child, views.attrs["count"], fingerprint, hw)
         if problem:

@@ -134,4 +134,8 @@ def load_ground_truth_scan(top, root: str | Path, scan_row: int, dataset: str, v
     info = read_scans(top)[scan_row]
     check_root_holds(root, info)
     reader = open_dataset(scored, root, split=info.split, cameras=False)
-    return reader.load(next(s for s in reader.scans if s.id == info.id))
+    found = [s for s in reader.scans if s.id == info.id]
+    if not found:
+        raise InputError(Path(root) / info.lidar, f"scan {info.id} of the store is not among the {scored} scans of "
+                                                  f"split {info.split} of this root")
+    return reader.load(found[0])
