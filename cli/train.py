@@ -135,9 +135,10 @@ def train(
             bar.close()
     if rank0:
         typer.echo(f"trained {cfg.mode} on {cfg.dataset}: step {s['steps']} ({s['steps_this_run']} this run, "
-                   f"{s['steps_per_epoch']} per epoch, {s['epoch']} of {s['epochs']} epochs done), {s['labeled']} labeled + "
-                   f"{s['unlabeled']} unlabeled scans, {s['world_size']} process(es) on {s['device']} "
-                   f"({s['backend']} backend), {s['seconds']:.1f} s, data wait {100 * s['data_wait_fraction']:.1f} %")
+                   f"{s['steps_per_epoch']} per epoch, {s['epoch']} of {s['epochs']} epochs done), "
+                   f"{s['labeled']} labeled + {s['unlabeled']} unlabeled scans, {s['world_size']} process(es) on "
+                   f"{s['device']} ({s['backend']} backend), {s['seconds']:.1f} s, data wait "
+                   f"{100 * s['data_wait_fraction']:.1f} %")
         typer.echo(f"  run {out}: config.json, metrics.jsonl, checkpoint.pt, model.pt (inference: backbone + vox head)"
                    + (", val.jsonl, model_best.pt" if s["best_val"] is not None else ""))
         if s["best_val"] is not None:

@@ -721,7 +721,8 @@ def test_bad_options(nus, store):
     for extra in (("--samples", 458), ("--near", 2.3), ("--far", 40), ("--root", root)):  # would be ignored
         r = cli("rays", "--dataset", "nuscenes", "--store", store, "--segments-only", *extra)
         assert r.returncode == 2 and "--segments-only keeps the rays as they are" in r.stderr, r.stderr
-    for kwargs, problem in (({"near": 60.0}, "need 0 <= near < far"), ({"samples": 1}, "need 2 to 10000 samples per ray, got 1"),
+    for kwargs, problem in (({"near": 60.0}, "need 0 <= near < far"),
+                            ({"samples": 1}, "need 2 to 10000 samples per ray, got 1"),
                             ({"samples": 10001}, "need 2 to 10000 samples"),
                             ({"method": "stride", "stride": 0}, "positive pixel step")):
         with pytest.raises(InputError, match=problem):

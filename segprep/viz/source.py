@@ -11,8 +11,8 @@ import numpy as np
 from segprep.errors import InputError
 from segprep.store.store import child_groups
 
-__all__ = ["ViewInfo", "load_ground_truth_scan", "load_scan", "open_viz_store", "refuse_inside_inputs", "require_group", "resolve_scan",
-           "resolve_view", "view_info"]
+__all__ = ["ViewInfo", "load_ground_truth_scan", "load_scan", "open_viz_store", "refuse_inside_inputs", "require_group",
+           "resolve_scan", "resolve_view", "view_info"]
 
 
 def refuse_inside_inputs(out: str | Path, option: str = "--out", *, root: str | Path | None = None,
