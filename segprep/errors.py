@@ -130,7 +130,9 @@ def _failure(e: BaseException, store: str | None) -> tuple[str, int]:
     if isinstance(e, (TrainingDiverged, ProcessLost)):
         return str(e), 1
     if isinstance(e, OSError):  # the environment failed (disk full, I/O error): the file, then the problem
-        return (f"{e.filename}: " if e.filename else "") + str(e.strerror or e), 1
+        # a file this user may not read is unusable as given, as one it may not write (write_error)
+        code = 2 if e.errno in (errno.EACCES, errno.EPERM) else 1
+        return (f"{e.filename}: " if e.filename else "") + str(e.strerror or e), code
     return f"{type(e).__name__}: {e}", 1
 
 

@@ -378,3 +378,14 @@ def test_an_unexpected_failure_whose_message_has_several_lines_is_one_line():
 
     line, code = failure_line(InputError("s.zarr", "cannot open the store (ValueError: line one\n  line two)"))
     assert code == 2 and line == "s.zarr: cannot open the store (ValueError: line one line two)"
+
+
+def test_a_file_this_user_may_not_read_is_bad_input_and_a_failing_disk_is_not():
+    import errno
+
+    from segprep.errors import failure_line
+
+    assert failure_line(PermissionError(errno.EACCES, "Permission denied", "s.zarr/views/K/c/0/0/0")) == (
+        "s.zarr/views/K/c/0/0/0: Permission denied", 2)
+    assert failure_line(OSError(errno.EIO, "Input/output error", "s.zarr/views/K/c/0/0/0")) == (
+        "s.zarr/views/K/c/0/0/0: Input/output error", 1)
