@@ -448,6 +448,25 @@ def test_a_store_whose_metadata_is_no_json_object_says_so(tmp_path, doc):
         open_store(store)
 
 
+def test_metadata_this_user_may_not_read_is_told_so_not_to_be_replaced(tmp_path, monkeypatch):
+    """Permission denied on a zarr.json: the advice is the permissions, not copying or recomputing (the data may
+    be intact). Root ignores permission bits, so the read is made to fail."""
+    store = tmp_path / "s.zarr"
+    write_calibration(FakeReader(tmp_path), store, set(), PARAMS)
+    locked, read_bytes = store / "views" / "hw" / "zarr.json", Path.read_bytes
+
+    def read(self):
+        if self == locked:
+            raise PermissionError(13, "Permission denied", str(self))
+        return read_bytes(self)
+
+    monkeypatch.setattr(Path, "read_bytes", read)
+    with pytest.raises(InputError, match=r"cannot be read \(permission denied: this user may not read it\); fix its "
+                                         r"permissions \(its data may be intact\)$") as e:
+        open_store(store)
+    assert e.value.path == str(locked)
+
+
 def test_wrong_dtype_is_refused(tmp_path):
     store = tmp_path / "s.zarr"
     write_calibration(FakeReader(tmp_path), store, set(), PARAMS)

@@ -127,6 +127,15 @@ def missing_shard_files(path: Path, group: zarr.Group, arrays: dict[str, zarr.Ar
     return sorted(found)
 
 
+NOT_READABLE = "permission denied: this user may not read it"
+
+
+def remedy_for(problem: str, remedy: str) -> str:
+    """What to tell a user to do about a file with `problem`: where this user may not read it, fix its permissions
+    (the data may be intact: copying or recomputing it would replace it needlessly); else `remedy`."""
+    return "fix its permissions (its data may be intact)" if problem == NOT_READABLE else remedy
+
+
 def unreadable_metadata(path: Path) -> tuple[Path, str] | None:
     """(file, problem) of the first zarr.json of the group at `path` or of its arrays that is not a JSON object
     (a damaged copy), or None. Zarr reports one only as a JSON error, without the file."""
@@ -140,6 +149,8 @@ def unreadable_metadata(path: Path) -> tuple[Path, str] | None:
             doc = json.loads(file.read_bytes())
         except FileNotFoundError:
             continue
+        except PermissionError:
+            return file, NOT_READABLE
         except (OSError, ValueError) as e:
             return file, f"{type(e).__name__}: {e}"
         if not isinstance(doc, dict):
@@ -159,6 +170,8 @@ def unopenable_array(path: Path) -> tuple[Path, str] | None:
         if (path / name / "zarr.json").is_file():
             try:
                 zarr.open_array(str(path / name), mode="r", zarr_format=3)
+            except PermissionError:
+                return path / name / "zarr.json", NOT_READABLE
             except Exception as e:  # noqa: BLE001 - zarr raises assorted types for metadata it refuses
                 return path / name / "zarr.json", f"{type(e).__name__}: {e}"
     return None

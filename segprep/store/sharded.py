@@ -79,7 +79,7 @@ from segprep.errors import InputError, SegprepWarning, write_error
 from segprep.file_lock import FileLock
 from segprep.store.integrity import (
     CHUNK_COMPRESSORS, EVERY_CHUNK_STORED, STORE_EVERY_CHUNK, arrays_without_metadata, missing_files_error,
-    missing_shard_files, nonempty_file, rows_per_file, unreadable_metadata)
+    missing_shard_files, nonempty_file, remedy_for, rows_per_file, unreadable_metadata)
 from segprep.store.zarr_io import remove_failed_build
 
 WORK_DIR = ".segprep"  # under the store root: locks/ and tmp/ (staging and trash of whole groups)
@@ -361,7 +361,8 @@ class ShardedGroup:
             exists = exists and unreadable is None
             if broken and mode != "overwrite":
                 if unreadable:
-                    raise InputError(unreadable[0], f"cannot be read ({unreadable[1]}); {recompute_hint(name)}")
+                    raise InputError(unreadable[0], f"cannot be read ({unreadable[1]}); "
+                                                    f"{remedy_for(unreadable[1], recompute_hint(name))}")
                 raise incomplete_error(gpath)
             if exists and mode != "overwrite" and (headless := arrays_without_metadata(gpath)):
                 raise incomplete_error(gpath / headless[0], name)

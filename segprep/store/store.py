@@ -21,7 +21,8 @@ from segprep.datasets.records import MAX_ABS_TIME_US
 from segprep.errors import InputError, write_error
 from segprep.store.integrity import (
     CHUNK_COMPRESSORS, EVERY_CHUNK_STORED, STORE_EVERY_CHUNK, arrays_without_metadata, corrupt_files,
-    missing_files_error, missing_shard_files, missing_table_files, unopenable_array, unreadable_metadata)
+    missing_files_error, missing_shard_files, missing_table_files, remedy_for, unopenable_array,
+    unreadable_metadata)
 from segprep.store.schema import SCHEMA_VERSION, describe_group, has_schema, schema_errors
 from segprep.store.sharded import (
     OTHER_VIEWS, WORK_DIR, hold_every_group, incomplete_error, recompute_hint, resume_hint, views_fingerprint)
@@ -73,13 +74,15 @@ def _check(path: Path, group: zarr.Group, reads: Iterable[str] | None = None) ->
             raise InputError(path / name / array, f"is incomplete (its zarr.json is missing); copy the store again, "
                                                   f"or {RECALIB}")
         if bad := unreadable_metadata(path / name):
-            raise InputError(bad[0], f"cannot be read ({bad[1]}); copy the store again, or {RECALIB}")
+            raise InputError(bad[0], f"cannot be read ({bad[1]}); "
+                                     f"{remedy_for(bad[1], f'copy the store again, or {RECALIB}')}")
         try:
             arrays = dict(table.arrays())
         except Exception as e:  # noqa: BLE001 - metadata zarr refuses (a data type, fill value, shape it cannot read)
             file, problem = (unreadable_metadata(path / name) or unopenable_array(path / name)
                              or (path / name, f"{type(e).__name__}: {e}"))
-            raise InputError(file, f"cannot be read ({problem}); copy the store again, or {RECALIB}") from None
+            raise InputError(file, f"cannot be read ({problem}); "
+                                   f"{remedy_for(problem, f'copy the store again, or {RECALIB}')}") from None
         count = table.attrs.get("count")
         _raise_first(path, _schema_problems(name, table, arrays) + [
             f"{name}/{a}: {arr.shape[0]} rows, expected {count}" for a, arr in arrays.items() if arr.shape[0] != count])
@@ -147,8 +150,8 @@ def _children(path: Path, group: zarr.Group) -> tuple[dict[str, zarr.Group], dic
             except Exception as e:  # noqa: BLE001 - zarr raises assorted types for corrupt metadata
                 file, problem = (unreadable_metadata(path / name) or unopenable_array(path / name)
                                  or (path / name, f"{type(e).__name__}: {e}"))
-                unusable[name] = InputError(file, f"cannot be read ({problem}); "
-                                                  + (RECALIB if name in TABLES else recompute_hint(name)))
+                unusable[name] = InputError(file, f"cannot be read ({problem}); " + remedy_for(
+                    problem, RECALIB if name in TABLES else recompute_hint(name)))
                 continue
             if isinstance(child, zarr.Group):
                 groups[name] = child
@@ -201,7 +204,7 @@ def _group_problem(path: Path, name: str, group: zarr.Group, views: int, fingerp
     except Exception as e:  # noqa: BLE001 - an array's corrupt metadata
         file, problem = (unreadable_metadata(path / name) or unopenable_array(path / name)
                          or (path / name, f"{type(e).__name__}: {e}"))
-        return InputError(file, f"cannot be read ({problem}); {recompute_hint(name)}")
+        return InputError(file, f"cannot be read ({problem}); {remedy_for(problem, recompute_hint(name))}")
     return missing_files_error(path / name, name, lost, f"copy it again, or {resume_hint(name)}") if lost else None
 
 
