@@ -250,10 +250,11 @@ def chunk_rows(column: Column, per_shard: int) -> int:
     return per_shard if np.dtype(column.dtype).itemsize * math.prod(column.shape) <= SMALL_ROW_BYTES else 1
 
 
-def views_fingerprint(views: zarr.Group) -> str:
-    """sha256 of the views table's image paths and sizes: which images a per-view group belongs to."""
+def views_fingerprint(views: zarr.Group, hw: np.ndarray | None = None) -> str:
+    """sha256 of the views table's image paths and sizes (hw (V, 2), read from the table unless given): which
+    images a per-view group belongs to."""
     h = hashlib.sha256()
-    hw = np.asarray(views["hw"][...], dtype=np.int64)
+    hw = np.asarray(views["hw"][...] if hw is None else hw, dtype=np.int64)
     for image, (height, width) in zip(views["image"][...].tolist(), hw.tolist()):
         h.update(f"{image}\0{height}\0{width}\n".encode())
     return h.hexdigest()

@@ -93,7 +93,7 @@ def _check(path: Path, group: zarr.Group, reads: Iterable[str] | None = None) ->
     try:
         hw = _check_tables(path, views, scans)
         checked = [(n, g) for n, g in children.items() if n not in TABLES and (reads is None or n in reads)]
-        fingerprint = views_fingerprint(views) if checked else None
+        fingerprint = views_fingerprint(views, hw) if checked else None
     except InputError:
         raise
     except Exception as e:  # noqa: BLE001 - a chunk that fails its checksum or codec: name it (only now read whole)
@@ -187,17 +187,8 @@ def _group_problem(path: Path, name: str, group: zarr.Group, views: int, fingerp
             rows = {attrs.get("count"), *(a.shape[0] for a in arrays.values())}
             if rows != {views} or attrs["views_fingerprint"] != fingerprint:
                 return InputError(path / name, f"{OTHER_VIEWS}; {recompute_hint(name)}")
-        if name == "rays":  # (imported here, as in _columns)
-            from segprep.rays.store import parameter_problem
-
-            if problem := parameter_problem(attrs["parameters"]):
-                return InputError(path / name, f"{problem}; {recompute_hint(name)}")
-        for column in _columns(name, attrs, hw):
-            a = arrays[column.name]
-            if tuple(a.shape[1:]) != tuple(column.shape):
-                return InputError(path / name / column.name,
-                                  f"is {list(a.shape)}, its group's attributes and the views' image sizes give "
-                                  f"{[views, *column.shape]}; {recompute_hint(name)}")
+        if problem := _contract_problem(path, name, attrs, arrays, views, hw):
+            return problem
         lost = missing_shard_files(path / name, group, arrays)
     except InputError as e:
         return e
@@ -208,18 +199,30 @@ def _group_problem(path: Path, name: str, group: zarr.Group, views: int, fingerp
     return missing_files_error(path / name, name, lost, f"copy it again, or {resume_hint(name)}") if lost else None
 
 
-def _columns(name: str, attrs: dict, hw: np.ndarray) -> list:
-    """The columns (per-view trailing shapes) the group's writer made for these attributes and image sizes.
-    (Imported here: the group modules build on this one.)"""
+def _contract_problem(path: Path, name: str, attrs: dict, arrays: dict[str, zarr.Array], views: int,
+                      hw: np.ndarray) -> InputError | None:
+    """What a masks / rays group breaks that its schema cannot say: the rays' parameters, and the trailing shape of
+    each array its writer makes for these attributes and the views' image sizes hw (V, 2). (The group modules are
+    imported here: they build on this one.)"""
     if name == "masks":
         from segprep.masks.store import mask_columns
 
-        return mask_columns(*(int(x) for x in hw.max(0)), int(attrs["kmax"]))
-    if name == "rays":
-        from segprep.rays.store import ray_columns
+        columns, problem = mask_columns(*(int(x) for x in hw.max(0)), int(attrs["kmax"])), None
+    elif name == "rays":
+        from segprep.rays.store import parameter_problem, ray_columns
 
-        return ray_columns(int(attrs["capacity"]))
-    return []
+        columns, problem = ray_columns(int(attrs["capacity"])), parameter_problem(attrs["parameters"])
+    else:
+        return None
+    if problem:
+        return InputError(path / name, f"{problem}; {recompute_hint(name)}")
+    for column in columns:
+        a = arrays[column.name]
+        if tuple(a.shape[1:]) != tuple(column.shape):
+            return InputError(path / name / column.name, f"is {list(a.shape)}, its group's attributes and the views' "
+                                                         f"image sizes give {[views, *column.shape]}; "
+                                                         f"{recompute_hint(name)}")
+    return None
 
 
 def group_problems(path: str | Path, group: zarr.Group) -> dict[str, InputError]:
