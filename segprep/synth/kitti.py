@@ -9,7 +9,7 @@ writes into the existing, empty directory `out`:
     sequences/SS/scribbles/NNNNNN.label (scribbles=True, train sequences only) same format, raw 0
                                         (unlabeled) except for ~8 % of the points in scribble runs
     sequences/SS/image_2/NNNNNN.png     RGB camera 2, rendered at the LiDAR time
-    sequences/SS/calib.txt              P0..P3, Tr (odometry format, values close to sequence 00)
+    sequences/SS/calib.txt              P0..P3, Tr (odometry format, the real sequence's values)
     sequences/SS/poses.txt              cam0 pose of each scan relative to cam0 of scan 0
     sequences/SS/times.txt              seconds
     segprep_gt/...                      per-image ground truth (see synth.groundtruth)
@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -45,46 +46,65 @@ MAX_RANGE_M = 80.0
 SCRIBBLE_FRACTION = 0.0806  # ScribbleKITTI: 8.06 % of the points are labeled
 THING_RAW_MAX = 40  # KITTI raw labels below 40 (vehicles, persons) carry instance ids
 
-# Real sequence 00 calibration (KITTI odometry calib.txt).
-_K0 = np.array([[718.856, 0.0, 607.1928], [0.0, 718.856, 185.2157], [0.0, 0.0, 1.0]])
-_P_COL4 = {
-    "P0": np.array([0.0, 0.0, 0.0]),
-    "P1": np.array([-386.1448, 0.0, 0.0]),
-    "P2": np.array([45.38225, -0.1130887, 0.003779761]),
-    "P3": np.array([-337.2877, 2.369057, 0.004915215]),
-}
-_TR_REAL = np.array(
-    [
-        [4.276802385584e-04, -9.999672484946e-01, -8.084491683471e-03, -1.198459927713e-02],
-        [-7.210626507497e-03, 8.081198471645e-03, -9.999413164504e-01, -5.403984729748e-02],
-        [9.999738645903e-01, 4.859485810390e-04, -7.206933692422e-03, -2.921968648686e-01],
-    ]
-)
+class _RealCalibration(NamedTuple):
+    """One recording day's calib.txt of KITTI odometry: K shared by P0..P3, their 4th columns, Tr (3, 4)
+    velodyne -> cam0, and image_2's (W, H)."""
+
+    K: np.ndarray
+    P_col4: dict[str, np.ndarray]
+    Tr: np.ndarray
+    size: tuple[int, int]
+
+
+# The real values (calib.txt of KITTI odometry), so that sequences differ as on disk: a reader that
+# calibrated one sequence with another's file would project points metres off.
+_CALIB_00_02 = _RealCalibration(  # sequences 00-02 and 13-21
+    np.array([[718.856, 0.0, 607.1928], [0.0, 718.856, 185.2157], [0.0, 0.0, 1.0]]),
+    {"P0": np.zeros(3), "P1": np.array([-386.1448, 0.0, 0.0]), "P2": np.array([45.38225, -0.1130887, 0.003779761]),
+     "P3": np.array([-337.2877, 2.369057, 0.004915215])},
+    np.array([[4.276802385584e-04, -9.999672484946e-01, -8.084491683471e-03, -1.198459927713e-02],
+              [-7.210626507497e-03, 8.081198471645e-03, -9.999413164504e-01, -5.403984729748e-02],
+              [9.999738645903e-01, 4.859485810390e-04, -7.206933692422e-03, -2.921968648686e-01]]),
+    (1241, 376))
+_CALIB_03 = _RealCalibration(
+    np.array([[721.5377, 0.0, 609.5593], [0.0, 721.5377, 172.854], [0.0, 0.0, 1.0]]),
+    {"P0": np.zeros(3), "P1": np.array([-387.5744, 0.0, 0.0]), "P2": np.array([44.85728, 0.2163791, 0.002745884]),
+     "P3": np.array([-339.5242, 2.199936, 0.002729905])},
+    np.array([[2.347736981471e-04, -9.999441545438e-01, -1.056347781105e-02, -2.796816941295e-03],
+              [1.044940741659e-02, 1.056535364138e-02, -9.998895741176e-01, -7.510879138296e-02],
+              [9.999453885620e-01, 1.243653783865e-04, 1.045130299567e-02, -2.721327964059e-01]]),
+    (1242, 375))
+_CALIB_04_12 = _RealCalibration(
+    np.array([[707.0912, 0.0, 601.8873], [0.0, 707.0912, 183.1104], [0.0, 0.0, 1.0]]),
+    {"P0": np.zeros(3), "P1": np.array([-379.8145, 0.0, 0.0]), "P2": np.array([46.88783, 0.1178601, 0.006203223]),
+     "P3": np.array([-333.4597, 1.93013, 0.003318498])},
+    np.array([[-1.857739385241e-03, -9.999659513510e-01, -8.039975204516e-03, -4.784029760483e-03],
+              [-6.481465826011e-03, 8.051860151134e-03, -9.999466081774e-01, -7.337429464231e-02],
+              [9.999773098287e-01, -1.805528627661e-03, -6.496203536139e-03, -3.339968064433e-01]]),
+    (1226, 370))
+
+
+def real_calibration(sequence: str) -> _RealCalibration:
+    """The real calibration of a KITTI odometry sequence ("00".."21")."""
+    s = int(sequence)
+    return _CALIB_03 if s == 3 else _CALIB_04_12 if 4 <= s <= 12 else _CALIB_00_02
 
 
 def image_size(sequence: str) -> tuple[int, int]:
     """(W, H) of image_2 in the real sequence."""
-    s = int(sequence)
-    if s == 3:
-        return 1242, 375
-    if 4 <= s <= 12:
-        return 1226, 370
-    return 1241, 376
-
-
-def _tr() -> np.ndarray:
-    """(4, 4) velodyne -> cam0: the real Tr with its rotation made exactly orthonormal."""
-    U, _, Vt = np.linalg.svd(_TR_REAL[:, :3])
-    return make_T(U @ Vt, _TR_REAL[:, 3])
+    return real_calibration(sequence).size
 
 
 def calibration(sequence: str, image_scale: float = 1.0) -> tuple[dict[str, np.ndarray], np.ndarray, tuple[int, int]]:
-    """({"P0".."P3": (3, 4)}, Tr (4, 4), (W, H)) of a synthetic sequence at `image_scale`."""
-    W0, H0 = image_size(sequence)
+    """({"P0".."P3": (3, 4)}, Tr (4, 4) velodyne -> cam0 with its rotation made exactly orthonormal, (W, H)) of
+    a synthetic sequence at `image_scale`."""
+    real = real_calibration(sequence)
+    W0, H0 = real.size
     W, H = max(1, int(round(W0 * image_scale))), max(1, int(round(H0 * image_scale)))
     S = np.diag([W / W0, H / H0, 1.0])
-    P = {k: S @ np.concatenate([_K0, col[:, None]], axis=1) for k, col in _P_COL4.items()}
-    return P, _tr(), (W, H)
+    P = {k: S @ np.concatenate([real.K, col[:, None]], axis=1) for k, col in real.P_col4.items()}
+    U, _, Vt = np.linalg.svd(real.Tr[:, :3])
+    return P, make_T(U @ Vt, real.Tr[:, 3]), (W, H)
 
 
 def _fmt(values, fmt: str) -> str:
