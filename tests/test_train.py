@@ -390,6 +390,31 @@ def test_resume_continues_to_the_same_weights(data, tmp_path):
         train(cfg, tmp_path / "b")
 
 
+def test_two_runs_with_the_same_seed_write_the_same_files(data, tmp_path):
+    """model.pt and config.json byte for byte; checkpoint.pt too but for its wall-clock elapsed_s (it saves the
+    global numpy and Python generators for an exact resume: they are seeded as torch's is)."""
+    import io
+    import random
+
+    from segprep.train.engine import train
+
+    cfg = tiny(data, max_steps=1, max_points=1500, rays_per_view=60)
+    for run in ("a", "b"):
+        random.random(), np.random.random()  # whatever ran before in the process
+        train(cfg, tmp_path / run)
+
+    def without_time(run):
+        state = torch.load(tmp_path / run / "checkpoint.pt", weights_only=False)
+        assert state.pop("elapsed_s") > 0
+        buf = io.BytesIO()
+        torch.save(state, buf)
+        return buf.getvalue()
+
+    for name in ("model.pt", "config.json"):
+        assert (tmp_path / "a" / name).read_bytes() == (tmp_path / "b" / name).read_bytes(), name
+    assert without_time("a") == without_time("b")
+
+
 # ---- validation during training --------------------------------------------------------------------
 
 def test_validation_logs_every_epoch_keeps_the_best_and_leaves_training_alone(data, tmp_path):

@@ -228,6 +228,10 @@ class Trainer:
         self.num_classes = num_classes(cfg.dataset)
         self.loss_cfg = cfg.loss_config()
         torch.manual_seed(cfg.seed)
+        # segprep draws from its own generators; seeding the global ones too makes any other use of them
+        # repeatable, and checkpoint.pt (which saves them for an exact resume) the same from run to run
+        random.seed(cfg.seed)
+        np.random.seed(np.random.SeedSequence(cfg.seed).generate_state(4))
         t = None
         if cfg.has_nerf_head:
             from segprep.rays.bundle import sample_distances
