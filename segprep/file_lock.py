@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import fcntl
 import os
@@ -18,12 +19,14 @@ class LockingUnsupported(InputError):
 
 
 class FileLock:
-    """An fcntl.flock on a lock file; the file records who holds it, for error messages."""
+    """An fcntl.flock on a lock file; while held exclusively, the file records who holds it, for error messages
+    (it is emptied on release)."""
 
     def __init__(self, path: Path):
         self.path = path
         self.fd: int | None = None
         self._owner: int | None = None  # the pid that locked: a forked child's copy must not unlock it
+        self._wrote = False  # an exclusive lock records its holder in the file
 
     def acquire(self, exclusive: bool = True, blocking: bool = True) -> bool:
         if self.fd is None:
@@ -39,7 +42,7 @@ class FileLock:
                 return False
             raise LockingUnsupported(self.path, f"cannot lock ({e.strerror}): the file system must support flock "
                                                 "between all writers (e.g. mount Lustre with -o flock)") from None
-        self._owner = os.getpid()
+        self._owner, self._wrote = os.getpid(), exclusive
         if exclusive:
             os.ftruncate(self.fd, 0)
             os.pwrite(self.fd, f"pid {os.getpid()} on {socket.gethostname()}\n".encode(), 0)
@@ -53,11 +56,15 @@ class FileLock:
 
     def release(self) -> None:
         if self.fd is not None:
-            fd, owner, self.fd, self._owner = self.fd, self._owner, None, None
+            fd, owner, wrote = self.fd, self._owner, self._wrote
+            self.fd, self._owner, self._wrote = None, None, False
             try:
                 # forked children (DataLoader workers) share this open file description: closing our
                 # descriptor alone would leave it locked while they live
                 if owner == os.getpid():
+                    if wrote:  # no stale holder for the next message, and stores compare file for file
+                        with contextlib.suppress(OSError):
+                            os.ftruncate(fd, 0)
                     fcntl.flock(fd, fcntl.LOCK_UN)
             finally:
                 os.close(fd)

@@ -489,6 +489,42 @@ def test_sigkill_mid_shard_then_resume_is_byte_identical_fake(store, root, refer
     assert digest(store) == reference["fake"] and not temp_files(store)
 
 
+class StoppedAt(FakeGenerator):
+    """A FakeGenerator that raises `stop` (as Ctrl-C or a stop signal would) on its call number `at`."""
+
+    def __init__(self, at: int, stop: BaseException):
+        super().__init__()
+        self.calls, self.at, self.stop = 0, at, stop
+
+    def __call__(self, image):
+        self.calls += 1
+        if self.calls == self.at:
+            raise self.stop
+        return super().__call__(image)
+
+
+@pytest.mark.parametrize("stop", [KeyboardInterrupt(), "SIGTERM"])
+def test_a_stop_mid_shard_keeps_the_views_that_shard_finished(store, root, tmp_path, stop):
+    """Ctrl-C or a scheduler's SIGTERM while shard 1 (views 6-11) is computed: shard 0 and views 6-8 of shard 1
+    are kept (done), --resume computes the other 3 only and gives the uninterrupted store."""
+    from segprep.interrupts import Stopped
+
+    shutil.copytree(store, tmp_path / "ref.zarr")
+    run_masks(tmp_path / "ref.zarr", root, FakeGenerator(), views_per_shard=6)
+    error = KeyboardInterrupt if stop != "SIGTERM" else Stopped
+    with pytest.raises(error):
+        run_masks(store, root, StoppedAt(10, stop if stop != "SIGTERM" else Stopped(signal.SIGTERM)),
+                  views_per_shard=6)
+    done = zarr.open_group(str(store / "masks"), mode="r")["done"][...]
+    assert done.tolist() == [True] * 9 + [False] * 3
+    assert not temp_files(store)
+    s = run_masks(store, root, FakeGenerator(), mode="resume")
+    assert (s["processed"], s["skipped"]) == (3, 9)
+    assert digest(store) == digest(tmp_path / "ref.zarr")
+    locks = list((store / ".segprep" / "locks").iterdir())
+    assert len(locks) > 2 and [f for f in locks if f.stat().st_size] == []  # released: no stale holder named
+
+
 @needs_slic
 def test_sigkill_between_shards_then_resume_is_byte_identical_slic(store, root, reference):
     p = slic(store, root, env={"SEGPREP_MASKS_SHARD_DELAY": "0.3"}, wait=False)

@@ -786,6 +786,33 @@ def test_masks_are_not_replaced_under_a_running_rays_job(nus, store):
     add_masks(store, root, n_segments=100, mode="overwrite")  # the job is over: replaced now
 
 
+def test_a_stop_mid_shard_keeps_the_views_that_shard_finished(reference, nus, store, monkeypatch):
+    """A scheduler's SIGTERM during view 9 (shard 1 of views 6-11): views 0-8 are kept, --resume computes
+    the other 3 and gives the uninterrupted store."""
+    import segprep.rays.run as rays_run
+    from segprep.interrupts import Stopped
+
+    ref = store.parent / "ref.zarr"
+    shutil.copytree(store, ref)
+    run_rays(ref, nus[0], views_per_shard=6)
+    calls, min_cover = [], rays_run.min_cover
+
+    def stopped_at_view_9(*args, **kw):
+        calls.append(1)
+        if len(calls) == 10:
+            raise Stopped(signal.SIGTERM)
+        return min_cover(*args, **kw)
+
+    monkeypatch.setattr(rays_run, "min_cover", stopped_at_view_9)
+    with pytest.raises(Stopped):
+        run_rays(store, nus[0], views_per_shard=6)
+    monkeypatch.undo()
+    assert zarr.open_group(str(store / "rays"), mode="r")["done"][...].tolist() == [True] * 9 + [False] * 3
+    s = run_rays(store, nus[0], mode="resume")
+    assert (s["processed"], s["skipped"]) == (3, 9)
+    assert digest(store) == digest(ref) and not temp_files(store)
+
+
 def test_sigkill_then_resume_is_byte_identical(reference, nus, store):
     p = rays_cli(store, nus[0], env={"SEGPREP_RAYS_SHARD_DELAY": "0.5"}, wait=False)
     flag = store / "rays" / "done" / "c" / "1"

@@ -1262,7 +1262,8 @@ def test_sigkill_at_a_random_point_then_resume_is_byte_identical(command, seed, 
 @pytest.mark.parametrize("command", ["masks", "rays"])
 def test_sigterm_at_a_random_point_is_one_line_then_resume_is_byte_identical(command, data, tmp_path):
     """A scheduler's SIGTERM (preemption, scancel, time limit) ends masks and rays as Ctrl-C does: the shard
-    in flight is finished, one line, exit 143; --resume gives the uninterrupted store."""
+    being written is finished, the finished views of the one being computed kept, one line, exit 143; --resume
+    gives the uninterrupted store."""
     store = Ctx(data, tmp_path).copy(data.n_store)
     make = masks_args if command == "masks" else rays_args
     done, r = _kill_at_random_point(make(store, data.n), store, command, seed=7 + len(command),

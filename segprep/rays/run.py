@@ -271,7 +271,7 @@ def run_segments_only(
                 with ExitStack() as claimed:
                     claimed.push(claim)
                     done = group.shard_done(j)
-                    if not done.all():  # shards are written whole: not computed yet
+                    if not done.all():  # not computed yet, or cut short: for the rays job's --resume
                         not_computed += len(rows)
                         continue
                     data = group.read(j)

@@ -4,7 +4,7 @@ For each owned shard with views still to compute: claim it (a shard another proc
 that process), compute its views not done (those done meanwhile are kept), write it. Shard j is
 written by a background thread while shard j + 1 is computed: at most one write is in flight, and
 shard j's lock is held until its done flags are on disk. A shard computed completely is written even
-when a later one fails.
+when a later one fails; one cut short by Ctrl-C or a stop signal is written with the views it finished.
 """
 
 from __future__ import annotations
@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from segprep.interrupts import Stopped, deferred_interrupts
 from segprep.store.sharded import ShardedGroup, warn_if_left_undone
 
 
@@ -74,10 +75,12 @@ def compute_pending_shards(
                     next(ticks, None)
                     discard(i)
                 continue
+            data = finished = None
             try:
                 done = group.shard_done(j)  # another process may have finished some meanwhile
                 start = group.shard_rows(j).start
                 data = None if all(done[i - start] for i in rows) else group.refill(j, done)  # keeps those done
+                finished = done.copy()
                 for i in rows:
                     next(ticks, None)
                     if done[i - start]:
@@ -85,7 +88,18 @@ def compute_pending_shards(
                         result.skipped += 1
                     else:
                         compute_view(i, data, i - start)
+                        finished[i - start] = True
                 wait_for_write()
+            except (KeyboardInterrupt, Stopped):  # Ctrl-C, a scheduler's stop: keep the views this shard finished
+                try:
+                    if finished is not None and (finished & ~done).any():
+                        with deferred_interrupts():
+                            wait_for_write()
+                            group.write(j, data, done=finished)
+                        result.shards_written += 1
+                finally:
+                    claim.__exit__(None, None, None)
+                raise
             except BaseException:
                 claim.__exit__(None, None, None)
                 raise

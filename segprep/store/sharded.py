@@ -645,12 +645,14 @@ class ShardedGroup:
         lock.release()
         return not free
 
-    def write(self, j: int, data: dict[str, np.ndarray]) -> None:
-        """Write every column of shard j (one file each), then its done flags. Call inside claim(j).
+    def write(self, j: int, data: dict[str, np.ndarray], done: np.ndarray | None = None) -> None:
+        """Write every column of shard j (one file each), then its done flags: all set, or `done` (bool per row
+        of the shard: a shard cut short keeps the views it finished). Call inside claim(j).
 
         A recompute rewrites finished shards in place: their done flags are cleared first, so that a process
         killed half-way leaves the shard to redo rather than done over old and new columns mixed."""
         r = self.shard_rows(j)
+        done = np.ones(len(r), dtype=bool) if done is None else np.asarray(done, dtype=bool)
         if self.recompute:
             self._arrays["done"][r.start:r.stop] = np.zeros(len(r), dtype=bool)
         for c in self.columns:
@@ -660,7 +662,7 @@ class ShardedGroup:
             if value.shape != (len(r), *c.shape):
                 raise ValueError(f"{c.name}: shard {j} needs shape {(len(r), *c.shape)}, got {value.shape}")
             self._arrays[c.name][r.start:r.stop] = value.astype(c.dtype, copy=False)
-        self._arrays["done"][r.start:r.stop] = np.ones(len(r), dtype=bool)
+        self._arrays["done"][r.start:r.stop] = done
 
     def _remove_partial_files(self, j: int) -> None:
         """Temporary files of shard j's atomic writes that a killed process left behind."""
