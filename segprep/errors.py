@@ -1,7 +1,8 @@
 """Errors that mean "the input is wrong", as opposed to a bug.
 
 The CLI turns an `InputError` into one line on stderr, `error: <file>: <problem>`, and exit code 2,
-and an OSError (the environment failing: disk full, I/O error) into one line naming its file and exit 1.
+and an OSError into one line naming its file: exit 1 for the environment failing (disk full, I/O error), exit 2 for a
+file this user may not read or a location it cannot write (failure_line).
 """
 
 from __future__ import annotations

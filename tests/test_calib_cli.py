@@ -64,6 +64,9 @@ def test_labeled_subset_and_split(datasets, tmp_path):
     r = segprep("calib", "--dataset", "nuscenes", "--root", datasets / "nuscenes", "--store", store,
                 "--split", "train", "--labeled-fraction", 1.0)  # another subset: the way that keeps masks and rays
     assert r.returncode == 2 and "for another labeled subset only, pass --labeled-fraction" in r.stderr
+    r = segprep("calib", "--dataset", "nuscenes", "--root", datasets / "nuscenes", "--store", store,
+                "--split", "train", "--labeled-fraction", 0.1)  # an empty subset, refused: no warning about it
+    assert r.returncode == 2 and len(r.stderr.splitlines()) == 1 and "already holds a different" in r.stderr
     r = segprep("calib", "--dataset", "nuscenes", "--root", datasets / "nuscenes", "--store", tmp_path / "v.zarr",
                 "--split", "val")
     assert r.returncode == 2 and "no scans" in r.stderr  # one synthetic scene: scene-0061 (train)

@@ -142,14 +142,12 @@ def write_calibration(
 
     An existing store is left alone when it already holds exactly this calibration, refused when
     it holds another one (or another dataset or schema version), and replaced with `overwrite`.
-    What looks incomplete is warned about (warn_incomplete).
+    What looks incomplete is warned about (warn_incomplete), once nothing refuses the store.
     """
     check_store_target(store, reader.root)
     scans = reader.scans
     if not scans:
         raise InputError(reader.root, f"no scans in split {reader.split!r}")
-    warn_incomplete(reader, store, labeled, any(parameters.get(k) is not None
-                                                 for k in ("labeled_fraction", "labeled_list")))
     # Validate everything before creating anything, so bad input writes nothing: file sizes, image
     # headers and end markers always; `check_points` also reads every scan (catching non-finite points).
     def count(scan: ScanInfo) -> int:
@@ -177,7 +175,12 @@ def write_calibration(
             raise InputError(store, f"already holds a different calibration ({difference}; use --overwrite to replace "
                                     "the store, which deletes its masks and rays; for another labeled subset only, "
                                     "pass --labeled-fraction / --labeled-list to segprep train instead)")
-        return {**summary, "unchanged": True}
+        summary["unchanged"] = True
+    # what the store will hold, told once nothing refuses it
+    warn_incomplete(reader, store, labeled, any(parameters.get(k) is not None
+                                                 for k in ("labeled_fraction", "labeled_list")))
+    if summary["unchanged"]:
+        return summary
     with atomic_store(store, overwrite) as group:
         group.attrs.update(attrs)
         write_table(group, "scans", table)
