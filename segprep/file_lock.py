@@ -42,10 +42,11 @@ class FileLock:
                 return False
             raise LockingUnsupported(self.path, f"cannot lock ({e.strerror}): the file system must support flock "
                                                 "between all writers (e.g. mount Lustre with -o flock)") from None
-        self._owner, self._wrote = os.getpid(), exclusive
-        if exclusive:
+        if exclusive or self._wrote:  # (an exclusive lock made shared names no holder any more)
             os.ftruncate(self.fd, 0)
+        if exclusive:
             os.pwrite(self.fd, f"pid {os.getpid()} on {socket.gethostname()}\n".encode(), 0)
+        self._owner, self._wrote = os.getpid(), exclusive
         return True
 
     def holder(self) -> str:

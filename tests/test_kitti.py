@@ -115,7 +115,7 @@ def test_calib_format(skitti, seq):
     np.testing.assert_allclose(c["P2"], S @ np.array(P2), rtol=1e-12, atol=1e-12)
     assert c["P3"][0, 3] == pytest.approx(P3_03 * S[0, 0])
     t2 = np.linalg.solve(c["P2"][:, :3], c["P2"][:, 3])
-    assert 0.05 < t2[0] < 0.07 and np.abs(t2[1:]).max() < 0.01  # camera 2 is ~6 cm right of cam0
+    assert 0.05 < t2[0] < 0.07 and np.abs(t2[1:]).max() < 0.01  # camera 2 is ~6 cm from cam0 along x (its left)
     R = c["Tr"][:, :3]
     assert is_rotation(R, tol=1e-9)
     assert np.abs(R - np.array([[0, -1, 0], [0, 0, -1], [1, 0, 0]])).max() < 0.011
@@ -124,6 +124,27 @@ def test_calib_format(skitti, seq):
         assert re.fullmatch(r"-?\d\.\d{6}e[+-]\d\d( -?\d\.\d{6}e[+-]\d\d){11}", line), line
 
 
+def test_scribbles(scribble):
+    for i in range(2):
+        full = np.fromfile(scribble / f"sequences/00/labels/00000{i}.label", dtype=np.uint32)
+        scr = np.fromfile(scribble / f"sequences/00/scribbles/00000{i}.label", dtype=np.uint32)
+        assert len(scr) == len(full)
+        on = scr != 0
+        assert 0.05 <= on.mean() <= 0.11
+        assert (scr[on] == full[on]).all()  # a scribble keeps the point's label
+        assert (raw_to_train("scribblekitti", scr[on] & 0xFFFF) != IGNORE).all()
+        # contiguous runs along the scan order, not scattered points
+        starts = np.count_nonzero(on[1:] & ~on[:-1]) + int(on[0])
+        assert on.sum() / starts > 5
+
+
+def test_scribble_dataset_matches_semantickitti(skitti, scribble):
+    """Same arguments: the same scene; scribbles only add files."""
+    for rel in ("sequences/00/velodyne/000001.bin", "sequences/08/labels/000000.label", "sequences/00/calib.txt"):
+        assert (skitti / rel).read_bytes() == (scribble / rel).read_bytes()
+
+
+# --- reader ----------------------------------------------------------------------------------
 def test_reader_reads_what_was_written(skitti):
     r = SemanticKittiReader(skitti)
     assert (r.name, r.version, r.split) == ("semantickitti", None, "all")

@@ -353,8 +353,8 @@ def test_generic_sharded_group(store):
 
 
 def test_the_shard_loop_writes_finished_shards_keeps_views_done_meanwhile_and_leaves_held_shards(store):
-    """compute_pending_shards (masks and rays): a failure in shard 2 leaves shards 0 and 1 written and done;
-    views another process finished after the plan was read are kept, not recomputed; a shard another process
+    """compute_pending_shards (masks and rays): a failure at view 10 leaves shards 0 and 1 written and done, and
+    the views shard 2 had finished (8, 9) written with their done flags; views another process finished after the plan was read are kept, not recomputed; a shard another process
     holds is left to it; the progress bar is advanced past every planned view."""
     from segprep.file_lock import FileLock
     from segprep.store.shard_job import compute_pending_shards
@@ -378,20 +378,21 @@ def test_the_shard_loop_writes_finished_shards_keeps_views_done_meanwhile_and_le
         plan = g.pending()
         with pytest.raises(InputError, match="view 10 is bad"):
             compute_pending_shards(g, plan, fill, discard=dropped.append)
-        assert g.done().tolist() == [True] * 8 + [False] * 4
+        assert g.done().tolist() == [True] * 10 + [False] * 2
         assert np.array_equal(g.read(1)["value"], [4, 5, 6, 7]) and computed == list(range(10))
+        assert np.array_equal(g.read(2)["value"], [8, 9, np.nan, np.nan], equal_nan=True)
 
     with ShardedGroup.open(store, "demo", cols, {}, mode="resume") as g:
         plan = g.pending()
-        assert plan == ({2: [8, 9, 10, 11]}, 8)
+        assert plan == ({2: [10, 11]}, 10)
         data = g.blank(2)
         data["value"][:] = -1
         with g.claim(2):
             g.write(2, data)  # another process finishes shard 2 after this one read its plan
         computed.clear()
         s = compute_pending_shards(g, plan, fill, progress=ticks, discard=dropped.append)
-        assert (s.skipped, s.shards_written, s.held, computed) == (8 + 4, 0, [], [])
-        assert dropped == [8, 9, 10, 11] and ticked == [8, 9, 10, 11]
+        assert (s.skipped, s.shards_written, s.held, computed) == (10 + 2, 0, [], [])
+        assert dropped == [10, 11] and ticked == [10, 11]
 
     with ShardedGroup.open(store, "other", cols, {}, views_per_shard=4) as g:
         lock = FileLock(_lock_dir(store) / "other.shard-000001.lock")
@@ -403,6 +404,59 @@ def test_the_shard_loop_writes_finished_shards_keeps_views_done_meanwhile_and_le
             lock.release()
         assert (s.skipped, s.shards_written, s.held) == (0, 2, [1])
         assert g.done().tolist() == [True] * 4 + [False] * 4 + [True] * 4
+
+
+def test_a_ctrl_c_while_the_previous_shard_is_written_waits_for_that_write(store, monkeypatch):
+    """At most one write at a time: a Ctrl-C while the loop waits for shard 0's background write lets that write
+    end before shard 1 (computed) is written; then the KeyboardInterrupt goes on."""
+    from segprep.store.shard_job import compute_pending_shards
+
+    cols = [Column("value", "float32", (), float("nan"))]
+    writing, at_once = [], []
+    write = ShardedGroup.write
+
+    def slow_write(self, j, data, done=None):
+        writing.append(j)
+        at_once.append(len(writing))
+        if j == 0:
+            time.sleep(0.5)
+            os.kill(os.getpid(), signal.SIGINT)  # the main thread waits for this write by now
+            time.sleep(0.5)
+        write(self, j, data, done)
+        writing.remove(j)
+
+    monkeypatch.setattr(ShardedGroup, "write", slow_write)
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with ShardedGroup.open(store, "demo", cols, {}, views_per_shard=2) as g:
+            with pytest.raises(KeyboardInterrupt):
+                compute_pending_shards(g, g.pending(), lambda i, data, r: data["value"].__setitem__(r, i))
+            assert g.done().tolist() == [True] * 4 + [False] * 8
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    assert at_once == [1, 1]
+
+
+def test_a_shard_the_disk_refused_is_the_error_told_and_no_later_shard_is_tried(store, monkeypatch):
+    """The write of shard 0 fails (disk full) while shard 1 is computed: that error ends the job, and shard 1 is not
+    written after it (its write would fail the same way and name another file)."""
+    from segprep.store.shard_job import compute_pending_shards
+
+    cols = [Column("value", "float32", (), float("nan"))]
+    tried = []
+    write = ShardedGroup.write
+
+    def full_disk(self, j, data, done=None):
+        tried.append(j)
+        if j == 0:
+            raise OSError(28, "No space left on device", "shard-0")
+        write(self, j, data, done)
+
+    monkeypatch.setattr(ShardedGroup, "write", full_disk)
+    with ShardedGroup.open(store, "demo", cols, {}, views_per_shard=2) as g:
+        with pytest.raises(OSError, match="shard-0"):
+            compute_pending_shards(g, g.pending(), lambda i, data, r: data["value"].__setitem__(r, i))
+        assert tried == [0] and not g.done().any()
 
 
 # ---- concurrency, interruption, determinism --------------------------------------------------
@@ -728,8 +782,8 @@ def test_bad_image_is_one_line_and_keeps_earlier_shards(store, own_root, how, pr
         assert not (store / "masks").exists()
     else:
         done = open_store(store)["masks"]["done"][...]
-        assert done[:4].all() and not done[4:].any()  # shards 0, 1 written; shard 2 (views 4, 5) not
-        assert not (store / "masks" / "segments" / "c" / "2").exists() and not temp_files(store)
+        assert done[:5].all() and not done[5:].any()  # shards 0, 1 written, and view 4 of shard 2 (4, 5)
+        assert not temp_files(store)
 
 
 def test_an_image_emptied_during_the_job_is_named(tmp_path):

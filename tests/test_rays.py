@@ -786,29 +786,43 @@ def test_masks_are_not_replaced_under_a_running_rays_job(nus, store):
     add_masks(store, root, n_segments=100, mode="overwrite")  # the job is over: replaced now
 
 
-def test_a_stop_mid_shard_keeps_the_views_that_shard_finished(reference, nus, store, monkeypatch):
-    """A scheduler's SIGTERM during view 9 (shard 1 of views 6-11): views 0-8 are kept, --resume computes
-    the other 3 and gives the uninterrupted store."""
+def _stop_at_call(monkeypatch, module, name, k, error):
+    """Make module.name raise `error` on its k-th call (as a signal handler or bad input would)."""
+    calls, real = [], getattr(module, name)
+
+    def stopping(*args, **kw):
+        calls.append(1)
+        if len(calls) == k:
+            raise error
+        return real(*args, **kw)
+
+    monkeypatch.setattr(module, name, stopping)
+
+
+def test_a_stop_mid_shard_keeps_the_views_that_shard_finished(nus, store, monkeypatch):
+    """A scheduler's SIGTERM during view 9 (shard 1 of views 6-11): views 0-8 are kept. The masks are then
+    replaced: --segments-only refills the 9 finished views (shard 1's 3 others are not computed), --resume
+    computes those 3, and the store is the uninterrupted one computed on the new masks."""
     import segprep.rays.run as rays_run
     from segprep.interrupts import Stopped
 
+    root = nus[0]
     ref = store.parent / "ref.zarr"
     shutil.copytree(store, ref)
-    run_rays(ref, nus[0], views_per_shard=6)
-    calls, min_cover = [], rays_run.min_cover
-
-    def stopped_at_view_9(*args, **kw):
-        calls.append(1)
-        if len(calls) == 10:
-            raise Stopped(signal.SIGTERM)
-        return min_cover(*args, **kw)
-
-    monkeypatch.setattr(rays_run, "min_cover", stopped_at_view_9)
+    add_masks(ref, root, n_segments=100)
+    run_rays(ref, root, views_per_shard=6)
+    add_masks(store, root)
+    _stop_at_call(monkeypatch, rays_run, "min_cover", 10, Stopped(signal.SIGTERM))
     with pytest.raises(Stopped):
-        run_rays(store, nus[0], views_per_shard=6)
+        run_rays(store, root, views_per_shard=6)
     monkeypatch.undo()
     assert zarr.open_group(str(store / "rays"), mode="r")["done"][...].tolist() == [True] * 9 + [False] * 3
-    s = run_rays(store, nus[0], mode="resume")
+    add_masks(store, root, n_segments=100, mode="overwrite")
+    with pytest.raises(InputError, match="segments-only"):  # finished views with the old masks' segment ids
+        run_rays(store, root, mode="resume")
+    s = run_segments_only(store)
+    assert (s["filled"], s["not_computed"], s["shards_written"]) == (9, 3, 2)
+    s = run_rays(store, root, mode="resume")
     assert (s["processed"], s["skipped"]) == (3, 9)
     assert digest(store) == digest(ref) and not temp_files(store)
 

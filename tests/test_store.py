@@ -1,6 +1,7 @@
 """The store contract: calib tables, schema checks on open, atomic and deterministic writes."""
 
 import hashlib
+import os
 import shutil
 from pathlib import Path
 
@@ -128,6 +129,24 @@ def test_overwrite_is_refused_while_a_job_uses_a_group_or_opens_it(tmp_path, loc
     assert open_store(store)["scans"].attrs["count"] == 3  # the old store
     write_calibration(FakeReader(tmp_path, n_scans=2), store, set(), PARAMS, overwrite=True)
     assert open_store(store)["scans"].attrs["count"] == 2
+
+
+def test_a_lock_file_names_its_holder_only_while_held_exclusively(tmp_path):
+    """What `holder()` tells another process; a released lock (or one made shared, as a group's use lock after an
+    --overwrite swapped it in) is empty, so no stale pid is named and stores compare file for file."""
+    import socket
+
+    from segprep.file_lock import FileLock
+
+    path = tmp_path / "x.lock"
+    lock = FileLock(path)
+    assert lock.acquire(exclusive=True, blocking=False)
+    assert FileLock(path).holder() == f"pid {os.getpid()} on {socket.gethostname()}"
+    assert lock.acquire(exclusive=False, blocking=False) and path.read_bytes() == b""
+    lock.release()
+    assert lock.acquire(exclusive=True, blocking=False) and path.stat().st_size > 0
+    lock.release()
+    assert path.read_bytes() == b"" and FileLock(path).holder() == "another process"
 
 
 def test_a_store_path_that_is_a_link_to_nothing_is_refused_before_the_scans_are_read(tmp_path):

@@ -262,7 +262,7 @@ def run_segments_only(
             owned = group.owned_shards()
             for j in progress(owned):
                 rows = group.shard_rows(j)
-                if not group.shard_done(j).all():  # not computed yet: its lock is for the rays job that computes it
+                if not group.shard_done(j).any():  # not computed yet: its lock is for the rays job that computes it
                     not_computed += len(rows)
                     continue
                 claim = group.claim_unless_held(j, held)
@@ -270,13 +270,13 @@ def run_segments_only(
                     continue
                 with ExitStack() as claimed:
                     claimed.push(claim)
-                    done = group.shard_done(j)
-                    if not done.all():  # not computed yet, or cut short: for the rays job's --resume
-                        not_computed += len(rows)
-                        continue
+                    done = group.shard_done(j)  # a shard cut short: the rays job's --resume computes the rest
+                    not_computed += int(np.count_nonzero(~done))
                     data = group.read(j)
                     changed = False
                     for r, i in enumerate(rows):
+                        if not done[r]:
+                            continue
                         if not masks_done[i]:
                             waiting += 1
                             continue
@@ -291,7 +291,7 @@ def run_segments_only(
                         filled += 1
                         changed = True
                     if changed:
-                        group.write(j, data)
+                        group.write(j, data, done=done)
                         shards_written += 1
             warn_if_left_undone(group, held)
         return {"store": str(store), "shard": f"{shard[0]}/{shard[1]}", "filled": filled, "unchanged": unchanged,

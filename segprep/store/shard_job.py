@@ -4,19 +4,19 @@ For each owned shard with views still to compute: claim it (a shard another proc
 that process), compute its views not done (those done meanwhile are kept), write it. Shard j is
 written by a background thread while shard j + 1 is computed: at most one write is in flight, and
 shard j's lock is held until its done flags are on disk. A shard computed completely is written even
-when a later one fails; one cut short by Ctrl-C or a stop signal is written with the views it finished.
+when a later one fails; one cut short (Ctrl-C, a stop signal, an error) is written with the views it finished.
 """
 
 from __future__ import annotations
 
 import time
 from collections.abc import Callable, Iterable
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from segprep.interrupts import Stopped, deferred_interrupts
+from segprep.interrupts import deferred_interrupts
 from segprep.store.sharded import ShardedGroup, warn_if_left_undone
 
 
@@ -60,11 +60,14 @@ def compute_pending_shards(
     ticks = iter(progress([i for rows in plan.values() for i in rows]))
     writer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="segprep-write")
     in_flight: Future | None = None
+    write_failed = False
 
     def wait_for_write() -> None:
-        nonlocal in_flight
+        nonlocal in_flight, write_failed
         if in_flight is not None:
+            wait([in_flight])  # a Ctrl-C here leaves it in flight: the next wait still waits for it
             future, in_flight = in_flight, None
+            write_failed = future.exception() is not None
             future.result()
 
     try:
@@ -90,18 +93,15 @@ def compute_pending_shards(
                         compute_view(i, data, i - start)
                         finished[i - start] = True
                 wait_for_write()
-            except (KeyboardInterrupt, Stopped):  # Ctrl-C, a scheduler's stop: keep the views this shard finished
-                try:
-                    if finished is not None and (finished & ~done).any():
+            except BaseException:  # an interrupt, a stop signal, bad input: keep the views this shard finished
+                try:  # (unless the disk refused the shard before: its error is the one to tell)
+                    if not write_failed and finished is not None and (finished & ~done).any():
                         with deferred_interrupts():
-                            wait_for_write()
-                            group.write(j, data, done=finished)
+                            wait_for_write()  # at most one write at a time
+                            group.write(j, data, finished)
                         result.shards_written += 1
                 finally:
                     claim.__exit__(None, None, None)
-                raise
-            except BaseException:
-                claim.__exit__(None, None, None)
                 raise
             if data is None:
                 claim.__exit__(None, None, None)
