@@ -437,6 +437,52 @@ def test_a_ctrl_c_while_the_previous_shard_is_written_waits_for_that_write(store
     assert at_once == [1, 1]
 
 
+def test_a_view_undone_after_the_plan_was_read_stays_undone(store):
+    """The plan (views not done) is read before a shard is claimed; another process (an --overwrite cut short) may
+    clear a view's done flag meanwhile. The shard is written with the flags found at the claim plus the views
+    computed: the cleared view is left for --resume, not marked done over its blank row."""
+    from segprep.store.shard_job import compute_pending_shards
+
+    cols = [Column("value", "float32", (), float("nan"))]
+    with ShardedGroup.open(store, "demo", cols, {}, views_per_shard=4) as g:
+        data = g.blank(0)
+        data["value"][:3] = [0, 1, 2]
+        with g.claim(0):
+            g.write(0, data, done=np.array([True, True, True, False]))
+    with ShardedGroup.open(store, "demo", cols, {}, mode="resume") as g:
+        plan = g.pending()
+        assert plan[0][0] == [3]
+        data = g.refill(0, np.array([True, False, True, False]))  # another process clears view 1
+        with g.claim(0):
+            g.write(0, data, done=np.array([True, False, True, False]))
+        compute_pending_shards(g, plan, lambda i, data, r: data["value"].__setitem__(r, i))
+        assert g.done()[:4].tolist() == [True, False, True, True]
+        assert np.array_equal(g.read(0)["value"], [0, np.nan, 2, 3], equal_nan=True)
+
+
+def test_views_that_could_not_be_kept_are_a_warning_and_the_stop_stays_the_error(store, monkeypatch):
+    """Ctrl-C in shard 0, whose finished views then fail to be written (disk full): the KeyboardInterrupt goes on
+    (exit 130, not a disk error's 1), the failure is one warning line, the claim is released."""
+    from segprep.store.shard_job import compute_pending_shards
+
+    cols = [Column("value", "float32", (), float("nan"))]
+
+    def fill(i, data, r):
+        if i == 2:
+            raise KeyboardInterrupt
+        data["value"][r] = i
+
+    def full_disk(self, j, data, done=None):
+        raise OSError(28, "No space left on device", "shard-0")
+
+    monkeypatch.setattr(ShardedGroup, "write", full_disk)
+    with ShardedGroup.open(store, "demo", cols, {}, views_per_shard=4) as g:
+        with pytest.warns(SegprepWarning, match=r"views finished of shard 0 were not kept \(OSError: .*shard-0"):
+            with pytest.raises(KeyboardInterrupt):
+                compute_pending_shards(g, g.pending(), fill)
+        assert not g.done().any() and not g.shard_in_use(0)
+
+
 def test_a_shard_the_disk_refused_is_the_error_told_and_no_later_shard_is_tried(store, monkeypatch):
     """The write of shard 0 fails (disk full) while shard 1 is computed: that error ends the job, and shard 1 is not
     written after it (its write would fail the same way and name another file)."""

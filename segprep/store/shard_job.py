@@ -10,12 +10,14 @@ when a later one fails; one cut short (Ctrl-C, a stop signal, an error) is writt
 from __future__ import annotations
 
 import time
+import warnings
 from collections.abc import Callable, Iterable
 from concurrent.futures import Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from segprep.errors import SegprepWarning
 from segprep.interrupts import deferred_interrupts
 from segprep.store.sharded import ShardedGroup, warn_if_left_undone
 
@@ -30,11 +32,23 @@ class ShardsComputed:
     held: list[int] = field(default_factory=list)
 
 
-def _write_and_release(group: ShardedGroup, j: int, data: dict, claim) -> None:
+def _write_and_release(group: ShardedGroup, j: int, data: dict, claim, done: np.ndarray) -> None:
     try:
-        group.write(j, data)
+        group.write(j, data, done)
     finally:
         claim.__exit__(None, None, None)
+
+
+def _keep_finished(group: ShardedGroup, j: int, data: dict, finished: np.ndarray, wait_for_write) -> None:
+    """Write the views shard j finished before what is being raised; a failure to is a warning line, so that the
+    error (or stop) being raised stays the one told."""
+    try:
+        with deferred_interrupts():
+            wait_for_write()  # at most one write at a time
+            group.write(j, data, finished)
+    except Exception as e:  # noqa: BLE001 - any failure: the raised error stays the one told
+        warnings.warn(SegprepWarning(f"{group.path}: the views finished of shard {j} were not kept "
+                                     f"({type(e).__name__}: {e})"), stacklevel=3)
 
 
 def compute_pending_shards(
@@ -96,17 +110,16 @@ def compute_pending_shards(
             except BaseException:  # an interrupt, a stop signal, bad input: keep the views this shard finished
                 try:  # (unless the disk refused the shard before: its error is the one to tell)
                     if not write_failed and finished is not None and (finished & ~done).any():
-                        with deferred_interrupts():
-                            wait_for_write()  # at most one write at a time
-                            group.write(j, data, finished)
-                        result.shards_written += 1
+                        _keep_finished(group, j, data, finished, wait_for_write)
                 finally:
                     claim.__exit__(None, None, None)
                 raise
             if data is None:
                 claim.__exit__(None, None, None)
                 continue
-            in_flight = writer.submit(_write_and_release, group, j, data, claim)
+            with deferred_interrupts():  # the claim is the write's to release from here on
+                # done flags: those at the claim and the views computed (a view undone since the plan stays undone)
+                in_flight = writer.submit(_write_and_release, group, j, data, claim, finished)
             result.shards_written += 1
             if delay:
                 wait_for_write()
