@@ -354,8 +354,9 @@ def test_generic_sharded_group(store):
 
 def test_the_shard_loop_writes_finished_shards_keeps_views_done_meanwhile_and_leaves_held_shards(store):
     """compute_pending_shards (masks and rays): a failure at view 10 leaves shards 0 and 1 written and done, and
-    the views shard 2 had finished (8, 9) written with their done flags; views another process finished after the plan was read are kept, not recomputed; a shard another process
-    holds is left to it; the progress bar is advanced past every planned view."""
+    the views shard 2 had finished (8, 9) written with their done flags; views another process finished after
+    the plan was read are kept, not recomputed; a shard another process holds is left to it; the progress bar is
+    advanced past every planned view."""
     from segprep.file_lock import FileLock
     from segprep.store.shard_job import compute_pending_shards
     from segprep.store.sharded import _lock_dir
