@@ -14,7 +14,8 @@ from segprep.cli.app import Format, Split, progress, app
 @app.command()
 def synth(
     format: Format = typer.Option(..., "--format", help="On-disk format to write."),
-    out: Path = typer.Option(..., "--out", help="Output dataset root (created; must be new or an empty folder unless --overwrite)."),
+    out: Path = typer.Option(..., "--out", help="Output dataset root (created; must be new or an empty folder "
+                                                "unless --overwrite)."),
     scans: int = typer.Option(2, min=1, help="Scans (keyframes) per sequence."),
     sequences: int = typer.Option(1, min=1, help="Sequences (nuScenes scenes / KITTI sequences)."),
     seed: int = typer.Option(0, min=0, help="Seed of the procedural scenes."),

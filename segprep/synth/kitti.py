@@ -84,7 +84,7 @@ _CALIB_04_12 = _RealCalibration(
     (1226, 370))
 
 
-def real_calibration(sequence: str) -> _RealCalibration:
+def _real_calibration(sequence: str) -> _RealCalibration:
     """The real calibration of a KITTI odometry sequence ("00".."21")."""
     s = int(sequence)
     return _CALIB_03 if s == 3 else _CALIB_04_12 if 4 <= s <= 12 else _CALIB_00_02
@@ -92,13 +92,13 @@ def real_calibration(sequence: str) -> _RealCalibration:
 
 def image_size(sequence: str) -> tuple[int, int]:
     """(W, H) of image_2 in the real sequence."""
-    return real_calibration(sequence).size
+    return _real_calibration(sequence).size
 
 
 def calibration(sequence: str, image_scale: float = 1.0) -> tuple[dict[str, np.ndarray], np.ndarray, tuple[int, int]]:
     """({"P0".."P3": (3, 4)}, Tr (4, 4) velodyne -> cam0 with its rotation made exactly orthonormal, (W, H)) of
     a synthetic sequence at `image_scale`."""
-    real = real_calibration(sequence)
+    real = _real_calibration(sequence)
     W0, H0 = real.size
     W, H = max(1, int(round(W0 * image_scale))), max(1, int(round(H0 * image_scale)))
     S = np.diag([W / W0, H / H0, 1.0])
